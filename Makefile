@@ -1,0 +1,33 @@
+# One-command entry points. Each target creates/updates the virtual environment first, so
+# `make run` and `make test` work on a fresh machine.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup run test test-slow bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# The main job.
+run: $(STAMP)
+	$(BIN)/ultrahit gallery --out outputs/gallery
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+# Long tests (calibration sweeps, long scans); not part of CI's default suite.
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -m slow
+
+bench: $(STAMP)
+	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache
