@@ -1,0 +1,370 @@
+"""Behaviour of the B-mode renderer that the environment, the policies and users rely on:
+speckle physics, tissue-fixed speckle, contact, jugular compression, geometry conventions,
+determinism and input validation. All on the real (standard) anatomy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+
+from ultrahit.anatomy import Subject, Tissue, standard_views
+from ultrahit.ultrasound import Frame, ProbeSpec, ScattererTexture, SpeckleConfig, UltrasoundRenderer
+from ultrahit.ultrasound.beam import BeamGrid
+from ultrahit.ultrasound.gallery import GALLERY_VIEWS, bifurcation_two_lumens_pose, label_overlay, render_gallery
+
+RAYLEIGH_MEAN_OVER_STD = float(np.sqrt(np.pi / (4.0 - np.pi)))  # 1.913
+
+
+@pytest.fixture(scope="module")
+def anat():
+    return Subject.standard().anatomy()
+
+
+@pytest.fixture(scope="module")
+def views(anat):
+    return standard_views(anat)
+
+
+@pytest.fixture(scope="module")
+def renderer(anat):
+    return UltrasoundRenderer(anat, ProbeSpec(), seed=3)
+
+
+def moved(T: np.ndarray, d_probe) -> np.ndarray:
+    """Pose translated by ``d_probe`` (m) expressed in the probe frame."""
+    out = T.copy()
+    out[:3, 3] += T[:3, :3] @ np.asarray(d_probe, dtype=float)
+    return out
+
+
+def rotated_about_x(T: np.ndarray, angle: float) -> np.ndarray:
+    """Pose rolled by ``angle`` (rad) about the probe's elevation axis (tilts the array)."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ R
+    return out
+
+
+def homogeneous_region(r: UltrasoundRenderer, frame: Frame) -> np.ndarray:
+    """Native-grid mask of soft tissue away from interfaces with a flat deterministic amplitude.
+
+    All elevation planes must be soft tissue (no partial volume), 6 samples from any other
+    label (no specular echo), and the round-trip gain x TGC x coupling within 12 % of its median
+    (no shadow / enhancement gradient), so what remains is speckle.
+    """
+    soft = np.all(r._labels == Tissue.SOFT, axis=0)
+    mask = binary_erosion(soft, iterations=6)
+    amp = r.echo_model.gain * r._tgc * frame.line_coupling[None, :]
+    med = np.median(amp[mask])
+    return mask & (np.abs(amp / med - 1.0) < 0.12)
+
+
+def region_corr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    x, y = a[mask] - a[mask].mean(), b[mask] - b[mask].mean()
+    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+
+# ----------------------------------------------------------------------------- physics
+def test_fully_developed_speckle_is_rayleigh(renderer, views):
+    """Envelope mean/std over homogeneous tissue is the Rayleigh 1.91 (brief §4)."""
+    ratios = []
+    for dx in (-6e-3, -3e-3, 0.0, 3e-3, 6e-3):  # independent speckle realisations (elevation steps)
+        f = renderer.render(moved(views["cca_transverse"], [dx, 0, 0]), force_n=3.0)
+        m = homogeneous_region(renderer, f)
+        assert m.sum() > 1000, "too few homogeneous samples for a statistic"
+        env = f.envelope[m]
+        ratios.append(env.mean() / env.std())
+    assert abs(np.mean(ratios) - RAYLEIGH_MEAN_OVER_STD) < 0.15, ratios
+
+
+def test_lumens_are_anechoic_and_walls_bright(renderer, views):
+    f = renderer.render(views["cca_transverse"], force_n=3.0)
+    img = f.image.astype(float)
+    tissue = np.median(img[f.labels == Tissue.SOFT])
+    lumen_core = binary_erosion(f.labels == Tissue.CCA, iterations=3)
+    lumen = img[lumen_core].mean()
+    wall = np.median(img[f.labels == Tissue.WALL])
+    assert lumen_core.sum() > 200
+    assert lumen < 0.25 * tissue, (lumen, tissue)
+    assert wall > tissue, (wall, tissue)
+
+
+def test_bone_casts_an_acoustic_shadow(renderer, views):
+    """Below the first bone sample of a line the echo is gone (attenuation + reflection)."""
+    f = renderer.render(views["cca_transverse"], force_n=3.0)
+    lab = renderer._labels[renderer.beam.centre]
+    env = f.envelope
+    below, beside = [], []
+    for j in range(lab.shape[1]):
+        hits = np.flatnonzero(lab[:, j] == Tissue.BONE)
+        if hits.size >= 8 and hits[0] + 20 < lab.shape[0]:
+            below.append(env[hits[0] + 12 :, j].mean())
+    soft = lab == Tissue.SOFT
+    beside.append(env[soft].mean())
+    assert below, "the standard CCA view should show a transverse process"
+    assert np.median(below) < 0.1 * np.mean(beside)  # >= 20 dB darker: down to the noise floor
+
+
+def test_posterior_enhancement_below_the_artery(renderer, views):
+    """Tissue below the low-attenuation lumen is brighter than tissue beside it at equal depth."""
+    f = renderer.render(views["cca_transverse"], force_n=3.0)
+    lab = renderer._labels[renderer.beam.centre]
+    lumen_cols = np.flatnonzero((lab == Tissue.CCA).any(axis=0))
+    lumen_rows = np.flatnonzero((lab == Tissue.CCA).any(axis=1))
+    rows = slice(lumen_rows.max() + 12, lumen_rows.max() + 40)
+    core = lumen_cols[len(lumen_cols) // 4 : -len(lumen_cols) // 4]
+    gain = renderer.echo_model.gain
+    # Lines that miss the vessel but pass through soft tissue only, same depth band.
+    others = [j for j in range(lab.shape[1]) if j not in set(lumen_cols)
+              and np.all(np.isin(lab[: rows.stop, j], [Tissue.SKIN, Tissue.FAT, Tissue.MUSCLE, Tissue.SOFT]))]
+    assert len(core) > 3 and len(others) > 3
+    assert gain[rows][:, core].mean() > 1.5 * gain[rows][:, others].mean()
+
+
+# -------------------------------------------------------------- speckle fixed to tissue
+def test_speckle_moves_with_the_tissue_and_decorrelates_in_elevation(renderer, views):
+    T0 = views["cca_transverse"]
+    f0 = renderer.render(T0, force_n=3.0)
+    m0 = homogeneous_region(renderer, f0)
+    for d in ([0, 1e-4, 0], [0, 0, 1e-4], [1e-4, 0, 0]):  # 0.1 mm lateral, axial, elevational
+        f1 = renderer.render(moved(T0, d), force_n=3.0)
+        m = m0 & homogeneous_region(renderer, f1)
+        assert region_corr(f0.envelope, f1.envelope, m) > 0.8, d
+    slice_m = ProbeSpec().slice_thickness_mm * 1e-3
+    f2 = renderer.render(moved(T0, [3 * slice_m, 0, 0]), force_n=3.0)
+    m = m0 & homogeneous_region(renderer, f2)
+    assert abs(region_corr(f0.envelope, f2.envelope, m)) < 0.3
+
+
+def test_fast_texture_lookup_matches_reference_sampling(views):
+    tex = ScattererTexture(SpeckleConfig(), seed=11)
+    beam = BeamGrid(ProbeSpec.fast())
+    T = views["bifurcation_transverse"]
+    out = np.empty(beam.shape, dtype=np.uint16)
+    tex.lookup(beam, T[:3, :3], T[:3, 3], None, out)
+    q = out.view(np.int8).reshape(beam.shape + (2,)).astype(np.float32)
+    fast = (q[..., 0] + 1j * q[..., 1]) * tex.scale
+    k, i, j = np.meshgrid(np.arange(beam.shape[0]), np.arange(beam.shape[1]), np.arange(beam.shape[2]), indexing="ij")
+    p_probe = np.stack([beam.x[k], beam.y[j], beam.z[i]], axis=-1).reshape(-1, 3)
+    ref = tex.sample(p_probe @ T[:3, :3].T + T[:3, 3]).reshape(beam.shape)
+    # Fixed-point and float rounding may differ on a voxel boundary, nowhere else.
+    assert np.mean(np.isclose(fast, ref)) > 0.999
+    assert abs(np.mean(np.abs(ref) ** 2) - 1.0) < 0.1  # unit mean power
+
+
+def test_label_volume_agrees_with_anatomy_including_compressed_vein(anat, renderer, views):
+    vol = renderer.volume
+    rng = np.random.default_rng(0)
+    T = views["ijv_transverse"]
+    for c in (0.0, 0.5, 0.9):
+        out = np.empty(renderer.beam.shape, dtype=np.uint8)
+        vol.lookup(renderer.beam, T[:3, :3], T[:3, 3], None, c, out)
+        beam = renderer.beam
+        n = 4000
+        k, i, j = rng.integers(0, beam.shape[0], n), rng.integers(0, beam.shape[1], n), rng.integers(0, beam.shape[2], n)
+        p = np.stack([beam.x[k], beam.y[j], beam.z[i]], axis=-1) @ T[:3, :3].T + T[:3, 3]
+        # The renderer answers for the nearest voxel centre, as LabelGrid.lookup does.
+        g = anat.grid
+        centres = g.origin + np.rint((p - g.origin) / g.spacing) * g.spacing
+        ref = anat.labels_at(centres, ijv_compression=round(c * 32) / 32)
+        assert np.mean(out[k, i, j] == ref) > 0.995, c
+        assert np.any(ref == Tissue.IJV) or c > 0.8
+
+
+# --------------------------------------------------------------------- contact & force
+def test_no_contact_gives_a_dark_image(renderer, views):
+    f = renderer.render(moved(views["cca_transverse"], [0, 0, -0.015]), force_n=0.0)
+    assert f.contact_fraction == 0.0
+    assert f.ijv_compression == 0.0
+    assert f.image.mean() < 8.0
+    on = renderer.render(views["cca_transverse"], force_n=3.0)
+    assert on.contact_fraction == 1.0 and on.image.mean() > 60.0
+    # Face on the skin but turned away from it (beam into the air): no coupling either.
+    away = views["cca_transverse"].copy()
+    away[:3, 1:3] *= -1.0
+    f = renderer.render(away, force_n=3.0)
+    assert f.contact_fraction == 0.0 and f.image.mean() < 8.0
+
+
+def test_tilted_probe_gives_a_partial_image(renderer, views):
+    f = renderer.render(rotated_about_x(views["cca_transverse"], np.radians(25)), force_n=3.0)
+    assert 0.1 < f.contact_fraction < 0.9
+    cols = f.image.mean(axis=0)
+    assert cols.max() > 60.0 and cols.min() < 8.0  # one side imaged, the other dark
+
+
+def test_low_force_is_darker_and_noisier(renderer, views):
+    T = views["cca_transverse"]
+    hi = renderer.render(T, force_n=4.0)
+    lo = renderer.render(T, force_n=0.1)
+    soft_hi = hi.image[hi.labels == Tissue.SOFT].mean()
+    soft_lo = lo.image[lo.labels == Tissue.SOFT].mean()
+    assert soft_lo < soft_hi - 15.0
+    assert lo.contact_fraction < hi.contact_fraction  # the neck conforms less without force
+
+
+def test_jugular_vein_area_shrinks_with_force(renderer, views):
+    T = views["ijv_transverse"]
+    areas = [int(np.sum(renderer.render(T, force_n=f).labels == Tissue.IJV)) for f in (0.5, 3.0, 9.0)]
+    assert areas[0] > 500
+    assert areas[0] > areas[1] > areas[2]
+    assert areas[2] < 0.4 * areas[0]
+
+
+def test_pressing_in_pulls_deep_structures_up(renderer, views):
+    """Indentation compresses tissue toward the probe: the artery appears shallower."""
+    T = views["cca_transverse"]
+
+    def top_row(frame: Frame) -> int:
+        return int(np.flatnonzero((frame.labels == Tissue.CCA).any(axis=1)).min())
+
+    flat = renderer.render(T, force_n=3.0, indentation_m=0.0)
+    pressed = renderer.render(T, force_n=3.0, indentation_m=0.004)
+    assert top_row(pressed) < top_row(flat) - 10
+
+
+# ------------------------------------------------------------------ geometry & output
+def test_image_geometry_follows_the_probe_frame(anat, renderer, views):
+    """Row 0 is the face (skin on top), rows grow with depth; the centre column samples the
+    anatomy straight down the beam; column 0 is probe -y."""
+    T = views["cca_transverse"]
+    p = renderer.probe
+    f = renderer.render(T, force_n=3.0)
+    assert f.image.shape == p.image_size and f.image.dtype == np.uint8
+    assert f.labels.shape == p.image_size and f.labels.dtype == np.uint8
+    assert f.envelope.shape == (p.axial_samples, p.n_lines) and f.envelope.dtype == np.float32
+    assert np.all(f.labels[2:4] == Tissue.SKIN)  # skin under the face (row 0 may hit a boundary voxel)
+    h, w = p.image_size
+    z = (np.arange(h) + 0.5) * p.depth_m / h
+    beam_pts = T[:3, 3] + z[:, None] * T[:3, 2]
+    ref = anat.labels_at(beam_pts, ijv_compression=f.ijv_compression)
+    col = f.labels[:, w // 2 - 1 : w // 2 + 1]
+    assert np.mean((col == ref[:, None]).any(axis=1)) > 0.95
+    # Lateral orientation: column index grows with probe +y from -footprint/2.
+    cca = anat.vessels["CCA"]
+    x_view = T[:3, 3][0]
+    centre = cca.centerline[np.argmin(np.abs(cca.centerline[:, 0] - x_view))]
+    for shift in (0.0, 0.005):
+        Ts = moved(T, [0, shift, 0])
+        fs = renderer.render(Ts, force_n=3.0)
+        y_c = float((centre - Ts[:3, 3]) @ Ts[:3, 1])
+        expected_col = (y_c + p.footprint_m / 2) / p.footprint_m * w
+        cols = np.flatnonzero((fs.labels == Tissue.CCA).any(axis=0))
+        assert abs(cols.mean() - expected_col) < 4.0, (shift, cols.mean(), expected_col)
+
+
+def test_rendering_is_deterministic_for_a_seed(anat, views):
+    T = views["bifurcation_transverse"]
+    a = UltrasoundRenderer(anat, ProbeSpec.fast(), seed=5).render(T, force_n=2.0)
+    b = UltrasoundRenderer(anat, ProbeSpec.fast(), seed=5).render(T, force_n=2.0)
+    c = UltrasoundRenderer(anat, ProbeSpec.fast(), seed=6).render(T, force_n=2.0)
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.labels, b.labels)
+    assert not np.array_equal(a.image, c.image)
+    assert np.array_equal(a.labels, c.labels)  # the anatomy does not depend on the seed
+    assert a.image.shape == ProbeSpec.fast().image_size
+
+
+def test_every_standard_view_is_in_contact_and_shows_its_vessel(renderer, views):
+    expect = {
+        "cca_transverse": Tissue.CCA,
+        "bifurcation_transverse": Tissue.ICA,
+        "ica_longitudinal": Tissue.ICA,
+        "eca_longitudinal": Tissue.ECA,
+        "ijv_transverse": Tissue.IJV,
+    }
+    for name, tissue in expect.items():
+        f = renderer.render(views[name], force_n=2.0)
+        assert f.contact_fraction > 0.9, name
+        inside = binary_erosion(f.labels == tissue, iterations=2)
+        assert inside.sum() > 200, name
+        assert f.image[inside].mean() < 0.3 * np.median(f.image[f.labels == Tissue.SOFT]), name
+
+
+@pytest.mark.parametrize("preset", ["ge_9l", "fast", "high_res"])
+def test_presets_render_at_their_image_size(anat, views, preset):
+    probe = ProbeSpec.preset(preset)
+    f = UltrasoundRenderer(anat, probe).render(views["cca_transverse"], force_n=3.0)
+    assert f.image.shape == probe.image_size and f.labels.shape == probe.image_size
+    assert f.contact_fraction == 1.0 and 40.0 < f.image.mean() < 200.0
+
+
+def test_gain_and_tgc_brighten_the_display(anat, views):
+    T = views["cca_transverse"]
+    base = UltrasoundRenderer(anat, ProbeSpec.fast(), seed=1).render(T, force_n=3.0)
+    louder = UltrasoundRenderer(anat, ProbeSpec.fast().with_(gain_db=6.0), seed=1).render(T, force_n=3.0)
+    soft = (base.labels == Tissue.SOFT) & (base.image > 5) & (base.image < 230)
+    step = 6.0 * 255.0 / ProbeSpec().dynamic_range_db  # 6 dB in grey levels
+    assert abs((louder.image[soft].astype(float) - base.image[soft]).mean() - step) < 3.0
+    no_tgc = UltrasoundRenderer(anat, ProbeSpec.fast().with_(tgc_db_per_cm=0.0), seed=1).render(T, force_n=3.0)
+    h = base.image.shape[0]
+    deep = slice(3 * h // 4, h)
+    assert no_tgc.image[deep].mean() < base.image[deep].mean() - 20.0  # deep tissue fades without TGC
+
+
+def test_bifurcation_gallery_pose_shows_two_lumens(anat, renderer):
+    f = renderer.render(bifurcation_two_lumens_pose(anat), force_n=3.0)
+    assert (f.labels == Tissue.ICA).sum() > 300 and (f.labels == Tissue.ECA).sum() > 150
+
+
+def test_gallery_writes_readable_pngs(tmp_path, views):
+    import cv2
+
+    subset = (GALLERY_VIEWS[0], GALLERY_VIEWS[-1])
+    paths = render_gallery(Subject.standard(), tmp_path / "gallery", probe=ProbeSpec.fast(), views=subset)
+    names = sorted(p.name for p in paths)
+    assert names == sorted([f"{v.key}.png" for v in subset] + ["top_view.png", "gallery.png"])
+    for p in paths:
+        img = cv2.imread(str(p))
+        assert img is not None and img.shape[0] > 200 and img.shape[1] > 200 and img.std() > 10
+    with pytest.raises(ValueError, match="at least one"):
+        render_gallery(Subject.standard(), tmp_path / "none", views=())
+
+
+def test_label_overlay_tints_by_tissue_colour():
+    from ultrahit.anatomy import TISSUE_PROPS
+
+    img = np.full((4, 4), 100, dtype=np.uint8)
+    lab = np.zeros((4, 4), dtype=np.uint8)
+    lab[0, 0] = Tissue.CCA
+    frame = Frame(img, lab, np.zeros((4, 4), np.float32), 1.0, np.ones(4, np.float32), 0.0, 3.0)
+    rgb = label_overlay(frame, TISSUE_PROPS, alpha=0.5)
+    expected = 0.5 * 100 + 0.5 * np.asarray(TISSUE_PROPS[Tissue.CCA].color)
+    assert np.allclose(rgb[0, 0], expected, atol=1)
+    assert np.allclose(rgb[1, 1], 0.5 * 100 + 0.5 * np.asarray(TISSUE_PROPS[Tissue.OUTSIDE].color), atol=1)
+
+
+# ------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "pose",
+    [np.eye(3), np.eye(4)[:3], np.full((4, 4), np.nan), np.diag([1.0, 1.0, 2.0, 1.0]),
+     np.diag([1.0, 1.0, -1.0, 1.0]), "pose"],
+)
+def test_bad_pose_is_rejected(renderer, pose):
+    with pytest.raises(ValueError, match="T_patient_probe"):
+        renderer.render(pose)
+
+
+@pytest.mark.parametrize("force", [-0.1, float("nan"), float("inf"), "3N"])
+def test_bad_force_is_rejected(renderer, views, force):
+    with pytest.raises(ValueError, match="force_n"):
+        renderer.render(views["cca_transverse"], force_n=force)
+
+
+def test_bad_indentation_and_config_are_rejected(anat, renderer, views):
+    with pytest.raises(ValueError, match="indentation_m"):
+        renderer.render(views["cca_transverse"], indentation_m=-0.001)
+    with pytest.raises(ValueError, match="n_lines"):
+        ProbeSpec(n_lines=3)
+    with pytest.raises(ValueError, match="depth_mm"):
+        ProbeSpec(depth_mm=0.0)
+    with pytest.raises(ValueError, match="image_size"):
+        ProbeSpec(image_size=(256,))
+    with pytest.raises(ValueError, match="preset"):
+        ProbeSpec.preset("9L-turbo")
+    with pytest.raises(ValueError, match="power of two"):
+        SpeckleConfig(size=100)
+    with pytest.raises(ValueError, match="anatomy"):
+        UltrasoundRenderer(object())
