@@ -1,0 +1,343 @@
+"""MuJoCo scene built in code: Panda + F/T sensor + ultrasound probe, bed and patient neck.
+
+The arm's bodies, joints and inertias come from :func:`ultrahit.robot.arm.arm_description`
+(the example-robot-data Panda URDF without its gripper), so the controller's Pinocchio model and
+this MuJoCo model describe the same mechanism. Robot link meshes are visual only; the probe is
+the only thing that collides, and only with the patient and the bed (contacts between arm links
+and the patient are not simulated).
+
+Probe-skin contact is soft. MuJoCo's direct ``solref = (-k, -b)`` is an *acceleration* gain, so
+the compiled model's contact regulariser makes the force-indentation slope
+``k / (invweight0 * (1 - d))`` with ``d`` the constant impedance from ``solimp``; the builder
+inverts that (:func:`contact_solref`) so :class:`ContactConfig` is stated in N/m. The probe face
+is a row of small spheres along the array, so the neck's response stiffens as the contact
+patch grows, as a real neck under a flat probe does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ultrahit.robot.arm import PANDA_TORQUE_LIMITS, ArmDescription, ToolConfig, arm_description, rpy_to_matrix
+
+Capsule = tuple[Sequence[float], Sequence[float], float]
+
+#: Collision bits: the probe (type 1) touches patient and bed (type 2), nothing else collides.
+_PROBE_BITS = (1, 2)  # contype, conaffinity
+_ENV_BITS = (2, 1)
+
+
+def default_T_world_patient() -> np.ndarray:
+    """Default pose of the patient frame in the world (4x4).
+
+    Supine patient, ``P.z`` = world up. The robot stands at the patient's *left* and reaches
+    across the neck: the patient's right side (``P.y``) points away from the robot base (world
+    ``+x``) and the neck axis (``P.x``, cranial) runs along world ``-y``. The neck axis is 0.42 m
+    out and 0.12 m up from the base, so the right anterolateral skin (P ~ (0.02..0.10, 0.04,
+    0.04)) lies ~0.46 m out and ~0.16 m up, and the probe points down and medially, back toward
+    the base. An IK sweep (cranio-caudal -1..11 cm, skin tilt 25..65 deg, yaw -30..+120 deg)
+    keeps every joint >= ~18% of its range from its limits there, with the default tool mount
+    (:class:`~ultrahit.robot.arm.ToolConfig`); a robot on the patient's right has to bend its wrist
+    to the limit to point the beam away from itself.
+    """
+    t = np.eye(4)
+    t[:3, :3] = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    t[:3, 3] = [0.42, 0.08, 0.12]
+    return t
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """Probe-skin contact (SI units).
+
+    Stiffness and damping are for the whole face pressed flat; each of the face's contact
+    points gets its share (also used for the housing and the bed). Pressing a transverse probe
+    on a 60 mm-radius neck, the default gives (measured, closed loop) 1.0 N at 1.0 mm, 2.2 N at
+    1.8 mm, 3.5 N at 2.5 mm, 4.9 N at 3.2 mm and 7.5 N at 4.5 mm of indentation -- ~2 N/mm once
+    the face has conformed -- with ultrasound-gel friction.
+    """
+
+    face_stiffness_n_per_m: float = 2000.0  #: force-indentation slope of the full face
+    face_damping_n_s_per_m: float = 50.0  #: tissue viscosity of the full face
+    #: MuJoCo solimp d, held constant. Small d makes the regulariser R >> the contact's inverse
+    #: inertia, so the contact acts as a spring-damper at all times; a large d (MuJoCo's default
+    #: 0.9..0.95) would make it a hard acceleration constraint that only shows this stiffness
+    #: at rest, and the probe would sink in slowly with no force.
+    impedance: float = 0.01
+    friction: float = 0.1  #: sliding friction with gel
+
+    def __post_init__(self) -> None:
+        for name in ("face_stiffness_n_per_m", "face_damping_n_s_per_m", "friction"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"ContactConfig.{name} must be positive and finite, got {v!r}")
+        if not 0.0 < self.impedance < 1.0:
+            raise ValueError(f"ContactConfig.impedance must be in (0, 1), got {self.impedance!r}")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Everything the scene builder needs besides the neck (SI units)."""
+
+    timestep_s: float = 0.001  #: physics step = control period (1 kHz, like libfranka)
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    #: reflected rotor inertia per joint, kg m^2 (MuJoCo Menagerie's Panda uses 0.1)
+    joint_armature: float = 0.1
+    #: viscous joint friction, N m s/rad (identified Panda values are O(0.1..1))
+    joint_damping: float = 0.5
+    face_spheres: int = 9  #: spheres along the array that form the transducer face
+    bed_size_m: tuple[float, float, float] = (2.0, 0.60, 0.05)  #: bed box extents along P x, y, z
+    bed_gap_m: float = 0.10  #: bed top lies this far below the patient origin
+    include_meshes: bool = True  #: load the Panda STL meshes as visual geoms
+
+    def __post_init__(self) -> None:
+        if not (0 < self.timestep_s <= 0.01):
+            raise ValueError(f"SceneConfig.timestep_s must be in (0, 0.01] s, got {self.timestep_s!r}")
+        if self.joint_armature < 0 or self.joint_damping < 0:
+            raise ValueError("SceneConfig.joint_armature and joint_damping must be >= 0")
+        if self.face_spheres < 2:
+            raise ValueError(f"SceneConfig.face_spheres must be >= 2, got {self.face_spheres!r}")
+
+
+@dataclass
+class Scene:
+    """A compiled scene plus the indices the simulator needs."""
+
+    model: mujoco.MjModel
+    spec: mujoco.MjSpec
+    arm: ArmDescription
+    config: SceneConfig
+    qpos_adr: np.ndarray  #: qpos index of each of the 7 arm joints
+    dof_adr: np.ndarray  #: qvel index of each arm joint
+    probe_tip_site: int
+    ft_site: int
+    force_adr: int  #: sensordata index of the 3 force components
+    torque_adr: int  #: sensordata index of the 3 torque components
+    probe_body: int
+    face_geoms: frozenset[int]
+    patient_geoms: frozenset[int]
+    patient_mocap: int  #: index into data.mocap_pos / mocap_quat
+    tool_mass_kg: float  #: mass below the F/T sensor's measuring face
+    tool_com_m: np.ndarray  #: its centre of mass in the ft_site frame
+
+
+def validate_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
+    """Return ``T`` as a float (4, 4) array after checking it is a finite rigid transform."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"{what} must be a 4x4 homogeneous transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{what} contains non-finite values (NaN/inf); a finite 4x4 transform is required")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{what}: the 3x3 block must be a rotation matrix (orthonormal, det +1)")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what}: last row must be [0, 0, 0, 1]")
+    return T
+
+
+def _validate_capsules(capsules: Sequence[Capsule]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    out = []
+    if len(capsules) == 0:
+        raise ValueError("neck_capsules must contain at least one (p0, p1, radius) capsule")
+    for i, cap in enumerate(capsules):
+        try:
+            p0, p1, r = cap
+        except (TypeError, ValueError):
+            raise ValueError(f"neck_capsules[{i}] must be (p0, p1, radius), got {cap!r}") from None
+        a, b = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+        if a.shape != (3,) or b.shape != (3,):
+            raise ValueError(f"neck_capsules[{i}]: p0 and p1 must be 3-vectors in the patient frame")
+        r = float(r)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and math.isfinite(r) and r > 0):
+            raise ValueError(f"neck_capsules[{i}]: points must be finite and radius positive, got r={r!r}")
+        out.append((a, b, r))
+    return out
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
+    return q
+
+
+def _add_arm(spec: mujoco.MjSpec, arm: ArmDescription, cfg: SceneConfig) -> dict[str, mujoco.MjsBody]:
+    bodies: dict[str, mujoco.MjsBody] = {}
+    base = spec.worldbody.add_body(name="panda_link0")
+    bodies["panda_link0"] = base
+    for j in arm.joints:
+        parent = bodies[j.parent]
+        body = parent.add_body(name=j.child, pos=j.xyz, quat=_quat(rpy_to_matrix(j.rpy)))
+        bodies[j.child] = body
+        if j.kind == "revolute":
+            body.add_joint(name=j.name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=j.axis,
+                           range=[j.lower, j.upper], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                           armature=cfg.joint_armature, damping=cfg.joint_damping)
+    for name, link in arm.links.items():
+        body = bodies[name]
+        if link.mass > 0:
+            body.explicitinertial = True
+            body.mass = link.mass
+            body.ipos = link.com
+            i = link.inertia
+            body.fullinertia = [i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]
+        if cfg.include_meshes and link.mesh:
+            mesh_name = f"mesh_{name}"
+            spec.add_mesh(name=mesh_name, file=str(arm.mesh_dir / link.mesh))
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name, contype=0, conaffinity=0,
+                          group=2, rgba=[0.92, 0.92, 0.95, 1.0], density=0.0)
+    return bodies
+
+
+def _add_tool(spec: mujoco.MjSpec, bodies: dict[str, mujoco.MjsBody], cfg: SceneConfig) -> None:
+    t = cfg.tool
+    c = cfg.contact
+    sensor, probe, tip = bodies["ft_sensor"], bodies["probe"], bodies["probe_tip"]
+    sensor.add_geom(name="ft_sensor_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                    size=[t.sensor_radius_m, t.sensor_height_m / 2, 0], pos=[0, 0, t.sensor_height_m / 2],
+                    contype=0, conaffinity=0, group=1, rgba=[0.6, 0.6, 0.65, 1])
+    # The wrench is measured at the sensor's tool-side face, i.e. the probe body's origin.
+    probe.add_site(name="ft_site", size=[0.004, 0, 0])
+    tip.add_site(name="probe_tip", size=[0.003, 0, 0], rgba=[1, 0, 0, 1])
+    hl = t.holder_length_m
+    probe.add_geom(name="probe_holder", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.8 * t.sensor_radius_m, hl / 2, 0],
+                   pos=[0, 0, hl / 2], contype=0, conaffinity=0, group=1, rgba=[0.2, 0.2, 0.22, 1])
+    hx, hy, hz = (s / 2 for s in t.handle_size_m)
+    fr = [c.friction, 0.005, 0.0001]
+    probe.add_geom(name="probe_handle", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hz], pos=[0, 0, hl + hz],
+                   contype=_PROBE_BITS[0], conaffinity=_PROBE_BITS[1], friction=fr, group=1,
+                   rgba=[0.85, 0.85, 0.8, 1])
+    r = t.face_width_m / 2
+    x, y, z = (s / 2 for s in t.head_size_m)
+    z_top = hl + t.handle_size_m[2]
+    # The head's collision box stops 1.2 face radii above the face: shallow contact belongs to
+    # the face spheres alone, deep pressing also loads the housing, as on a real probe.
+    z_box_bottom = t.tip_offset_m - 1.2 * r
+    probe.add_geom(name="probe_head", type=mujoco.mjtGeom.mjGEOM_BOX,
+                   size=[x, y, (z_box_bottom - z_top) / 2], pos=[0, 0, (z_top + z_box_bottom) / 2],
+                   contype=_PROBE_BITS[0], conaffinity=_PROBE_BITS[1], friction=fr, group=1,
+                   rgba=[0.85, 0.85, 0.8, 1])
+    probe.add_geom(name="probe_head_vis", type=mujoco.mjtGeom.mjGEOM_BOX, size=[x, y, r * 1.2 / 2],
+                   pos=[0, 0, t.tip_offset_m - 0.6 * r], contype=0, conaffinity=0, group=1,
+                   rgba=[0.85, 0.85, 0.8, 1])
+    half = t.face_length_m / 2 - r
+    for k, yk in enumerate(np.linspace(-half, half, cfg.face_spheres)):
+        probe.add_geom(name=f"probe_face_{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0],
+                       pos=[0, yk, t.tip_offset_m - r], contype=_PROBE_BITS[0], conaffinity=_PROBE_BITS[1],
+                       condim=3, friction=fr, group=1, rgba=[0.3, 0.4, 0.9, 1])
+
+
+def _add_patient(spec: mujoco.MjSpec, capsules: list[tuple[np.ndarray, np.ndarray, float]],
+                 T_world_patient: np.ndarray, cfg: SceneConfig) -> None:
+    c = cfg.contact
+    patient = spec.worldbody.add_body(name="patient", mocap=True, pos=T_world_patient[:3, 3],
+                                      quat=_quat(T_world_patient[:3, :3]))
+    for k, (a, b, r) in enumerate(capsules):
+        kw = dict(contype=_ENV_BITS[0], conaffinity=_ENV_BITS[1], condim=3, friction=[c.friction, 0.005, 0.0001],
+                  rgba=[0.93, 0.76, 0.65, 1.0], group=1)
+        if np.linalg.norm(b - a) < 1e-9:
+            patient.add_geom(name=f"neck_{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], pos=a, **kw)
+        else:
+            patient.add_geom(name=f"neck_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
+                             fromto=np.concatenate([a, b]), **kw)
+    # The bed is static in the world (the patient can shift on it), placed under the default pose.
+    bx, by, bz = cfg.bed_size_m
+    # The body lies caudal to the neck: the bed runs from 0.35 m cranial of P to the feet.
+    centre_P = np.array([0.35 - bx / 2, 0.0, -cfg.bed_gap_m - bz / 2])
+    R = T_world_patient[:3, :3]
+    spec.worldbody.add_geom(name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[bx / 2, by / 2, bz / 2],
+                            pos=R @ centre_P + T_world_patient[:3, 3], quat=_quat(R),
+                            contype=_ENV_BITS[0], conaffinity=_ENV_BITS[1], friction=[0.5, 0.005, 0.0001],
+                            rgba=[0.55, 0.65, 0.75, 1], group=1)
+
+
+def contact_solref(contact: ContactConfig, invweight: float, n_points: int) -> tuple[float, float]:
+    """Direct-form ``solref`` giving each of ``n_points`` contact points its share of the face
+    stiffness (N/m) and damping (N s/m), against a body whose translational
+    ``body_invweight0`` is ``invweight`` (1/kg).
+
+    MuJoCo's contact force is ``(a_ref - a0) / (A + R)`` with the reference acceleration
+    ``a_ref = -(b/d) v + (k/d^2) d depth`` and the regulariser ``R = invweight (1 - d) / d``.
+    For ``R >> A`` (small ``d``) this is a spring-damper with slope ``k / (invweight (1 - d))``
+    (exact at rest for any ``d``) and viscosity ``b / (invweight (1 - d))``; this inverts both.
+    """
+    d = contact.impedance
+    base = invweight * (1.0 - d) / n_points
+    return -contact.face_stiffness_n_per_m * base, -contact.face_damping_n_s_per_m * base
+
+
+def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | None = None,
+                config: SceneConfig | None = None) -> Scene:
+    """Build and compile the scene.
+
+    ``neck_capsules`` is ``[(p0, p1, radius), ...]`` in the patient frame (metres), e.g.
+    ``Anatomy.skin_capsules()``. ``T_world_patient`` (4x4) places the mocap body ``patient``;
+    ``None`` uses :func:`default_T_world_patient`.
+    """
+    cfg = config or SceneConfig()
+    caps = _validate_capsules(neck_capsules)
+    T_wp = validate_pose(default_T_world_patient() if T_world_patient is None else T_world_patient,
+                         "T_world_patient")
+    arm = arm_description(cfg.tool)
+    spec = mujoco.MjSpec()
+    spec.modelname = "ultrahit_panda_ultrasound"
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.fusestatic = False
+    spec.compiler.degree = False  # joint ranges are in radians
+    spec.option.timestep = cfg.timestep_s
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    spec.worldbody.add_light(name="top", pos=[0.5, 0.0, 2.0], dir=[0, 0, -1])
+    bodies = _add_arm(spec, arm, cfg)
+    _add_tool(spec, bodies, cfg)
+    _add_patient(spec, caps, T_wp, cfg)
+    for j, lim in zip(arm.actuated, PANDA_TORQUE_LIMITS):
+        act = spec.add_actuator(name=f"tau_{j.name}", target=j.name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_motor()
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.ctrlrange = [-lim, lim]
+    spec.add_sensor(name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft_site")
+    spec.add_sensor(name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                    objname="ft_site")
+    model = spec.compile()
+
+    probe_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "probe")
+    probe_geoms = [g for g in range(model.ngeom) if model.geom_contype[g] == _PROBE_BITS[0]
+                   and model.geom_conaffinity[g] == _PROBE_BITS[1]]
+    env_geoms = [g for g in range(model.ngeom) if model.geom_contype[g] == _ENV_BITS[0]]
+    # The N/m calibration needs the compiled body_invweight0, hence a second compile. Contacts
+    # mix both geoms' solref; both sides get the same values so the mix is exact. Writing them
+    # into the spec (not only the model) keeps exported XML faithful.
+    solref = contact_solref(cfg.contact, float(model.body_invweight0[probe_body, 0]), cfg.face_spheres)
+    d = cfg.contact.impedance
+    for g in probe_geoms + env_geoms:  # every collision geom is named by the builders above
+        sg = spec.geom(model.geom(g).name)
+        sg.solref = solref
+        sg.solimp = [d, d, 0.001, 0.5, 2.0]
+    model = spec.compile()
+    patient_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "patient")
+    face = frozenset(g for g in probe_geoms if model.geom(g).name.startswith("probe_face_"))
+    jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j.name) for j in arm.actuated]
+    sens_f = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
+    sens_t = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")
+    return Scene(
+        model=model, spec=spec, arm=arm, config=cfg,
+        qpos_adr=np.array([model.jnt_qposadr[j] for j in jids]),
+        dof_adr=np.array([model.jnt_dofadr[j] for j in jids]),
+        probe_tip_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "probe_tip"),
+        ft_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ft_site"),
+        force_adr=int(model.sensor_adr[sens_f]), torque_adr=int(model.sensor_adr[sens_t]),
+        probe_body=probe_body, face_geoms=face,
+        patient_geoms=frozenset(g for g in env_geoms if model.geom_bodyid[g] == patient_body),
+        patient_mocap=int(model.body_mocapid[patient_body]),
+        tool_mass_kg=float(model.body_mass[probe_body]),
+        tool_com_m=np.array(model.body_ipos[probe_body]),
+    )

@@ -1,0 +1,361 @@
+"""Simulated Panda holding the ultrasound probe: MuJoCo physics + the impedance controller at 1 kHz.
+
+:class:`SimRobot` owns ``MjModel``/``MjData`` and a :class:`CartesianImpedanceController`.
+Each tick reads the joint state, computes torques, writes them as actuator controls and calls
+``mj_step`` -- the order a 1 kHz libfranka loop has. Everything is deterministic: the same calls
+give the same trajectory bit for bit.
+
+Observations (``probe_pose``, ``contact_force``, ``ft_reading``) all describe the same instant:
+the start of the last physics step (MuJoCo computes kinematics and forces, then integrates), at
+most one tick behind ``q``.
+
+Commands (``reset``, ``set_equilibrium``, actions) are probe-tip poses in the world frame.
+Their positions are clipped to a :class:`WorkspaceBox` (reported in :class:`CommandReport`);
+non-finite or malformed poses raise ValueError.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ultrahit.robot.arm import PANDA_READY_Q
+from ultrahit.robot.actions import Action, ActionConfig, apply_action, get_action
+from ultrahit.robot.controller import CartesianImpedanceController, ImpedanceConfig
+from ultrahit.robot.kinematics import IKConfig, PandaModel
+from ultrahit.robot.scene import Capsule, SceneConfig, build_scene, validate_pose
+
+
+@dataclass(frozen=True)
+class WorkspaceBox:
+    """Axis-aligned bounds (m) for the commanded probe-tip position.
+
+    ``frame="patient"`` (default) attaches the box to the patient frame, so it follows patient
+    motion; ``frame="world"`` fixes it to the robot base, as a real robot's box would be. The
+    default patient box spans the right half of the neck: cranio-caudally x -0.04..0.20,
+    laterally y -0.04..0.16, anteriorly z -0.02..0.16 (skin of a 60 mm neck at y, z ~ 0.04).
+    """
+
+    lower: tuple[float, float, float] = (-0.04, -0.04, -0.02)
+    upper: tuple[float, float, float] = (0.20, 0.16, 0.16)
+    frame: str = "patient"
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lower, dtype=float), np.asarray(self.upper, dtype=float)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("WorkspaceBox.lower/upper must be finite 3-vectors (m)")
+        if np.any(lo >= hi):
+            raise ValueError(f"WorkspaceBox.lower must be < upper on every axis, got {self.lower} / {self.upper}")
+        if self.frame not in ("patient", "world"):
+            raise ValueError(f"WorkspaceBox.frame must be 'patient' or 'world', got {self.frame!r}")
+
+    def clip(self, p_world: np.ndarray, T_world_patient: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Clip a world position into the box; return ``(clipped_world_position, was_clipped)``."""
+        if self.frame == "world":
+            p = np.asarray(p_world, dtype=float)
+            c = np.clip(p, self.lower, self.upper)
+            return c, bool(np.any(c != p))
+        R, t = T_world_patient[:3, :3], T_world_patient[:3, 3]
+        p = R.T @ (p_world - t)
+        c = np.clip(p, self.lower, self.upper)
+        if np.all(c == p):
+            return np.array(p_world, dtype=float), False
+        return R @ c + t, True
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Configuration of :class:`SimRobot` (SI units)."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    actions: ActionConfig = field(default_factory=ActionConfig)
+    workspace: WorkspaceBox = field(default_factory=WorkspaceBox)
+    settle_s: float = 0.5  #: controlled settling after ``reset``
+    log_every_ticks: int = 10  #: force-trace decimation in ``execute_action`` (10 -> 100 Hz)
+    #: Before an action, pull a wound-up equilibrium back to within f_bar / K of the probe
+    #: so that "up" after pressing past the force cap acts at once (see ``execute_action``).
+    anti_windup: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
+            raise ValueError(f"SimConfig.settle_s must be >= 0, got {self.settle_s!r}")
+        if self.log_every_ticks < 1:
+            raise ValueError(f"SimConfig.log_every_ticks must be >= 1, got {self.log_every_ticks!r}")
+
+
+@dataclass
+class CommandReport:
+    """What a pose command became: ``pose`` (commanded, 4x4 world) vs ``requested``."""
+
+    pose: np.ndarray
+    requested: np.ndarray
+    clipped: bool
+
+
+@dataclass
+class ActionLog:
+    """Result of one decision period (``execute_action``)."""
+
+    action: Action
+    command: CommandReport
+    t: np.ndarray  #: sample times, s (simulation clock)
+    force_n: np.ndarray  #: probe-face normal contact force at those times, N
+    pose: np.ndarray  #: probe pose at the end of the period (4x4 world)
+    windup_removed_m: float  #: how far the anti-windup pulled the equilibrium back first
+
+    @property
+    def max_force_n(self) -> float:
+        """Peak contact force during the period."""
+        return float(self.force_n.max()) if self.force_n.size else 0.0
+
+
+class SimRobot:
+    """Torque-controlled Panda with F/T sensor and probe, pressing on a capsule neck."""
+
+    def __init__(self, neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | None = None,
+                 config: SimConfig | None = None) -> None:
+        self.config = config or SimConfig()
+        self.scene = build_scene(neck_capsules, T_world_patient, self.config.scene)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.kin = PandaModel(description=self.scene.arm, armature=self.config.scene.joint_armature)
+        self.dt = float(self.model.opt.timestep)
+        self.controller = CartesianImpedanceController(self.kin, self.config.impedance, self.dt)
+        sc = self.scene
+        if not (np.array_equal(sc.qpos_adr, np.arange(7)) and np.array_equal(sc.dof_adr, np.arange(7))):
+            raise RuntimeError("arm joints must occupy qpos/qvel 0..6")
+        # Views into MjData, created once: attribute access allocates a new view every time.
+        self._qpos = self.data.qpos[:7]
+        self._qvel = self.data.qvel[:7]
+        self._ctrl = self.data.ctrl
+        self._is_face = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_face[sorted(sc.face_geoms)] = True
+        self._is_patient = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_patient[sorted(sc.patient_geoms)] = True
+        self._T_wp = validate_pose(self._mocap_pose(), "T_world_patient")
+        self._q_home = PANDA_READY_Q.copy()
+
+    # ---- state access -------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        """Simulation time since the last reset, s."""
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        """Joint positions (7,), rad."""
+        return self._qpos.copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        """Joint velocities (7,), rad/s."""
+        return self._qvel.copy()
+
+    @property
+    def T_world_patient(self) -> np.ndarray:
+        """Current patient pose (4x4)."""
+        return self._T_wp.copy()
+
+    def probe_pose(self) -> np.ndarray:
+        """Probe-tip pose (4x4, world) from the simulator's current state."""
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[self.scene.probe_tip_site].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[self.scene.probe_tip_site]
+        return T
+
+    def probe_pose_patient(self) -> np.ndarray:
+        """Probe-tip pose in the patient frame, ``T_patient_probe`` (what the renderer takes)."""
+        return np.linalg.inv(self._T_wp) @ self.probe_pose()
+
+    def equilibrium(self) -> np.ndarray:
+        """The controller's filtered equilibrium pose (4x4 world)."""
+        return self.controller.equilibrium
+
+    def target(self) -> np.ndarray:
+        """The equilibrium target the filter converges to (4x4 world)."""
+        return self.controller.target
+
+    def contact_force(self) -> float:
+        """Normal force between probe face and patient, N (sum over contact points, >= 0)."""
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return 0.0
+        con = d.contact
+        g = con.geom[:n]
+        pair = (self._is_face[g] & self._is_patient[g[:, ::-1]]).any(axis=1)
+        adr = con.efc_address[:n][pair]
+        adr = adr[adr >= 0]
+        # With elliptic cones a contact's first constraint row is its normal force.
+        return float(d.efc_force[adr].sum()) if adr.size else 0.0
+
+    def ft_reading(self) -> np.ndarray:
+        """Simulated F/T sensor wrench (fx, fy, fz, tx, ty, tz), N and N m, in the probe frame.
+
+        Sign: the wrench the patient (environment) exerts on the probe, torque about the centre
+        of the face; pressing into the neck gives ``fz < 0``. Like a tared real sensor, the
+        probe's static weight is removed; probe accelerations still show up (as on hardware).
+        """
+        sc, d = self.scene, self.data
+        Rs = d.site_xmat[sc.ft_site].reshape(3, 3)
+        ps = d.site_xpos[sc.ft_site]
+        # MuJoCo's force/torque sensor: wrench of the parent (sensor body) on the probe, site axes.
+        f_par = Rs @ d.sensordata[sc.force_adr:sc.force_adr + 3]
+        t_par = Rs @ d.sensordata[sc.torque_adr:sc.torque_adr + 3]
+        w = sc.tool_mass_kg * self.model.opt.gravity
+        com = ps + Rs @ sc.tool_com_m
+        # Static balance of the probe: f_par + f_env + weight = 0 (moments likewise at ps).
+        f_env = -f_par - w
+        t_env_s = -t_par - np.cross(com - ps, w)
+        p_tip = d.site_xpos[sc.probe_tip_site]
+        t_env_tip = t_env_s + np.cross(ps - p_tip, f_env)
+        Rt = d.site_xmat[sc.probe_tip_site].reshape(3, 3)
+        return np.concatenate([Rt.T @ f_env, Rt.T @ t_env_tip])
+
+    def _mocap_pose(self) -> np.ndarray:
+        i = self.scene.patient_mocap
+        T = np.eye(4)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, self.data.mocap_quat[i])
+        T[:3, :3], T[:3, 3] = R.reshape(3, 3), self.data.mocap_pos[i]
+        return T
+
+    # ---- commands -----------------------------------------------------------------------
+    def _command(self, T: np.ndarray, what: str) -> CommandReport:
+        T = validate_pose(T, what)
+        p, clipped = self.config.workspace.clip(T[:3, 3], self._T_wp)
+        Tc = T.copy()
+        Tc[:3, 3] = p
+        return CommandReport(pose=Tc, requested=T.copy(), clipped=clipped)
+
+    def set_equilibrium(self, T_world_probe: np.ndarray) -> CommandReport:
+        """Move the impedance equilibrium target to ``T_world_probe`` (4x4, probe tip, world).
+
+        The equilibrium follows through the 0.005/tick filter while ``step`` runs. The position
+        is clipped to the workspace box; ValueError for a non-finite or malformed pose.
+        """
+        rep = self._command(T_world_probe, "equilibrium pose")
+        self.controller.set_target(rep.pose)
+        return rep
+
+    def hold(self) -> None:
+        """Freeze the equilibrium at the probe's current pose (no ramp), e.g. on stop."""
+        T = self.probe_pose()
+        self.controller.set_target(T)
+        self.controller.snap_to_target()
+
+    def set_stiffness_scale(self, scale: float, immediate: bool = False) -> None:
+        """Scale the impedance stiffness to ``scale`` in [0, 1] (see the controller)."""
+        self.controller.set_stiffness_scale(scale, immediate)
+
+    def set_patient_pose(self, T_world_patient: np.ndarray) -> None:
+        """Move the patient (mocap body) to ``T_world_patient`` (4x4); takes effect next tick."""
+        T = validate_pose(T_world_patient, "T_world_patient")
+        i = self.scene.patient_mocap
+        self.data.mocap_pos[i] = T[:3, 3]
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(T[:3, :3]).ravel())
+        self.data.mocap_quat[i] = q
+        self._T_wp = T.copy()
+
+    def reset(self, T_world_probe: np.ndarray, q_seed: np.ndarray | None = None) -> CommandReport:
+        """Start over with the probe at ``T_world_probe`` (4x4 world), at rest.
+
+        Solves IK (Pinocchio CLIK) for the clipped pose, places the arm there -- lifted along the
+        beam axis if the probe would start inside the patient -- sets the equilibrium to the
+        commanded pose and settles for ``settle_s`` under control. The clock restarts at 0 and
+        the patient stays where it is. ValueError for an unreachable or non-finite pose.
+        """
+        rep = self._command(T_world_probe, "reset pose")
+        seed = self._q_home if q_seed is None else q_seed
+        q, _, _ = self.kin.solve_ik(rep.pose, seed, self.config.ik)
+        T_start = rep.pose.copy()
+        for _ in range(6):
+            self._place(q)
+            depth = self._penetration()
+            if depth <= 0.0:
+                break
+            # Start just clear of the skin; the controller then presses to the commanded pose.
+            T_start[:3, 3] -= T_start[:3, 2] * (depth + 0.001)
+            q, _, _ = self.kin.solve_ik(T_start, q, self.config.ik)
+        self.controller.reset(q, rep.pose)
+        self.controller.set_nullspace_posture(q)
+        self.step(int(round(self.config.settle_s / self.dt)))
+        self.data.time = 0.0
+        return rep
+
+    def _place(self, q: np.ndarray) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.set_patient_pose(self._T_wp)
+        self._qpos[:] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def _penetration(self) -> float:
+        """Deepest penetration (m, > 0) of any probe geom into patient or bed at the current state."""
+        d = self.data
+        if d.ncon == 0:
+            return 0.0
+        return float(max(0.0, -d.contact.dist[:d.ncon].min()))
+
+    # ---- stepping -----------------------------------------------------------------------
+    def step(self, n_ticks: int = 1) -> None:
+        """Advance ``n_ticks`` control periods (1 ms each): control, then one physics step."""
+        if not isinstance(n_ticks, (int, np.integer)) or n_ticks < 0:
+            raise ValueError(f"n_ticks must be an integer >= 0, got {n_ticks!r}")
+        m, d, ctrl = self.model, self.data, self._ctrl
+        compute, qpos, qvel, mj_step = self.controller.compute, self._qpos, self._qvel, mujoco.mj_step
+        for _ in range(int(n_ticks)):
+            compute(qpos, qvel, ctrl)
+            mj_step(m, d)
+
+    def begin_action(self, action: "Action | str | int") -> CommandReport:
+        """Shift the equilibrium by one ``action`` (as ``execute_action``) without stepping.
+
+        For real-time drivers that run the decision period themselves with ``step``.
+        """
+        rep, _ = self._begin(get_action(action))
+        return rep
+
+    def _begin(self, act: Action) -> tuple[CommandReport, float]:
+        base = self.controller.target
+        removed = 0.0
+        cfg = self.config.impedance
+        k = cfg.translational_stiffness * self.controller.stiffness_scale
+        if self.config.anti_windup and k > 0:
+            p = self.probe_pose()[:3, 3]
+            lead = base[:3, 3] - p
+            n, lim = float(np.linalg.norm(lead)), cfg.safe_force_n / k
+            if n > lim:
+                base[:3, 3] = p + lead * (lim / n)
+                removed = n - lim
+        return self.set_equilibrium(apply_action(base, act, self.config.actions)), removed
+
+    def execute_action(self, action: "Action | str | int", period_s: float = 0.667) -> ActionLog:
+        """Shift the equilibrium target by one ``action`` in the probe frame and run one period.
+
+        The step is applied to the current *target* (so repeated "down" actions build up force
+        against the skin until f_bar caps it). With ``anti_windup`` the target is first pulled
+        back to within ``f_bar / K_t`` of the probe, so the target never hides more than the
+        capped force. Returns the period's force trace (every ``log_every_ticks`` ticks).
+        """
+        act = get_action(action)
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be a positive finite number of seconds, got {period_s!r}")
+        rep, removed = self._begin(act)
+        n_ticks = max(1, int(round(period_s / self.dt)))
+        every = self.config.log_every_ticks
+        ts, fs = [], []
+        done = 0
+        while done < n_ticks:
+            chunk = min(every, n_ticks - done)
+            self.step(chunk)
+            done += chunk
+            ts.append(self.time)
+            fs.append(self.contact_force())
+        return ActionLog(act, rep, np.array(ts), np.array(fs), self.probe_pose(), removed)
