@@ -114,6 +114,156 @@ def _run_population(args: argparse.Namespace) -> int:
     return 0
 
 
+def _build_scan(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default="rule-based", help="registered policy name (see `ultrahit policies`)")
+    p.add_argument("--subject", default="standard", help="subject spec (see `ultrahit subject --help`)")
+    p.add_argument("--start", default="good", choices=["good", "poor"])
+    p.add_argument("--motion", default="still", choices=["still", "moderate"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/scan.png", help="PNG report path")
+    _add_population(p)
+
+
+@command("scan", "run one closed-loop scan and write a PNG report (path, force, scores, frames)")(_build_scan)
+def _run_scan(args: argparse.Namespace) -> int:
+    from .env import ScanEnv
+    from .evaluation.plots import key_steps, scan_report
+    from .evaluation.trials import run_scan
+    from .policies import make_policy
+    subj = resolve_subject(args.subject, _population(args))
+    env = ScanEnv()
+    images: list = []
+    policy = make_policy(args.policy)
+    res = run_scan(env, policy, subj, args.start, None if args.motion == "still" else args.motion, args.seed,
+                   on_step=lambda o, i, d: images.append(o["image"]), on_reset=lambda o, i: images.append(o["image"]))
+    frames = {i: images[i] for i in key_steps(env.trace)}
+    title = (f"{args.policy} on {subj.subject_id} ({args.start} start, {args.motion}): "
+             f"{'SUCCESS' if res.final_ica else 'failed: ' + str(res.failure)}, {res.scan_time_s:.0f} s, "
+             f"{res.corrections} corrections")
+    out = scan_report(env.anatomy, env.trace, frames, title, args.out,
+                      safe_force_n=env.config.sim.impedance.safe_force_n)
+    print(title)
+    print(f"report: {out}")
+    return 0
+
+
+def _build_trials(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", action="append", default=None, help="policy name(s); default rule-based")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--subjects", type=int, default=None, help="first N subjects of the split (default all)")
+    p.add_argument("--start", action="append", default=None, choices=["good", "poor"])
+    p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"])
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save", help="write per-scan results as JSON here")
+    _add_population(p)
+
+
+@command("trials", "closed-loop trials of policies over a subject split; prints Table-I metrics")(_build_trials)
+def _run_trials(args: argparse.Namespace) -> int:
+    from .evaluation.trials import format_table, run_trials, save_results, summarize
+    pop = _population(args)
+    ids = pop.split(args.split)
+    if args.subjects is not None:
+        if args.subjects < 1:
+            raise ValueError(f"--subjects must be at least 1, got {args.subjects}")
+        ids = ids[:args.subjects]
+    subjects = [pop.subject(i) for i in ids]
+    motions = [None if m == "still" else m for m in (args.motion or ["still"])]
+    summaries, all_results = [], []
+    for name in args.policy or ["rule-based"]:
+        res = run_trials(name, subjects, starts=args.start or ["good"], motions=motions,
+                         repeats=args.repeats, seed=args.seed)
+        all_results += res
+        summaries.append(summarize(res))
+    print(f"\n{len(subjects)} {args.split} subjects\n" + format_table(summaries))
+    for s in summaries:
+        fails = ", ".join(f"{k}: {v}" for k, v in s["failures"].items() if v)
+        print(f"{s['policy']}: failures {fails or 'none'}")
+    if args.save:
+        save_results(all_results, args.save)
+        print(f"results: {args.save}")
+    return 0
+
+
+def _build_executor(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--subjects", type=int, default=None)
+    p.add_argument("--start", default="good", choices=["good", "poor"])
+    p.add_argument("--seed", type=int, default=0)
+    _add_population(p)
+
+
+@command("executor", "run the Standardized Path Executor with ground-truth stopping; print its success rate")(_build_executor)
+def _run_executor(args: argparse.Namespace) -> int:
+    args.policy, args.motion, args.repeats, args.save = ["rule-based"], None, 1, None
+    args.start = [args.start]
+    return _run_trials(args)
+
+
+@command("policies", "list the registered policies")(lambda p: None)
+def _run_policies(args: argparse.Namespace) -> int:
+    from .policies import available_policies
+    for name, desc in available_policies().items():
+        print(f"{name:22s} {desc}")
+    return 0
+
+
+def _build_generate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="datasets/expert", help="dataset folder (created or resumed)")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "tiny"])
+    p.add_argument("--train-subjects", type=int, help="override the preset's number of train subjects")
+    p.add_argument("--val-subjects", type=int, help="override the preset's number of val subjects")
+    p.add_argument("--trajectories", type=float, help="trajectories per subject (mean)")
+    p.add_argument("--poor-share", type=float, help="share of poor starts (0..1)")
+    p.add_argument("--motion-share", type=float, help="share of scans with patient motion (0..1)")
+    p.add_argument("--workers", type=int, help="worker processes (default 2)")
+    p.add_argument("--seed", type=int)
+    _add_population(p)
+
+
+@command("generate", "record expert demonstrations into a LeRobot v3.0 dataset (resumable)")(_build_generate)
+def _run_generate(args: argparse.Namespace) -> int:
+    from .generation import GenerateConfig, generate
+    over: dict = {"population_seed": args.population_seed, "population_size": args.population_size}
+    base = GenerateConfig.preset(args.preset)
+    if args.train_subjects is not None or args.val_subjects is not None:
+        subj = dict(base.subjects)
+        if args.train_subjects is not None:
+            subj["train"] = args.train_subjects
+        if args.val_subjects is not None:
+            subj["val"] = args.val_subjects
+        over["subjects"] = subj
+    for name, key in (("trajectories", "trajectories_per_subject"), ("poor_share", "poor_start_share"),
+                      ("motion_share", "motion_share"), ("workers", "workers"), ("seed", "seed")):
+        if getattr(args, name) is not None:
+            over[key] = getattr(args, name)
+    cfg = GenerateConfig.preset(args.preset, **over)
+    s = generate(args.out, cfg)
+    print(f"{args.out}: {s['new']} new scans ({s['skipped']} already there), {s['frames']} frames, "
+          f"{s['successes']} successful, {s['minutes']:.1f} min: {s['scans_per_min']:.1f} scans/min, "
+          f"{s['frames_per_min']:.0f} samples/min; worker peak RSS {s['worker_peak_rss_mib']:.0f} MiB")
+    return 0
+
+
+def _build_dataset(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=["info"])
+    p.add_argument("path", help="dataset folder")
+    p.add_argument("--png", help="PNG path (default PATH/meta/summary.png... written next to the dataset)")
+
+
+@command("dataset", "inspect a demonstration dataset: `ultrahit dataset info PATH`")(_build_dataset)
+def _run_dataset(args: argparse.Namespace) -> int:
+    from .data.info import dataset_summary, format_summary, summary_png
+    if not (Path(args.path) / "meta" / "info.json").is_file():
+        raise ValueError(f"{args.path} is not a dataset (no meta/info.json)")
+    s = dataset_summary(args.path)
+    print(format_summary(s))
+    png = summary_png(s, args.png or Path(args.path).with_name(Path(args.path).name + "_summary.png"))
+    print(f"png: {png}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ultrahit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

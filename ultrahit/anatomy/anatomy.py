@@ -108,6 +108,21 @@ class Anatomy:
         return np.any((pts < g.origin - 0.5 * g.spacing) | (pts > hi + 0.5 * g.spacing), axis=1)
 
     # --- landmarks -----------------------------------------------------------------------
+    def lumen_separation(self) -> float:
+        """Distance (m) cranial of the bifurcation point at which the ICA and ECA lumens (with
+        walls) stop touching, i.e. where a transverse image first shows two lumens."""
+        if not hasattr(self, "_lumen_sep"):
+            ica, eca = self.vessels["ICA"], self.vessels["ECA"]
+            sep = 0.025
+            for s in np.arange(0.0, 0.025, 0.00025):
+                gap = np.linalg.norm(ica.point_at(s) - eca.point_at(s))
+                if gap > ica.radius_at(s) + eca.radius_at(s) + ica.wall + eca.wall:
+                    sep = float(s * np.dot(ica.tangent_at(s) + eca.tangent_at(s), [0.5, 0, 0]))
+                    break
+            self._lumen_sep = max(sep, 0.0)
+        return self._lumen_sep
+
+
     def landmarks(self) -> dict[str, np.ndarray]:
         """Named points (m): bifurcation, CCA start, ICA/ECA points 15 mm past the bifurcation."""
         return {

@@ -212,6 +212,13 @@ def _check_cross_constraints(p: SubjectParams) -> None:
     if p.cca_lateral_offset_mm > r0 - 2.0:
         raise ValueError(f"cca_lateral_offset_mm = {p.cca_lateral_offset_mm} must be at most "
                          f"neck_radius_mm - cca_depth_mm - 2 = {r0 - 2.0:.1f} mm")
+    # The carotid sheath lies anterolateral (under the sternocleidomastoid), not on the side of
+    # the neck: its angle from the anterior midline stays below ~60 degrees.
+    angle = math.degrees(math.asin(min(1.0, p.cca_lateral_offset_mm / r0)))
+    if angle > 60.0:
+        raise ValueError(f"cca_lateral_offset_mm = {p.cca_lateral_offset_mm} puts the CCA {angle:.0f} deg "
+                         f"from the anterior midline; at most 60 deg is allowed, i.e. an offset of at "
+                         f"most {r0 * math.sin(math.radians(60)):.1f} mm for this neck and depth")
     if p.bulb_diameter_mm < max(p.cca_diameter_mm, p.ica_diameter_mm):
         raise ValueError(f"bulb_diameter_mm = {p.bulb_diameter_mm} must be at least the CCA and "
                          f"ICA diameters ({max(p.cca_diameter_mm, p.ica_diameter_mm):.2f} mm)")

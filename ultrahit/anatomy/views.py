@@ -62,6 +62,53 @@ def longitudinal_view(anat: Anatomy, target: np.ndarray, tangent: np.ndarray) ->
     return pose_from_axes(skin_point_above(anat, target, beam), x, beam)
 
 
+def longitudinal_candidates(anat: Anatomy, name: str, s0: float, s1: float,
+                            max_tilt_deg: float = 25.0, n: int = 11) -> list[tuple[float, np.ndarray]]:
+    """Longitudinal views of a vessel segment ``[s0, s1]`` (m) with the beam turned about the
+    segment's principal direction by ``n`` tilts within ``max_tilt_deg`` of the skin normal;
+    returns ``(rms out-of-plane distance (m), T_patient_probe)`` for each."""
+    v = anat.vessels[name]
+    pts = v.centerline[(v.s >= s0) & (v.s <= s1)]
+    c = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - c)
+    t = vt[0] if np.dot(vt[0], v.point_at(s1) - v.point_at(s0)) > 0 else -vt[0]
+    nrm = anat.skin_normal(c)[0]
+    beam0 = -_unit(nrm - np.dot(nrm, t) * t)
+    side = np.cross(t, beam0)
+    out = []
+    for a in np.radians(np.linspace(-max_tilt_deg, max_tilt_deg, n)):
+        beam = np.cos(a) * beam0 + np.sin(a) * side
+        rms = float(np.sqrt(np.mean(((pts - c) @ np.cross(t, beam)) ** 2)))
+        out.append((rms, pose_from_axes(skin_point_above(anat, c, beam), np.cross(-t, beam), beam)))
+    return out
+
+
+def best_longitudinal_view(anat: Anatomy, name: str, s0: float, s1: float,
+                           max_tilt_deg: float = 25.0) -> np.ndarray:
+    """Longitudinal view that keeps most of a vessel's segment ``[s0, s1]`` (m) in the image
+    plane: the plane contains the segment's principal direction and is turned about it (within
+    ``max_tilt_deg`` of the skin normal, as a probe can be tilted) to minimise the RMS
+    out-of-plane distance of the segment's centreline. Curved (kinked, coiled) segments
+    therefore get the plane of their curve where a probe can reach it."""
+    v = anat.vessels[name]
+    pts = v.centerline[(v.s >= s0) & (v.s <= s1)]
+    c = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - c)
+    t = vt[0] if np.dot(vt[0], v.point_at(s1) - v.point_at(s0)) > 0 else -vt[0]
+    n = anat.skin_normal(c)[0]
+    beam0 = -_unit(n - np.dot(n, t) * t)
+    side = np.cross(t, beam0)
+    best, best_rms = beam0, np.inf
+    for a in np.radians(np.linspace(-max_tilt_deg, max_tilt_deg, 51)):
+        beam = np.cos(a) * beam0 + np.sin(a) * side
+        normal = np.cross(t, beam)
+        rms = float(np.sqrt(np.mean(((pts - c) @ normal) ** 2)))
+        if rms < best_rms - 1e-6:
+            best, best_rms = beam, rms
+    x = np.cross(-t, best)
+    return pose_from_axes(skin_point_above(anat, c, best), x, best)
+
+
 def standard_views(anat: Anatomy) -> dict[str, np.ndarray]:
     """Named probe poses: the views a sonographer records in a carotid exam."""
     cca = anat.vessels["CCA"]
@@ -70,8 +117,8 @@ def standard_views(anat: Anatomy) -> dict[str, np.ndarray]:
     ica_s, eca_s = 0.012, 0.010
     return {
         "cca_transverse": transverse_view(anat, cca.point_at(s_cca)),
-        "bifurcation_transverse": transverse_view(anat, anat.bifurcation + np.array([0.002, 0, 0])),
-        "ica_longitudinal": longitudinal_view(anat, ica.point_at(ica_s), _chord(ica, 0.0, 0.024)),
+        "bifurcation_transverse": transverse_view(anat, anat.bifurcation + np.array([anat.lumen_separation() + 0.001, 0, 0])),
+        "ica_longitudinal": best_longitudinal_view(anat, "ICA", 0.0, 0.025),
         "eca_longitudinal": longitudinal_view(anat, eca.point_at(eca_s), _chord(eca, 0.0, 0.020)),
         "ijv_transverse": transverse_view(anat, 0.5 * (cca.point_at(s_cca) + _ijv_point(anat, cca.point_at(s_cca)[0]))),
     }

@@ -95,7 +95,10 @@ class PandaModel:
         # Extra starts rescue seeds in a bad branch: "ready", and "ready" turned to face the target.
         facing = PANDA_READY_Q.copy()
         facing[0] = float(np.arctan2(T_target[1, 3], T_target[0, 3]))
-        for start in (seed, PANDA_READY_Q, facing):
+        # Then a few fixed perturbations of "facing" (deterministic) for poses near the limits.
+        rng = np.random.default_rng(7)
+        extra = [np.clip(facing + rng.normal(0.0, 0.5, 7), lo, hi) for _ in range(6)]
+        for start in (seed, PANDA_READY_Q, facing, *extra):
             q = np.clip(start.copy(), lo, hi)
             for _ in range(cfg.max_iters):
                 pin.framesForwardKinematics(self.model, self.data, q)

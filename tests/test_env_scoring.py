@@ -1,0 +1,98 @@
+"""Ground-truth view scoring and start conditions (no physics needed)."""
+import numpy as np
+import pytest
+
+from ultrahit.anatomy import Subject, standard_views
+from ultrahit.env import MotionSchedule, ViewScoring, score_view, start_pose
+from ultrahit.env.conditions import perturb_in_probe_frame
+
+
+@pytest.fixture(scope="module")
+def anat():
+    return Subject.standard().anatomy()
+
+
+@pytest.fixture(scope="module")
+def views(anat):
+    return standard_views(anat)
+
+
+def test_bifurcation_transverse_scores_stage1_only(anat, views):
+    s = score_view(anat, views["bifurcation_transverse"])
+    assert s.bifurcation_visible and s.stage1 > 0.9
+    assert not s.ica_longitudinal
+    assert {"ICA", "ECA"} <= set(s.vessels_in_view)
+
+
+def test_cca_low_on_the_neck_is_not_the_bifurcation(anat, views):
+    s = score_view(anat, views["cca_transverse"])
+    assert s.stage1 == 0.0 and not s.lost
+    assert "CCA" in s.vessels_in_view and "ICA" not in s.vessels_in_view
+
+
+def test_ica_longitudinal_is_a_high_quality_stage2_view(anat, views):
+    s = score_view(anat, views["ica_longitudinal"])
+    assert s.ica_longitudinal and s.stage2 > 0.8
+    assert s.ica_visible_length_mm >= ViewScoring().ica_min_length_mm
+    assert s.mistargeted is None
+
+
+def test_score_drops_with_out_of_plane_offset_and_tilt(anat, views):
+    T = views["ica_longitudinal"]
+    base = score_view(anat, T).stage2
+    off = score_view(anat, perturb_in_probe_frame(T, np.array([0.002, 0, 0]), np.zeros(3))).stage2
+    tilt = score_view(anat, perturb_in_probe_frame(T, np.zeros(3), np.radians([0, 0, 12]))).stage2
+    assert off < 0.5 * base and tilt < 0.6 * base
+
+
+def test_eca_longitudinal_is_flagged_as_mistargeted(anat, views):
+    s = score_view(anat, views["eca_longitudinal"])
+    assert s.mistargeted == "ECA" and not s.ica_longitudinal
+
+
+def test_no_contact_or_far_away_is_lost(anat, views):
+    assert score_view(anat, views["cca_transverse"], in_contact=False).lost
+    T = views["cca_transverse"].copy()
+    T[:3, 3] += np.array([0.0, -0.09, 0.0])  # over the other side of the neck
+    assert score_view(anat, T).lost
+
+
+def test_bad_pose_is_rejected(anat):
+    with pytest.raises(ValueError, match="4x4"):
+        score_view(anat, np.eye(3))
+    T = np.eye(4)
+    T[0, 3] = np.nan
+    with pytest.raises(ValueError):
+        score_view(anat, T)
+
+
+def test_start_conditions(anat):
+    rng = np.random.default_rng(0)
+    good = [start_pose(anat, "good", rng) for _ in range(10)]
+    poor = [start_pose(anat, "poor", rng) for _ in range(10)]
+
+    def cca_lateral_mm(T):
+        c = anat.vessels["CCA"]
+        local = (c.centerline - T[:3, 3]) @ T[:3, :3]
+        i = np.argmin(np.abs(local[:, 0]))
+        return abs(local[i, 1]) * 1e3
+
+    assert np.median([cca_lateral_mm(T) for T in good]) < 4.0
+    assert np.median([cca_lateral_mm(T) for T in poor]) > 8.0
+    for T in good + poor:
+        assert abs(anat.skin_signed_distance(T[:3, 3])[0]) < 1e-4
+        assert T[0, 3] < anat.bifurcation[0] - 0.02
+    with pytest.raises(ValueError, match="good.*poor"):
+        start_pose(anat, "medium", rng)
+
+
+def test_motion_schedule_round_trip_and_one_shift_per_stage():
+    m = MotionSchedule.moderate(np.random.default_rng(3))
+    assert sorted(e.stage for e in m.events) == [1, 2]
+    for e in m.events:
+        assert 4.0 <= np.linalg.norm(e.shift_mm) <= 8.0 + 1e-6
+        D = e.transform(1.0)
+        assert np.allclose(D[:3, :3] @ D[:3, :3].T, np.eye(3))
+    assert MotionSchedule.from_json(m.to_json()).to_json() == m.to_json()
+    with pytest.raises(ValueError):
+        MotionSchedule.from_json("[{\"stage\": 1}]")

@@ -1,0 +1,165 @@
+"""Closed-loop trials: run policies over subjects and conditions, report the paper's metrics.
+
+Metrics follow Table I of the paper: Final-ICA (the scan ends on a high-quality ICA
+longitudinal view), Pass-ICA (such a view is reached at any point in stage 2), scan time and
+number of corrections (non-routine actions), plus the failure classes of the paper.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+from ..anatomy import Population, Subject
+from ..env import ScanEnv
+from ..policies import Decision, Policy, make_policy
+from ..policies.rule_based import OPPOSITE, ROUTINE
+
+FAILURE_CLASSES = ("complete deviation", "mis-targeted vessel", "ICA not fully aligned", "timeout",
+                   "motion loop")
+LOST_ABORT_STEPS = 12  # consecutive decisions without any carotid in view = manual abort
+
+
+@dataclass
+class ScanResult:
+    """Outcome of one closed-loop scan."""
+
+    policy: str
+    subject_id: str
+    start: str
+    motion: str
+    seed: int
+    final_ica: bool
+    pass_ica: bool
+    scan_time_s: float
+    steps: int
+    corrections: int
+    failure: str | None
+    final_stage2_score: float
+    stage2_start_step: int | None
+    actions: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _motion_loop(actions: list[str], repeats: int = 3) -> bool:
+    """Opposite actions alternating ``repeats`` times in a row (a, -a, a, -a, ...)."""
+    run = 0
+    for a, b in zip(actions, actions[1:]):
+        run = run + 1 if OPPOSITE.get(a) == b else 0
+        if run >= 2 * repeats - 1:
+            return True
+    return False
+
+
+def classify_failure(final_info: dict, actions: list[str], aborted: bool, success: bool) -> str | None:
+    """The paper's failure class of a scan (None on success)."""
+    if success:
+        return None
+    if aborted:
+        return "complete deviation"
+    if final_info.get("reason") == "timeout":
+        return "motion loop" if _motion_loop(actions) else "timeout"
+    v = final_info["view"]
+    if v.mistargeted:
+        return "mis-targeted vessel"
+    if _motion_loop(actions):
+        return "motion loop"
+    return "ICA not fully aligned"
+
+
+def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good",
+             motion: str | None = None, seed: int = 0,
+             on_step: Callable[[dict, dict, Decision], None] | None = None,
+             on_reset: Callable[[dict, dict], None] | None = None) -> ScanResult:
+    """Run one scan to completion (stop in stage 2, timeout, or a manual-abort deviation)."""
+    obs, info = env.reset(subject, start=start, motion=motion, seed=seed)
+    if on_reset is not None:
+        on_reset(obs, info)
+    policy.reset({"subject_id": subject.subject_id, "start": start, "seed": seed, "anatomy": env.anatomy})
+    actions: list[str] = []
+    corrections, lost_run, aborted = 0, 0, False
+    while True:
+        dec = policy.act(obs, info if policy.privileged else None)
+        stage = obs["stage"]
+        if dec.action != "stop":
+            actions.append(dec.action)
+            if dec.action != ROUTINE[stage]:
+                corrections += 1
+        obs, info = env.step(dec.action)
+        if on_step is not None:
+            on_step(obs, info, dec)
+        lost_run = lost_run + 1 if info["lost"] else 0
+        if lost_run >= LOST_ABORT_STEPS:
+            aborted = True
+            info.update(done=True, reason="aborted")
+        if info["done"]:
+            break
+    s = env.episode_summary(info)
+    success = s["final_ica"]
+    return ScanResult(policy=policy.name, subject_id=subject.subject_id, start=start,
+                      motion=motion or "still", seed=seed, final_ica=success, pass_ica=s["pass_ica"],
+                      scan_time_s=s["scan_time_s"], steps=s["steps"], corrections=corrections,
+                      failure=classify_failure(info, actions, aborted, success),
+                      final_stage2_score=float(info["scores"]["stage2"]),
+                      stage2_start_step=s["stage2_start_step"], actions=actions)
+
+
+def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),
+               motions: Iterable[str | None] = (None,), repeats: int = 1, seed: int = 0,
+               env: ScanEnv | None = None, progress: bool = True,
+               policy_kwargs: dict | None = None) -> list[ScanResult]:
+    """Every combination of subject x start x motion x repeat, with a progress bar."""
+    env = env or ScanEnv()
+    policy = make_policy(policy_name, **(policy_kwargs or {}))
+    jobs = [(s, st, m, r) for s in subjects for st in starts for m in motions for r in range(repeats)]
+    results = []
+    bar = tqdm(jobs, desc=f"{policy_name} trials", unit="scan", disable=not progress)
+    for i, (subj, st, m, r) in enumerate(bar):
+        res = run_scan(env, policy, subj, st, m, seed=seed + 1000 * r + i)
+        results.append(res)
+        bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
+    return results
+
+
+def _mean_range(v: list[float], fmt: str = "{:.1f}") -> str:
+    if not v:
+        return "-"
+    return f"{fmt.format(np.mean(v))} ({fmt.format(min(v))}-{fmt.format(max(v))})"
+
+
+def summarize(results: list[ScanResult]) -> dict[str, Any]:
+    """Table-I style summary of a list of scans."""
+    n = len(results)
+    if n == 0:
+        raise ValueError("no scan results to summarise")
+    fails = {c: sum(r.failure == c for r in results) for c in FAILURE_CLASSES}
+    return {
+        "policy": results[0].policy,
+        "scans": n,
+        "final_ica": sum(r.final_ica for r in results) / n,
+        "pass_ica": sum(r.pass_ica for r in results) / n,
+        "scan_time_s": _mean_range([r.scan_time_s for r in results]),
+        "corrections": _mean_range([float(r.corrections) for r in results]),
+        "failures": fails,
+    }
+
+
+def format_table(summaries: list[dict[str, Any]]) -> str:
+    """Plain-text table of summaries (one row per policy / condition)."""
+    head = f"{'method':28s} {'scans':>5s} {'Final-ICA':>9s} {'Pass-ICA':>9s} {'scan time s':>20s} {'corrections':>16s}"
+    rows = [head, "-" * len(head)]
+    for s in summaries:
+        rows.append(f"{s['policy']:28s} {s['scans']:5d} {s['final_ica']:9.0%} {s['pass_ica']:9.0%} "
+                    f"{s['scan_time_s']:>20s} {s['corrections']:>16s}")
+    return "\n".join(rows)
+
+
+def save_results(results: list[ScanResult], path: str) -> None:
+    with open(path, "w") as f:
+        json.dump([r.to_dict() for r in results], f, indent=1)

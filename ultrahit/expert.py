@@ -1,0 +1,193 @@
+"""Privileged expert: scans like an experienced sonographer, from the ground truth.
+
+It sees the subject's vessel geometry and the probe pose (never the image) and follows the
+paper's two stages:
+
+- **Stage 1** (transverse): advance ``forward`` along the CCA while keeping it centred
+  (``right``/``left``), the image plane across the vessel (``yaw±``), the beam perpendicular to
+  the skin (``roll±``/``pitch±``) and the contact force in a comfortable band (``down``/``up``);
+  stop when the bifurcation is on screen.
+- **Stage 2**: rotate ``yaw+`` toward the longitudinal view, then correct position and tilt
+  for the subject's ICA course until the ICA longitudinal view is reached, then stop.
+
+It takes the routine action (Forward / +Yaw) whenever that keeps the scan on track and
+corrects only when an error leaves its tolerance, so the routine/corrective labels mean what
+the paper's Corrective Gate learns. Human-like variability: noisy error estimates, occasional
+hesitation (a pause in the form of a small needless correction) and overshoot (one extra
+correction step), each of which it then corrects.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .anatomy import Anatomy, transverse_view
+from .env.scan_env import pose_error
+from .policies.base import STOP, Decision, register_policy
+from .policies.rule_based import OPPOSITE, ROUTINE
+
+MM = 1e-3
+
+
+@dataclass
+class ExpertConfig:
+    """Tolerances (mm, degrees, newtons) and variability of the expert."""
+
+    force_band_n: tuple[float, float] = (2.0, 6.5)
+    s1_lateral_tol_mm: float = 3.0  # CCA centre off the image centre line
+    s1_yaw_tol_deg: float = 7.0  # image plane vs perpendicular to the CCA
+    s1_tilt_tol_deg: float = 7.0  # beam vs skin normal
+    s2_offplane_tol_mm: float = 0.8  # ICA out of the image plane
+    s2_inplane_tol_mm: float = 4.0  # ICA segment off the image centre, along the plane
+    s2_tilt_tol_deg: float = 4.0
+    s2_yaw_tol_deg: float = 3.0
+    s2_rotate_first_deg: float = 25.0  # while further than this from the target yaw, just rotate
+    stage1_stop: float = 0.5  # bifurcation score that ends stage 1 (== ViewScoring threshold)
+    stage2_stop: float = 0.7  # ICA-longitudinal score that ends stage 2 (margin over 0.6)
+    noise: float = 0.10  # relative noise on error estimates
+    p_hesitate: float = 0.03  # chance per step of a needless small correction
+    p_overshoot: float = 0.15  # chance that a correction is repeated once too often
+    max_stage2_steps: int = 150
+    seed: int = 0
+
+
+def _argmax_abs(errs: dict[str, float]) -> tuple[str, float]:
+    k = max(errs, key=lambda n: abs(errs[n]))
+    return k, errs[k]
+
+
+@register_policy("expert", "Privileged expert (ground truth): sonographer-like two-stage scan")
+class Expert:
+    """Ground-truth expert policy; needs ``context['anatomy']`` at reset."""
+
+    name = "expert"
+    privileged = True
+
+    def __init__(self, config: ExpertConfig | None = None, **kwargs: Any):
+        self.config = config or ExpertConfig(**kwargs)
+        self.rng = np.random.default_rng(self.config.seed)
+        self.anat: Anatomy | None = None
+
+    def reset(self, context: dict[str, Any] | None = None) -> None:
+        if not context or "anatomy" not in context:
+            raise ValueError("the expert is privileged: reset(context) needs context['anatomy']")
+        self.anat = context["anatomy"]
+        seed = context.get("seed", 0)
+        self.rng = np.random.default_rng([self.config.seed, int(seed)])
+        self._pending: list[str] = []
+        self._stage = 1
+        self._stage_steps = 0
+        from .env.scoring import ica_target_view, score_view
+        self._t2 = ica_target_view(self.anat)
+        # Stop on a view nearly as good as the best reachable one (never below success).
+        best = score_view(self.anat, self._t2).stage2
+        self._stop2 = max(0.62, min(self.config.stage2_stop, best - 0.05))
+
+    # --- helpers -------------------------------------------------------------------------
+    def _noisy(self, v: float) -> float:
+        return v * (1.0 + self.config.noise * self.rng.standard_normal())
+
+    def _force_fix(self, force: float) -> str | None:
+        lo, hi = self.config.force_band_n
+        if force < lo:
+            return "down"
+        if force > hi:
+            return "up"
+        return None
+
+    def _stage1_errors(self, T: np.ndarray) -> dict[str, float]:
+        """Errors to the transverse view of the CCA point under the current image plane."""
+        cca = self.anat.vessels["CCA"]
+        local = (cca.centerline - T[:3, 3]) @ T[:3, :3]
+        i = int(np.argmin(np.abs(local[:, 0]) + 10.0 * (local[:, 2] < 0)))
+        ahead = min(cca.length, cca.s[i] + 0.002)
+        Tref = transverse_view(self.anat, cca.point_at(ahead))
+        e = pose_error(T, Tref)
+        # Lateral offset of the vessel in the image, not of the reference pose (the beam may
+        # be tilted): a sonographer centres what they see.
+        return {"lateral_mm": float(local[i, 1] / MM), "yaw_deg": e[5], "roll_deg": e[3], "pitch_deg": e[4],
+                "past_bif_mm": float(-(np.dot(T[:3, 0], self.anat.bifurcation - T[:3, 3]))
+                                     - self.anat.lumen_separation()) / MM}
+
+    # --- policy --------------------------------------------------------------------------
+    def act(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> Decision:
+        if info is None:
+            raise ValueError("the expert is privileged: act() needs the simulator's info")
+        stage = int(obs["stage"])
+        if stage != self._stage:
+            self._stage, self._stage_steps, self._pending = stage, 0, []
+        self._stage_steps += 1
+        if self._pending:
+            a = self._pending.pop(0)
+            return Decision(a, gate=int(a != ROUTINE[stage]), note="follow-up")
+        fix = self._force_fix(float(info["contact_force_n"]))
+        if fix is not None:
+            return Decision(fix, gate=1, note="force")
+        T = info["T_patient_probe"]
+        if stage == 1:
+            return self._act_stage1(T, info)
+        return self._act_stage2(T, info)
+
+    def _maybe_vary(self, action: str, stage: int) -> Decision:
+        """Corrective action with human-like overshoot; rare hesitations on routine steps."""
+        c = self.config
+        if action == ROUTINE[stage]:
+            if self.rng.random() < c.p_hesitate:
+                a = str(self.rng.choice(["left", "right", "roll+", "roll-"] if stage == 1 else ["forward", "back"]))
+                self._pending = [OPPOSITE[a]]
+                return Decision(a, gate=1, note="hesitation")
+            return Decision(action, gate=0)
+        if self.rng.random() < c.p_overshoot:
+            self._pending = [action, OPPOSITE[action]] if self.rng.random() < 0.5 else [action]
+            return Decision(action, gate=1, note="overshoot")
+        return Decision(action, gate=1, note="correction")
+
+    def _act_stage1(self, T: np.ndarray, info: dict[str, Any]) -> Decision:
+        c = self.config
+        if info["scores"]["stage1"] >= c.stage1_stop:
+            return Decision(STOP, gate=0, note="bifurcation on screen")
+        e = self._stage1_errors(T)
+        if e["past_bif_mm"] > 5.0:  # overshot the divider (scoring window ends at +6 mm)
+            return self._maybe_vary("back", 1)
+        norm = {
+            "lateral": self._noisy(e["lateral_mm"]) / c.s1_lateral_tol_mm,
+            "yaw": self._noisy(e["yaw_deg"]) / c.s1_yaw_tol_deg,
+            "roll": self._noisy(e["roll_deg"]) / c.s1_tilt_tol_deg,
+            "pitch": self._noisy(e["pitch_deg"]) / c.s1_tilt_tol_deg,
+        }
+        k, v = _argmax_abs(norm)
+        if abs(v) <= 1.0:
+            return self._maybe_vary("forward", 1)
+        action = {"lateral": ("right", "left"), "yaw": ("yaw+", "yaw-"), "roll": ("roll+", "roll-"),
+                  "pitch": ("pitch+", "pitch-")}[k][0 if v > 0 else 1]
+        return self._maybe_vary(action, 1)
+
+    def _act_stage2(self, T: np.ndarray, info: dict[str, Any]) -> Decision:
+        c = self.config
+        score = info["scores"]["stage2"]
+        if score >= self._stop2 or (self._stage_steps > c.max_stage2_steps and score >= 0.6):
+            return Decision(STOP, gate=0, note="ICA longitudinal view")
+        e = pose_error(T, self._t2)
+        yaw = self._noisy(e[5])
+        if yaw > c.s2_rotate_first_deg:
+            return self._maybe_vary("yaw+", 2)
+        norm = {
+            "x": self._noisy(e[0]) / c.s2_offplane_tol_mm,
+            "y": self._noisy(e[1]) / c.s2_inplane_tol_mm,
+            "roll": self._noisy(e[3]) / c.s2_tilt_tol_deg,
+            "pitch": self._noisy(e[4]) / c.s2_tilt_tol_deg,
+            "yaw": yaw / c.s2_yaw_tol_deg,
+        }
+        k, v = _argmax_abs(norm)
+        if abs(v) <= 1.0:
+            # Everything within tolerance but the score is not there yet: tighten on the
+            # largest remaining error (fine adjustment).
+            k, v = _argmax_abs({n: x for n, x in norm.items()})
+            if abs(v) < 0.25:
+                return Decision(STOP, gate=0, note="aligned") if score >= 0.6 else self._maybe_vary("yaw+" if yaw > 0 else "yaw-", 2)
+        action = {"x": ("forward", "back"), "y": ("right", "left"), "roll": ("roll+", "roll-"),
+                  "pitch": ("pitch+", "pitch-"), "yaw": ("yaw+", "yaw-")}[k][0 if v > 0 else 1]
+        return self._maybe_vary(action, 2)
