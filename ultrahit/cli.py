@@ -156,6 +156,7 @@ def _build_trials(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="write per-scan results as JSON here")
+    p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     _add_population(p)
 
 
@@ -173,7 +174,7 @@ def _run_trials(args: argparse.Namespace) -> int:
     summaries, all_results = [], []
     for name in args.policy or ["rule-based"]:
         res = run_trials(name, subjects, starts=args.start or ["good"], motions=motions,
-                         repeats=args.repeats, seed=args.seed)
+                         repeats=args.repeats, seed=args.seed, workers=args.workers)
         all_results += res
         summaries.append(summarize(res))
     print(f"\n{len(subjects)} {args.split} subjects\n" + format_table(summaries))
@@ -191,12 +192,14 @@ def _build_executor(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subjects", type=int, default=None)
     p.add_argument("--start", default="good", choices=["good", "poor"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     _add_population(p)
 
 
 @command("executor", "run the Standardized Path Executor with ground-truth stopping; print its success rate")(_build_executor)
 def _run_executor(args: argparse.Namespace) -> int:
     args.policy, args.motion, args.repeats, args.save = ["rule-based"], None, 1, None
+    args.workers = getattr(args, "workers", 1)
     args.start = [args.start]
     return _run_trials(args)
 
@@ -262,6 +265,32 @@ def _run_dataset(args: argparse.Namespace) -> int:
     png = summary_png(s, args.png or Path(args.path).with_name(Path(args.path).name + "_summary.png"))
     print(f"png: {png}")
     return 0
+
+
+def _build_serve(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="bind address of both servers (default: this machine only)")
+    p.add_argument("--port", type=int, default=8000, help="REST API, /docs and operator page port (8000)")
+    p.add_argument("--viser-port", type=int, default=8080, help="3-D console (viser) port (8080)")
+    p.add_argument("--no-viser", action="store_true", help="do not start the viser 3-D console")
+    p.add_argument("--public-host", default=None, help="host name the operator page links the 3-D console with")
+    p.add_argument("--dataset", default="datasets/console", help="where recordings are saved")
+    p.add_argument("--checkpoints", default="checkpoints", help="where learned policies look for checkpoints")
+    p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
+    p.add_argument("--display-fps", type=float, default=20.0, help="ultrasound display frames per second")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    _add_population(p)
+
+
+@command("serve", "run the console: REST API + operator page + viser 3-D console, one simulated robot")(_build_serve)
+def _run_serve(args: argparse.Namespace) -> int:
+    from server.app import serve
+    from server.config import ConsoleConfig
+    cfg = ConsoleConfig(host=args.host, api_port=args.port, viser_port=args.viser_port, viser=not args.no_viser,
+                        public_host=args.public_host, dataset_root=Path(args.dataset),
+                        checkpoints_root=Path(args.checkpoints), population_seed=args.population_seed,
+                        population_size=args.population_size, default_subject=args.subject,
+                        display_fps=args.display_fps, log_level=args.log_level)
+    return serve(cfg)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -47,7 +47,7 @@ class ViewScoring:
     ica_scored_length_mm: float = 40.0  # ICA from the bifurcation considered for stage 2
     stage2_threshold: float = 0.6
     mistarget_length_mm: float = 10.0
-    inplane_tol_mm: float = 1.0  # a centreline sample counts as in plane within this distance
+    inplane_tol_mm: float = 1.25  # a centreline sample counts as in plane within this distance (plane still cuts >= 75 % of the lumen diameter)
 
 
 @dataclass

@@ -110,20 +110,47 @@ def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good"
                       stage2_start_step=s["stage2_start_step"], actions=actions)
 
 
+_WORKER_ENV: ScanEnv | None = None
+
+
+def _trial_job(job: tuple) -> ScanResult:
+    """One scan in a worker process (its own ScanEnv, reused across that worker's jobs)."""
+    global _WORKER_ENV
+    policy_name, policy_kwargs, subject, start, motion, seed = job
+    if _WORKER_ENV is None:
+        _WORKER_ENV = ScanEnv()
+    return run_scan(_WORKER_ENV, make_policy(policy_name, **policy_kwargs), subject, start, motion, seed)
+
+
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),
                motions: Iterable[str | None] = (None,), repeats: int = 1, seed: int = 0,
                env: ScanEnv | None = None, progress: bool = True,
-               policy_kwargs: dict | None = None) -> list[ScanResult]:
-    """Every combination of subject x start x motion x repeat, with a progress bar."""
-    env = env or ScanEnv()
-    policy = make_policy(policy_name, **(policy_kwargs or {}))
-    jobs = [(s, st, m, r) for s in subjects for st in starts for m in motions for r in range(repeats)]
-    results = []
-    bar = tqdm(jobs, desc=f"{policy_name} trials", unit="scan", disable=not progress)
-    for i, (subj, st, m, r) in enumerate(bar):
-        res = run_scan(env, policy, subj, st, m, seed=seed + 1000 * r + i)
-        results.append(res)
-        bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
+               policy_kwargs: dict | None = None, workers: int = 1) -> list[ScanResult]:
+    """Every combination of subject x start x motion x repeat, with a progress bar.
+
+    ``workers > 1`` runs scans in that many processes; results keep the job order.
+    """
+    policy_kwargs = dict(policy_kwargs or {})
+    make_policy(policy_name, **policy_kwargs)  # fail fast on a bad name or argument
+    combos = [(s, st, m, r) for s in subjects for st in starts for m in motions for r in range(repeats)]
+    jobs = [(policy_name, policy_kwargs, s, st, m, seed + 1000 * r + i) for i, (s, st, m, r) in enumerate(combos)]
+    results: list[ScanResult] = []
+    bar = tqdm(total=len(jobs), desc=f"{policy_name} trials", unit="scan", disable=not progress)
+    if workers <= 1:
+        env = env or ScanEnv()
+        policy = make_policy(policy_name, **policy_kwargs)
+        for (_, _, subj, st, m, sd) in jobs:
+            results.append(run_scan(env, policy, subj, st, m, seed=sd))
+            bar.update(1)
+            bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
+    else:
+        import multiprocessing as mp
+        with mp.get_context("fork").Pool(workers) as pool:
+            for res in pool.imap(_trial_job, jobs):
+                results.append(res)
+                bar.update(1)
+                bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
+    bar.close()
     return results
 
 

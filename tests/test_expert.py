@@ -1,0 +1,46 @@
+"""The privileged expert: sonographer-like scans with meaningful routine/corrective labels."""
+import numpy as np
+import pytest
+
+from ultrahit.anatomy import Population, Subject
+from ultrahit.env import ScanEnv
+from ultrahit.evaluation import run_scan
+from ultrahit.expert import Expert
+from ultrahit.policies import make_policy
+
+
+@pytest.fixture(scope="module")
+def env():
+    return ScanEnv()
+
+
+def test_expert_reaches_the_ica_view_on_the_standard_subject(env):
+    decisions = []
+    res = run_scan(env, Expert(seed=0), Subject.standard(), "good", None, seed=0,
+                   on_step=lambda o, i, d: decisions.append(d))
+    assert res.final_ica and res.pass_ica and res.failure is None
+    assert res.stage2_start_step is not None and res.scan_time_s < 120
+    moves = [d for d in decisions if d.action != "stop"]
+    routine = [d for d in moves if d.gate == 0]
+    # Mostly routine, some corrections: the gate labels are informative either way.
+    assert 0.5 < len(routine) / len(moves) < 0.97
+    assert all(d.action in ("forward", "yaw+") for d in routine)
+
+
+def test_expert_corrects_a_poor_start(env):
+    subj = Population().subject(Population().split("test")[1])
+    res = run_scan(env, Expert(seed=1), subj, "poor", None, seed=3)
+    assert res.final_ica, res.failure
+    assert res.corrections > 0
+
+
+def test_expert_trajectories_of_one_subject_differ(env):
+    a = run_scan(env, Expert(seed=1), Subject.standard(), "good", None, seed=1)
+    b = run_scan(env, Expert(seed=2), Subject.standard(), "good", None, seed=2)
+    assert a.actions != b.actions
+
+
+def test_expert_needs_ground_truth():
+    e = make_policy("expert")
+    with pytest.raises(ValueError, match="anatomy"):
+        e.reset({})
