@@ -15,15 +15,17 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job.
+# The main job: the console on the standard simulated subject.
 run: $(STAMP)
-	$(BIN)/ultrahit gallery --out outputs/gallery
+	$(BIN)/ultrahit serve --subject standard
 
 test: $(STAMP)
+	bash scripts/install_test_deps.sh
 	$(BIN)/pytest -q
 
 # Long tests (calibration sweeps, long scans); not part of CI's default suite.
 test-slow: $(STAMP)
+	bash scripts/install_test_deps.sh
 	$(BIN)/pytest -q -m slow
 
 bench: $(STAMP)
