@@ -272,6 +272,8 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8000, help="REST API, /docs and operator page port (8000)")
     p.add_argument("--viser-port", type=int, default=8080, help="3-D console (viser) port (8080)")
     p.add_argument("--no-viser", action="store_true", help="do not start the viser 3-D console")
+    p.add_argument("--viser-detail", default="full", choices=["full", "light"],
+                   help="3-D detail: 'light' for browsers without a GPU (coarse robot meshes)")
     p.add_argument("--public-host", default=None, help="host name the operator page links the 3-D console with")
     p.add_argument("--dataset", default="datasets/console", help="where recordings are saved")
     p.add_argument("--checkpoints", default="checkpoints", help="where learned policies look for checkpoints")
@@ -286,6 +288,7 @@ def _run_serve(args: argparse.Namespace) -> int:
     from server.app import serve
     from server.config import ConsoleConfig
     cfg = ConsoleConfig(host=args.host, api_port=args.port, viser_port=args.viser_port, viser=not args.no_viser,
+                        viser_detail=args.viser_detail,
                         public_host=args.public_host, dataset_root=Path(args.dataset),
                         checkpoints_root=Path(args.checkpoints), population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,

@@ -1,0 +1,110 @@
+"""Console configuration: one typed dataclass with documented defaults.
+
+Everything is local by default (``127.0.0.1``); a deployment binds ``0.0.0.0`` inside its
+container and publishes the ports. The control token comes from, in order: the config, the
+``ULTRAHIT_TOKEN`` environment variable, or a random token generated (and printed) at start.
+"""
+from __future__ import annotations
+
+import math
+import os
+import secrets
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+TOKEN_ENV = "ULTRAHIT_TOKEN"
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"ConsoleConfig.{name} must be a positive number, got {value!r}")
+
+
+def _port(name: str, value: int) -> None:
+    if not (isinstance(value, int) and 0 <= value <= 65535):
+        raise ValueError(f"ConsoleConfig.{name} must be a TCP port 0..65535 (0 = any free port), got {value!r}")
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """Settings of ``ultrahit serve``.
+
+    Attributes:
+        host: bind address of both servers (default ``127.0.0.1``: this machine only).
+        api_port: FastAPI/uvicorn port: REST API, ``/docs`` and the operator page (8000).
+        viser_port: viser 3-D console port (8080).
+        viser: start the viser console (True); tests that only need the API turn it off.
+        viser_detail: 3-D detail, "full" (the Panda's visual meshes, ~100k triangles) or
+            "light" (its collision meshes and a coarser skin): for browsers without a GPU.
+        public_host: host name the operator page uses in its link to the viser console
+            (None: the browser's own host name).
+        token: control token for motion and recording endpoints (None: ``ULTRAHIT_TOKEN``,
+            else generated at start).
+        dataset_root: where recordings are saved (``datasets/console``).
+        checkpoints_root: where learned policies' checkpoints are looked for (``checkpoints``).
+        population_seed, population_size: the subject population (ids S0000.., splits).
+        default_subject: the subject loaded at start, so teleop works at once (``standard``).
+        display_fps: ultrasound display frames rendered per second (20; >= 15 required).
+        snapshot_hz: state snapshots published per second (50; plots sample at this rate).
+        stream_hz: WebSocket state messages per second (20; >= 10 required).
+        tick_batch: control ticks run per wake-up of the simulation thread (5 = every 5 ms);
+            an emergency stop wakes the thread at once, so this does not add latency.
+        max_lag_s: if the simulation falls further behind the wall clock than this (machine
+            overloaded), the debt is dropped instead of fast-forwarding; RTF shows it (0.25).
+        lease_timeout_s: a control lease lapses after this long without a heartbeat (10).
+        teleop_watchdog_s: in teleop, the robot holds when the controlling client has been
+            silent this long while a motion runs (0.5, as a teleop dead-man).
+        plot_window_s: length of the force/torque plots (10).
+        estop_stiffness_scale: impedance scale while the emergency stop is latched (0.3).
+        max_trial_scans: largest scripted-trial batch accepted (2000).
+    """
+
+    host: str = "127.0.0.1"
+    api_port: int = 8000
+    viser_port: int = 8080
+    viser: bool = True
+    viser_detail: str = "full"
+    public_host: str | None = None
+    token: str | None = None
+    dataset_root: Path = Path("datasets/console")
+    checkpoints_root: Path = Path("checkpoints")
+    population_seed: int = 2025
+    population_size: int = 200
+    default_subject: str = "standard"
+    display_fps: float = 20.0
+    snapshot_hz: float = 50.0
+    stream_hz: float = 20.0
+    tick_batch: int = 5
+    max_lag_s: float = 0.25
+    lease_timeout_s: float = 10.0
+    teleop_watchdog_s: float = 0.5
+    plot_window_s: float = 10.0
+    estop_stiffness_scale: float = 0.3
+    max_trial_scans: int = 2000
+    log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        _port("api_port", self.api_port)
+        _port("viser_port", self.viser_port)
+        for name in ("display_fps", "snapshot_hz", "stream_hz", "max_lag_s", "lease_timeout_s",
+                     "teleop_watchdog_s", "plot_window_s"):
+            _positive(name, getattr(self, name))
+        if self.viser_detail not in ("full", "light"):
+            raise ValueError(f"ConsoleConfig.viser_detail must be 'full' or 'light', got {self.viser_detail!r}")
+        if not isinstance(self.tick_batch, int) or not 1 <= self.tick_batch <= 50:
+            raise ValueError(f"ConsoleConfig.tick_batch must be an integer in 1..50, got {self.tick_batch!r}")
+        if not 0.0 <= self.estop_stiffness_scale <= 1.0:
+            raise ValueError(f"ConsoleConfig.estop_stiffness_scale must be in [0, 1], got {self.estop_stiffness_scale}")
+        if self.token is not None and len(self.token) < 8:
+            raise ValueError("ConsoleConfig.token must be at least 8 characters (or unset to generate one)")
+        if not isinstance(self.max_trial_scans, int) or self.max_trial_scans < 1:
+            raise ValueError(f"ConsoleConfig.max_trial_scans must be a positive integer, got {self.max_trial_scans!r}")
+
+    def resolved(self) -> tuple["ConsoleConfig", bool]:
+        """A copy with the token filled in, and whether it was generated here."""
+        if self.token:
+            return self, False
+        env = os.environ.get(TOKEN_ENV, "").strip()
+        if env:
+            return replace(self, token=env), False
+        return replace(self, token=secrets.token_urlsafe(18)), True

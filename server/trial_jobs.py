@@ -1,0 +1,196 @@
+"""Scripted trials: batches of closed-loop scans over many subjects, in the background.
+
+A batch never touches the live robot: it runs on one worker thread with its own
+:class:`~ultrahit.env.ScanEnv`, using :func:`ultrahit.evaluation.trials.run_scan` (so the
+numbers are the same as ``ultrahit trials``). Batches run one at a time in submission order;
+each reports progress, a results table (one row per scan) and the Table-I summary, and can be
+cancelled between two decisions.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from ultrahit.env import EnvConfig, ScanEnv
+from ultrahit.evaluation.trials import run_scan, summarize
+from ultrahit.policies import make_policy
+
+from .errors import Conflict, InvalidRequest, NotFound
+
+if TYPE_CHECKING:
+    from .console import SubjectCatalog
+
+log = logging.getLogger(__name__)
+
+
+class _Cancelled(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """A batch: every subject x start x motion x repeat, scan seeds as in ``run_trials``."""
+
+    policy: str
+    subjects: tuple[str, ...]
+    starts: tuple[str, ...] = ("good",)
+    motions: tuple[str, ...] = ("still",)
+    repeats: int = 1
+    seed: int = 0
+
+    @property
+    def total(self) -> int:
+        return len(self.subjects) * len(self.starts) * len(self.motions) * self.repeats
+
+
+@dataclass
+class TrialJob:
+    trial_id: str
+    spec: TrialSpec
+    state: str = "queued"  # queued | running | done | cancelled | failed
+    completed: int = 0
+    current: str | None = None
+    results: list[dict[str, Any]] = field(default_factory=list)
+    summary: dict[str, Any] | None = None
+    error: str | None = None
+    submitted_at: float = field(default_factory=time.time)
+    started_at: float | None = None
+    ended_at: float | None = None
+    cancel: threading.Event = field(default_factory=threading.Event)
+
+    def public(self, with_results: bool = True) -> dict[str, Any]:
+        s = self.spec
+        d = {"trial_id": self.trial_id, "state": self.state, "policy": s.policy, "subjects": list(s.subjects),
+             "starts": list(s.starts), "motions": list(s.motions), "repeats": s.repeats, "seed": s.seed,
+             "total": s.total, "completed": self.completed, "progress": round(self.completed / s.total, 4),
+             "current": self.current, "summary": self.summary, "error": self.error,
+             "submitted_at": self.submitted_at, "started_at": self.started_at, "ended_at": self.ended_at}
+        if with_results:
+            d["results"] = list(self.results)
+        return d
+
+
+class TrialManager:
+    """Queue and worker of scripted-trial batches (thread-safe)."""
+
+    def __init__(self, catalog: "SubjectCatalog", env_config: EnvConfig | None = None, keep: int = 50,
+                 max_scans: int = 2000):
+        self.catalog = catalog
+        self.env_config = env_config or EnvConfig()
+        self.keep = keep
+        self.max_scans = max_scans
+        self._jobs: dict[str, TrialJob] = {}
+        self._lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._q: queue.Queue[TrialJob | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="trials", daemon=True)
+        self._thread.start()
+
+    def submit(self, spec: TrialSpec) -> dict[str, Any]:
+        """Validate and queue a batch; InvalidRequest names the bad field."""
+        from ultrahit.policies import available_policies
+        if spec.policy not in available_policies():
+            raise InvalidRequest(f"unknown policy {spec.policy!r}; available: {sorted(available_policies())}")
+        for sid in spec.subjects:
+            self.catalog.validate(sid)
+        if spec.total > self.max_scans:
+            raise InvalidRequest(f"a batch of {spec.total} scans is more than the {self.max_scans} allowed")
+        with self._lock:
+            tid = f"T{next(self._ids):04d}"
+            job = TrialJob(tid, spec)
+            self._jobs[tid] = job
+            self._trim()
+        self._q.put(job)
+        return job.public()
+
+    def _trim(self) -> None:
+        done = [j for j in self._jobs.values() if j.state in ("done", "cancelled", "failed")]
+        for j in sorted(done, key=lambda j: j.submitted_at)[:max(0, len(self._jobs) - self.keep)]:
+            del self._jobs[j.trial_id]
+
+    def get(self, trial_id: str) -> dict[str, Any]:
+        with self._lock:
+            job = self._jobs.get(trial_id)
+            if job is None:
+                raise NotFound(f"no scripted trial {trial_id!r}")
+            return job.public()
+
+    def list(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [j.public(with_results=False) for j in self._jobs.values()]
+
+    def cancel(self, trial_id: str) -> dict[str, Any]:
+        with self._lock:
+            job = self._jobs.get(trial_id)
+            if job is None:
+                raise NotFound(f"no scripted trial {trial_id!r}")
+            if job.state not in ("queued", "running"):
+                raise Conflict(f"trial {trial_id} is already {job.state}")
+            job.cancel.set()
+            if job.state == "queued":
+                job.state, job.ended_at = "cancelled", time.time()
+            return job.public(with_results=False)
+
+    def shutdown(self) -> None:
+        with self._lock:
+            for j in self._jobs.values():
+                j.cancel.set()
+        self._q.put(None)
+        self._thread.join(timeout=10)
+
+    # --- worker ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        env: ScanEnv | None = None
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            if job.cancel.is_set():
+                continue
+            env = env or ScanEnv(self.env_config)
+            self._run_job(job, env)
+
+    def _run_job(self, job: TrialJob, env: ScanEnv) -> None:
+        s = job.spec
+        with self._lock:
+            job.state, job.started_at = "running", time.time()
+
+        def check(_obs: dict, _info: dict, _dec: Any) -> None:
+            if job.cancel.is_set():
+                raise _Cancelled()
+            time.sleep(0)  # let the real-time simulation thread have the interpreter
+
+        try:
+            policy = make_policy(s.policy)
+            jobs = [(sid, st, m, r) for sid in s.subjects for st in s.starts for m in s.motions
+                    for r in range(s.repeats)]
+            for i, (sid, st, m, r) in enumerate(jobs):
+                if job.cancel.is_set():
+                    raise _Cancelled()
+                with self._lock:
+                    job.current = f"{sid} {st} {m} #{r}"
+                subj = self.catalog.resolve(sid)
+                res = run_scan(env, policy, subj, st, None if m == "still" else m, seed=s.seed + 1000 * r + i,
+                               on_step=check)
+                row = res.to_dict()
+                row["n_actions"] = len(row.pop("actions"))
+                with self._lock:
+                    job.results.append(row)
+                    job.completed += 1
+            state = "done"
+        except _Cancelled:
+            state = "cancelled"
+        except Exception as e:  # a failing policy ends its batch, not the console
+            log.exception("trial %s failed", job.trial_id)
+            state, job.error = "failed", f"{type(e).__name__}: {e}"
+        with self._lock:
+            job.state, job.current, job.ended_at = state, None, time.time()
+            if job.results:
+                from ultrahit.evaluation.trials import ScanResult
+                rs = [ScanResult(**{k: v for k, v in r.items() if k != "n_actions"}) for r in job.results]
+                job.summary = summarize(rs)

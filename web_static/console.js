@@ -1,0 +1,267 @@
+// UltraHiT operator page. Plain JS, no build step.
+// State arrives over the WebSocket /api/ws; commands are REST calls with the console token
+// (Authorization: Bearer) and the control lease (X-Lease). While this tab holds control it
+// sends a heartbeat every 150 ms: if it goes silent for 0.5 s during a teleop motion, the
+// robot holds (the console's watchdog).
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const esc = (s) => String(s ?? "").replace(/[&<>"']/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
+const store = window.sessionStorage;
+let lease = store.getItem("ultrahit.lease") || null;
+let ws = null;
+let lastState = null;
+let subjectsBySplit = {standard: ["standard", "standard-F", "standard-M"]};
+let keyToAction = {};
+let selectedTrial = null;
+
+function toast(text, isError) {
+  const t = $("toast");
+  t.textContent = text;
+  t.className = "toast" + (isError ? " err" : "");
+  clearTimeout(toast._h);
+  toast._h = setTimeout(() => { t.className = "toast hidden"; }, isError ? 6000 : 3000);
+}
+
+async function api(method, path, body, opts = {}) {
+  const headers = {"Content-Type": "application/json"};
+  const token = $("token").value.trim();
+  if (token) headers["Authorization"] = "Bearer " + token;
+  if (lease) headers["X-Lease"] = lease;
+  let res;
+  try {
+    res = await fetch(path, {method, headers, body: body === undefined ? undefined : JSON.stringify(body)});
+  } catch (e) {
+    if (!opts.quiet) toast("console unreachable: " + e, true);
+    throw e;
+  }
+  let data = null;
+  try { data = await res.json(); } catch (e) { data = null; }
+  if (!res.ok) {
+    const msg = (data && data.detail) ? data.detail : res.status + " " + res.statusText;
+    if (!opts.quiet) toast(msg, true);
+    const err = new Error(msg); err.status = res.status; throw err;
+  }
+  return data;
+}
+
+// --- emergency stop: no token, one click --------------------------------------------------
+async function estop(source) {
+  try {
+    const r = await fetch("/api/estop", {method: "POST", headers: {"Content-Type": "application/json"},
+                                         body: JSON.stringify({source: source || "operator page"})});
+    const d = await r.json();
+    toast("EMERGENCY STOP latched (hold after " + d.latency_ms + " ms)", true);
+  } catch (e) {
+    if (ws && ws.readyState === 1) ws.send(JSON.stringify({type: "estop", source: "operator page (ws)"}));
+    toast("e-stop request failed over HTTP: sent over the WebSocket", true);
+  }
+}
+$("estop").addEventListener("click", () => estop("operator page"));
+
+// --- control --------------------------------------------------------------------------------
+$("token").value = store.getItem("ultrahit.token") || "";
+$("token").addEventListener("change", () => store.setItem("ultrahit.token", $("token").value.trim()));
+$("operator").value = store.getItem("ultrahit.operator") || "";
+$("operator").addEventListener("change", () => store.setItem("ultrahit.operator", $("operator").value.trim()));
+
+$("take").addEventListener("click", async () => {
+  const who = ($("operator").value.trim() || "operator") + " (operator page)";
+  try {
+    const d = await api("POST", "/api/control/acquire", {client: who, force: $("force").checked});
+    lease = d.lease_id; store.setItem("ultrahit.lease", lease);
+    toast("you have control as " + d.holder);
+  } catch (e) { /* toast shown */ }
+});
+$("release").addEventListener("click", async () => {
+  try { await api("POST", "/api/control/release"); } catch (e) {}
+  lease = null; store.removeItem("ultrahit.lease");
+});
+$("set-mode").addEventListener("click", () => api("PUT", "/api/mode", {mode: $("mode").value}).catch(() => {}));
+$("reset-estop").addEventListener("click", () => {
+  if (!confirm("Reset the emergency stop? The robot stays where it is; motion is allowed again.")) return;
+  api("POST", "/api/estop/reset", {confirm: true}).then(() => toast("emergency stop reset")).catch(() => {});
+});
+
+setInterval(() => {  // heartbeat while we hold control
+  if (!lease) return;
+  if (ws && ws.readyState === 1) ws.send(JSON.stringify({type: "heartbeat", lease}));
+  else api("POST", "/api/control/heartbeat", undefined, {quiet: true}).catch(() => {});
+}, 150);
+
+// --- episode / subjects ----------------------------------------------------------------------
+function fillSubjects() {
+  const ids = subjectsBySplit[$("split").value] || [];
+  $("subject").innerHTML = ids.map((s) => `<option>${esc(s)}</option>`).join("");
+}
+$("split").addEventListener("change", fillSubjects);
+function episodeBody() {
+  return {subject: $("subject").value, start: $("start").value, motion: $("motion").value,
+          seed: parseInt($("seed").value || "0", 10)};
+}
+$("new-episode").addEventListener("click", () => api("POST", "/api/episode/reset", episodeBody()).then(() => toast("episode ready")).catch(() => {}));
+$("continue").addEventListener("click", () => {
+  const subj = lastState && lastState.episode ? lastState.episode.subject_id : "standard";
+  api("POST", "/api/episode/reset", {subject: subj, start: "here"}).then(() => toast("continuing from here")).catch(() => {});
+});
+
+// --- teleop pad (UltraBot keyboard layout) ------------------------------------------------
+const PAD = [["up", "forward", "down"], ["left", "back", "right"], ["yaw-", "pitch+", "yaw+"], ["roll-", "pitch-", "roll+"]];
+function buildPad(actions) {
+  const byName = Object.fromEntries(actions.map((a) => [a.name, a]));
+  keyToAction = Object.fromEntries(actions.map((a) => [a.key, a.name]));
+  $("pad").innerHTML = PAD.flat().map((n) => {
+    const a = byName[n];
+    const axis = (a.kind === "translate" ? "" : "r") + (a.sign > 0 ? "+" : "−") + a.axis;
+    return `<button data-action="${esc(n)}" id="pad-${esc(n)}">${esc(n)}<span class="key">${esc(a.key)}</span><span class="axis">${axis}</span></button>`;
+  }).join("");
+  for (const b of $("pad").querySelectorAll("button")) b.addEventListener("click", () => teleop(b.dataset.action));
+}
+async function teleop(action, quietBusy) {
+  try { await api("POST", "/api/teleop/action", {action}, {quiet: quietBusy}); }
+  catch (e) { if (quietBusy && e.status !== 409) toast(e.message, true); }
+}
+$("stop-stage").addEventListener("click", () => teleop("stop"));
+document.addEventListener("keydown", (ev) => {
+  const typing = ["INPUT", "TEXTAREA", "SELECT"].includes(document.activeElement.tagName);
+  if (ev.key === "Escape") { ev.preventDefault(); estop("operator page (Esc)"); return; }
+  if (typing || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  if (ev.key === " ") { ev.preventDefault(); estop("operator page (Space)"); return; }
+  const k = ev.key.toLowerCase();
+  if (k === "x") { ev.preventDefault(); teleop("stop", ev.repeat); return; }
+  if (keyToAction[k]) { ev.preventDefault(); teleop(keyToAction[k], ev.repeat); }
+});
+
+// --- autonomous / recording / trials ------------------------------------------------------
+$("start-scan").addEventListener("click", () => api("POST", "/api/scans", {
+  policy: $("policy").value, ...episodeBody(), record: $("record-scan").checked,
+  operator: $("operator").value.trim() || null, notes: $("notes").value}).then((d) => toast("scan " + d.scan_id + " started")).catch(() => {}));
+$("abort-scan").addEventListener("click", () => api("POST", "/api/scans/abort").catch(() => {}));
+$("rec-start").addEventListener("click", () => api("POST", "/api/recordings/start", {
+  ...episodeBody(), operator: $("operator").value.trim(), notes: $("notes").value}).then((d) => toast("recording episode " + d.episode_index)).catch(() => {}));
+$("rec-save").addEventListener("click", () => api("POST", "/api/recordings/save", {notes: $("notes").value || null})
+  .then((d) => { toast("saved episode " + d.episode_index + (d.success ? " (success)" : " (not a success)")); refreshRecordings(); }).catch(() => {}));
+$("rec-discard").addEventListener("click", () => { if (confirm("Discard the episode being recorded?")) api("POST", "/api/recordings/discard").then(() => toast("discarded")).catch(() => {}); });
+$("trial-start").addEventListener("click", () => api("POST", "/api/trials", {
+  policy: $("trial-policy").value, split: $("trial-split").value, count: parseInt($("trial-count").value || "1", 10)})
+  .then((d) => { selectedTrial = d.trial_id; toast("trial " + d.trial_id + " queued"); refreshTrials(); }).catch(() => {}));
+
+const pct = (x) => (x === undefined || x === null) ? "—" : Math.round(100 * x) + "%";
+async function refreshRecordings() {
+  try {
+    const d = await api("GET", "/api/recordings", undefined, {quiet: true});
+    $("dataset").textContent = d.dataset;
+    $("recordings").querySelector("tbody").innerHTML = d.episodes.slice().reverse().map((e) =>
+      `<tr><td>${e.episode_index}</td><td>${esc(e.subject_id)}</td><td>${esc(e.start_condition)}</td><td>${e.length}</td>` +
+      `<td class="${e.success ? "yes" : "no"}">${e.success ? "yes" : "no"}${e.recovered ? " (recovered)" : ""}</td>` +
+      `<td>${esc(e.operator)}</td><td>${esc(e.notes)}</td><td>${esc((e.recorded_at || "").slice(5, 16).replace("T", " "))}</td></tr>`).join("")
+      || `<tr><td colspan="8" class="hint">no recordings yet</td></tr>`;
+  } catch (e) {}
+}
+async function refreshTrials() {
+  try {
+    const d = await api("GET", "/api/trials", undefined, {quiet: true});
+    $("trials").querySelector("tbody").innerHTML = d.trials.slice().reverse().map((t) => {
+      const s = t.summary || {};
+      const cancel = (t.state === "running" || t.state === "queued") ? `<button class="secondary" data-cancel="${t.trial_id}">cancel</button>` : "";
+      return `<tr data-trial="${t.trial_id}"><td><a href="#" data-show="${t.trial_id}">${t.trial_id}</a></td><td>${esc(t.policy)}</td><td>${t.state}</td>` +
+        `<td>${t.completed}/${t.total}</td><td>${pct(s.final_ica)}</td><td>${pct(s.pass_ica)}</td><td>${esc(s.scan_time_s || "—")}</td><td>${cancel}</td></tr>`;
+    }).join("") || `<tr><td colspan="8" class="hint">no scripted trials yet</td></tr>`;
+    for (const b of $("trials").querySelectorAll("[data-cancel]")) b.onclick = () => api("POST", `/api/trials/${b.dataset.cancel}/cancel`).then(refreshTrials).catch(() => {});
+    for (const a of $("trials").querySelectorAll("[data-show]")) a.onclick = (ev) => { ev.preventDefault(); selectedTrial = a.dataset.show; refreshTrials(); };
+    const id = selectedTrial || (d.trials.length ? d.trials[d.trials.length - 1].trial_id : null);
+    if (id) {
+      const t = await api("GET", `/api/trials/${id}`, undefined, {quiet: true});
+      $("trial-results").querySelector("tbody").innerHTML = t.results.map((r) =>
+        `<tr><td>${esc(r.subject_id)}</td><td>${esc(r.start)}</td><td>${esc(r.motion)}</td><td class="${r.final_ica ? "yes" : "no"}">${r.final_ica ? "yes" : "no"}</td>` +
+        `<td>${r.pass_ica ? "yes" : "no"}</td><td>${r.scan_time_s.toFixed(1)}</td><td>${r.corrections}</td><td>${esc(r.failure || "—")}</td></tr>`).join("");
+    }
+  } catch (e) {}
+}
+
+// --- state --------------------------------------------------------------------------------
+function render(s) {
+  lastState = s;
+  const e = s.estop || {}, ep = s.episode || {}, act = s.action || {}, rob = s.robot || {}, rec = s.recording || {};
+  const banner = $("banner");
+  if (e.latched) {
+    banner.className = "banner stop";
+    banner.textContent = `EMERGENCY STOP LATCHED — robot holding with reduced stiffness; motion refused until reset (by ${e.source})`;
+  } else {
+    banner.className = "banner " + (ep.state === "running" ? "run" : ep.state === "ready" ? "ok" : "idle");
+    banner.textContent = `${String(s.mode).toUpperCase()} — episode ${ep.state || "none"}` + (s.watchdog ? ` — ${s.watchdog}` : "");
+  }
+  $("s-mode").textContent = s.mode;
+  if (document.activeElement !== $("mode")) $("mode").value = s.mode;  // follow the console
+  $("s-estop").innerHTML = e.latched ? `<b class="no">LATCHED</b> (${esc(e.source)}, hold latency ${e.latency_ms} ms)` : "released";
+  $("s-rec").innerHTML = rec.active ? `<span class="rec-on">● REC</span> episode ${rec.episode_index}: ${rec.frames} frames, ${esc(rec.operator)}${rec.interrupted ? " <b>[" + esc(rec.interrupted) + "]</b>" : ""}` : "not recording";
+  $("s-subject").textContent = ep.subject_id ? `${ep.subject_id} · ${ep.start} start · patient ${ep.motion}` : "—";
+  $("s-episode").textContent = (ep.state || "—") + (ep.reason ? ` (${ep.reason})` : "") + (ep.result ? ` · Final-ICA ${ep.result.final_ica ? "yes" : "no"}` : "");
+  $("s-stage").textContent = ep.stage ? (ep.stage === 1 ? "1 — transverse, to the bifurcation" : "2 — longitudinal ICA") : "—";
+  $("s-action").textContent = act.current ? `${act.current} ${Math.round(100 * act.progress)}%` + (act.queued ? ` (next ${act.queued})` : "") : "—";
+  $("s-last").textContent = act.last || "—";
+  $("s-gate").textContent = s.gate || "— (no gated policy)";
+  $("s-force").textContent = rob.contact_force_n !== undefined ? `${rob.contact_force_n.toFixed(2)} N (safe ${rob.safe_force_n} N)` : "—";
+  $("s-timer").textContent = ep.scan_time_s !== undefined ? `${ep.scan_time_s.toFixed(1)} s · ${ep.steps} decisions` : "—";
+  $("s-rtf").textContent = `${(s.rtf || 0).toFixed(2)} · display ${Math.round((s.display || {}).fps || 0)} fps`;
+  $("s-control").textContent = s.control ? s.control.holder + (lease ? " (this tab?)" : "") : "nobody";
+  $("s-message").textContent = s.message || "";
+  document.querySelectorAll(".pad button").forEach((b) => b.classList.toggle("active", b.dataset.action === act.current));
+  const sc = s.scan;
+  if (sc) {
+    let t = `${sc.scan_id}: ${sc.policy} on ${sc.subject_id} — ${sc.state}, ${sc.decisions} decisions, ${sc.corrections} corrections`;
+    if (sc.result) t += ` — Final-ICA ${sc.result.final_ica ? "yes" : "no"}, Pass-ICA ${sc.result.pass_ica ? "yes" : "no"}, ${sc.result.scan_time_s.toFixed(1)} s, failure: ${sc.result.failure || "none"}`;
+    $("scan-status").textContent = t;
+  }
+}
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  ws = new WebSocket(`${proto}//${location.host}/api/ws`);
+  ws.onopen = () => { $("conn").textContent = "live"; $("conn").className = "pill on"; };
+  ws.onclose = () => { $("conn").textContent = "disconnected"; $("conn").className = "pill off"; setTimeout(connect, 1000); };
+  ws.onmessage = (m) => {
+    const d = JSON.parse(m.data);
+    if (d.type === "state") render(d);
+    else if (d.type === "error" && /lease/.test(d.detail)) { lease = null; store.removeItem("ultrahit.lease"); toast(d.detail, true); }
+  };
+}
+
+// Live ultrasound: binary JPEG frames over /api/ws/frames, shown as they arrive.
+let liveFrames = 0;
+function connectFrames() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const fws = new WebSocket(`${proto}//${location.host}/api/ws/frames`);
+  fws.binaryType = "blob";
+  let url = null;
+  fws.onmessage = (m) => {
+    const next = URL.createObjectURL(m.data);
+    $("live").src = next;
+    if (url) URL.revokeObjectURL(url);
+    url = next;
+    liveFrames++;
+  };
+  fws.onclose = () => setTimeout(connectFrames, 1000);
+}
+setInterval(() => { $("live-fps").textContent = liveFrames ? `${liveFrames} frames/s` : "no frames"; liveFrames = 0; }, 1000);
+
+async function init() {
+  try {
+    const cfg = await api("GET", "/api/config", undefined, {quiet: true});
+    if (cfg.viser_port) $("viser-link").href = `${location.protocol}//${cfg.viser_host || location.hostname}:${cfg.viser_port}/`;
+    else $("viser-link").textContent = "3-D console disabled";
+    const [pol, subj, acts] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/subjects"), api("GET", "/api/actions")]);
+    const opts = Object.entries(pol.policies).map(([k, v]) => `<option value="${esc(k)}" title="${esc(v)}">${esc(k)}</option>`).join("");
+    $("policy").innerHTML = opts; $("trial-policy").innerHTML = opts;
+    if (pol.policies["rule-based"]) { $("policy").value = "rule-based"; $("trial-policy").value = "rule-based"; }
+    subjectsBySplit = {standard: subj.standard, ...subj.splits};
+    fillSubjects();
+    buildPad(acts.actions);
+  } catch (e) { toast("could not load the console configuration: " + e.message, true); }
+  connect();
+  connectFrames();
+  refreshRecordings(); refreshTrials();
+  setInterval(refreshRecordings, 3000);
+  setInterval(refreshTrials, 2000);
+}
+init();
