@@ -189,18 +189,28 @@ def score_view(anat: Anatomy, T_patient_probe: np.ndarray, cfg: ViewScoring = Vi
 
 
 def ica_target_view(anat: Anatomy, cfg: ViewScoring = ViewScoring()) -> np.ndarray:
-    """The best reachable ICA longitudinal view (stage-2 target): among longitudinal views of
-    proximal ICA segments at probe tilts within 25 deg of the skin normal, the one with the
-    highest stage-2 score (ties: smallest out-of-plane RMS). Cached on the anatomy."""
+    """The stage-2 target: the reachable ICA longitudinal view a sonographer would aim for.
+
+    Candidates are longitudinal views of proximal ICA segments at probe tilts within 25 deg of
+    the skin normal. Among those scoring at least ``GOOD_VIEW`` the least tilted one wins (a
+    beam near the skin normal keeps full contact); if none does, the best-scoring one.
+    Cached on the anatomy.
+    """
     cached = getattr(anat, "_ica_target", None)
     if cached is not None and cached[0] == cfg:
         return cached[1].copy()
     from ..anatomy.views import longitudinal_candidates
-    best, key = None, (-1.0, 0.0)
+    best, key = None, None
     for s1 in (0.020, 0.025, 0.030):
         for rms, T in longitudinal_candidates(anat, "ICA", 0.0, s1, 25.0, 11):
-            k = (round(score_view(anat, T, cfg).stage2, 3), -rms)
-            if k > key:
+            score = score_view(anat, T, cfg).stage2
+            n = anat.skin_normal(T[:3, 3])[0]
+            tilt = float(np.degrees(np.arccos(np.clip(-T[:3, 2] @ n, -1.0, 1.0))))
+            k = (min(round(score, 3), GOOD_VIEW), -round(tilt, 1), score, -rms)
+            if key is None or k > key:
                 best, key = T, k
     anat._ica_target = (cfg, best)
     return best.copy()
+
+
+GOOD_VIEW = 0.85  # stage-2 score above which a less tilted target is preferred
