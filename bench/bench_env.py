@@ -32,10 +32,10 @@ def one_scan(env: ScanEnv, decisions: int) -> dict[str, float]:
     # Measure the control share by timing the controller inside the robot's loop.
     compute = robot.controller.compute
 
-    def timed_compute(q, dq, _c=compute):
+    def timed_compute(*args, _c=compute):
         nonlocal ctrl_s
         t = time.perf_counter()
-        out = _c(q, dq)
+        out = _c(*args)
         ctrl_s += time.perf_counter() - t
         return out
 
