@@ -86,27 +86,10 @@ def longitudinal_candidates(anat: Anatomy, name: str, s0: float, s1: float,
 def best_longitudinal_view(anat: Anatomy, name: str, s0: float, s1: float,
                            max_tilt_deg: float = 25.0) -> np.ndarray:
     """Longitudinal view that keeps most of a vessel's segment ``[s0, s1]`` (m) in the image
-    plane: the plane contains the segment's principal direction and is turned about it (within
-    ``max_tilt_deg`` of the skin normal, as a probe can be tilted) to minimise the RMS
-    out-of-plane distance of the segment's centreline. Curved (kinked, coiled) segments
-    therefore get the plane of their curve where a probe can reach it."""
-    v = anat.vessels[name]
-    pts = v.centerline[(v.s >= s0) & (v.s <= s1)]
-    c = pts.mean(axis=0)
-    _, _, vt = np.linalg.svd(pts - c)
-    t = vt[0] if np.dot(vt[0], v.point_at(s1) - v.point_at(s0)) > 0 else -vt[0]
-    n = anat.skin_normal(c)[0]
-    beam0 = -_unit(n - np.dot(n, t) * t)
-    side = np.cross(t, beam0)
-    best, best_rms = beam0, np.inf
-    for a in np.radians(np.linspace(-max_tilt_deg, max_tilt_deg, 51)):
-        beam = np.cos(a) * beam0 + np.sin(a) * side
-        normal = np.cross(t, beam)
-        rms = float(np.sqrt(np.mean(((pts - c) @ normal) ** 2)))
-        if rms < best_rms - 1e-6:
-            best, best_rms = beam, rms
-    x = np.cross(-t, best)
-    return pose_from_axes(skin_point_above(anat, c, best), x, best)
+    plane: the candidate (see ``longitudinal_candidates``) with the smallest RMS out-of-plane
+    distance, so curved (kinked, coiled) segments get the plane of their curve where a probe
+    can reach it."""
+    return min(longitudinal_candidates(anat, name, s0, s1, max_tilt_deg, 51), key=lambda c: c[0])[1]
 
 
 def standard_views(anat: Anatomy) -> dict[str, np.ndarray]:
