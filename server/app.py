@@ -19,6 +19,17 @@ from .console import ConsoleService
 log = logging.getLogger(__name__)
 
 
+def limit_malloc_arenas(arenas: int = 2) -> None:
+    """Cap glibc's malloc arenas (like MALLOC_ARENA_MAX=2): with a dozen threads allocating
+    large numpy/MuJoCo buffers per episode, per-thread arenas fragment and resident memory
+    creeps up over a long session. No-op where glibc's mallopt is unavailable."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallopt(-8, int(arenas))  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        pass
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port nobody listens on right now (for tests)."""
     with socket.socket() as s:
@@ -30,6 +41,7 @@ class ConsoleServer:
     """Service + uvicorn + viser, started and stopped together."""
 
     def __init__(self, config: ConsoleConfig, env_config: Any = None):
+        limit_malloc_arenas()  # before the console's threads start
         self.service = ConsoleService(config, env_config)
         self.config = self.service.config
         self.viser: Any = None

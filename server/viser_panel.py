@@ -105,7 +105,7 @@ class ClientPanel:
             gui.add_markdown("Keyboard shortcuts (UltraBot keys) work on the operator page.")
         with tabs.add_tab("Autonomous"):
             names = tuple(available_policies())
-            self.policy = gui.add_dropdown("Policy", names, initial_value="rule-based" if "rule-based" in names
+            self.policy = gui.add_dropdown("Policy", names, initial_value="expert" if "expert" in names
                                            else names[0])
             self.record_scan = gui.add_checkbox("Record this scan", False)
             go = gui.add_button("Start scan", color="green", icon=viser.Icon.PLAYER_PLAY)

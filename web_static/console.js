@@ -253,7 +253,9 @@ async function init() {
     const [pol, subj, acts] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/subjects"), api("GET", "/api/actions")]);
     const opts = Object.entries(pol.policies).map(([k, v]) => `<option value="${esc(k)}" title="${esc(v)}">${esc(k)}</option>`).join("");
     $("policy").innerHTML = opts; $("trial-policy").innerHTML = opts;
-    if (pol.policies["rule-based"]) { $("policy").value = "rule-based"; $("trial-policy").value = "rule-based"; }
+    // Default: the privileged expert, the policy that completes scans until UltraHiT is trained.
+    if (pol.policies["expert"]) { $("policy").value = "expert"; }
+    if (pol.policies["rule-based"]) { $("trial-policy").value = "rule-based"; }
     subjectsBySplit = {standard: subj.standard, ...subj.splits};
     fillSubjects();
     buildPad(acts.actions);
