@@ -7,16 +7,6 @@ from ultrahit.env import MotionSchedule, ViewScoring, score_view, start_pose
 from ultrahit.env.conditions import perturb_in_probe_frame
 
 
-@pytest.fixture(scope="module")
-def anat():
-    return Subject.standard().anatomy()
-
-
-@pytest.fixture(scope="module")
-def views(anat):
-    return standard_views(anat)
-
-
 def test_bifurcation_transverse_scores_stage1_only(anat, views):
     s = score_view(anat, views["bifurcation_transverse"])
     assert s.bifurcation_visible and s.stage1 > 0.9

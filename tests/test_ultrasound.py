@@ -18,16 +18,6 @@ RAYLEIGH_MEAN_OVER_STD = float(np.sqrt(np.pi / (4.0 - np.pi)))  # 1.913
 
 
 @pytest.fixture(scope="module")
-def anat():
-    return Subject.standard().anatomy()
-
-
-@pytest.fixture(scope="module")
-def views(anat):
-    return standard_views(anat)
-
-
-@pytest.fixture(scope="module")
 def renderer(anat):
     return UltrasoundRenderer(anat, ProbeSpec(), seed=3)
 
