@@ -2,7 +2,6 @@
 import numpy as np
 import pytest
 
-from ultrahit.anatomy import Subject, standard_views
 from ultrahit.env import MotionSchedule, ViewScoring, score_view, start_pose
 from ultrahit.env.conditions import perturb_in_probe_frame
 

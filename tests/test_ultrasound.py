@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
-from ultrahit.anatomy import Subject, Tissue, standard_views
+from ultrahit.anatomy import Subject, Tissue
 from ultrahit.ultrasound import Frame, ProbeSpec, ScattererTexture, SpeckleConfig, UltrasoundRenderer
 from ultrahit.ultrasound.beam import BeamGrid
 from ultrahit.ultrasound.gallery import GALLERY_VIEWS, bifurcation_two_lumens_pose, label_overlay, render_gallery
