@@ -2,6 +2,9 @@
 
 A scan of ~120 decisions (1 kHz impedance control, a B-mode frame per decision) on one core.
 Prints a table; the figure of merit is simulated seconds per wall second (target >= 10).
+``control`` is the controller's tick (Pinocchio terms + the compiled law), ``physics`` the rest
+of the 1 kHz loop (``mj_step``, the Python tick loop, the 100 Hz force trace), ``render`` the
+B-mode frames, ``scoring`` the ground-truth view scores, ``other`` everything else in ``step``.
 
     .venv/bin/python bench/bench_env.py [--decisions 120] [--repeats 2]
 """

@@ -405,3 +405,66 @@ def test_begin_action_shifts_the_target_without_stepping(robot: SimRobot) -> Non
     assert not rep.clipped
     robot.step(667)
     assert (np.linalg.inv(T) @ robot.probe_pose())[0, 3] > 0.9e-3
+
+
+def test_ft_reading_on_demand_equals_the_in_step_sensor(robot: SimRobot) -> None:
+    # SimRobot runs MuJoCo's sensor pass only when the F/T sensor is read; a twin model with
+    # sensors on in every step must report the same wrench for the same instant.
+    import copy
+
+    from ultrahit.robot import sim
+
+    T = skin_pose()
+    robot.reset(T)
+    robot.set_equilibrium(along_beam(T, 0.006))
+    robot.step(300)
+    m, d = robot.model, robot.data
+    assert m.opt.disableflags & sim._SENSOR_OFF
+    m2 = copy.deepcopy(m)
+    m2.opt.disableflags &= ~sim._SENSOR_OFF
+    d2 = mujoco.MjData(m2)
+    mujoco.mj_copyData(d2, m, d)
+    for _ in range(5):
+        mujoco.mj_step(m, d)
+        mujoco.mj_step(m2, d2)
+    ft = robot.ft_reading()
+    assert ft[2] < -1.0  # pressing: the patient pushes the probe back along its beam
+    np.testing.assert_allclose(d.sensordata, d2.sensordata, atol=1e-8)
+    assert m.opt.disableflags & sim._SENSOR_OFF  # restored for the next steps
+
+
+def test_null_space_projection_at_a_singular_jacobian() -> None:
+    # Straight elbow (q4 = 0 is outside the Panda's range, but the law must stay defined there):
+    # J loses rank and the Cholesky route gives way to the SVD, still I - J^+ J.
+    kin = PandaModel()
+    cfg = ImpedanceConfig(max_torque_rate_nm=math.inf, safe_force_n=math.inf, safe_torque_nm=math.inf)
+    ctl = CartesianImpedanceController(kin, cfg)
+    q = np.zeros(7)
+    dq = np.full(7, 0.1)
+    q_null = np.full(7, 0.2)
+    ctl.reset(q)
+    ctl.set_nullspace_posture(q_null)
+    J = kin.jacobian(q)
+    assert np.linalg.matrix_rank(J, tol=1e-8) < 6
+    tau = ctl.compute(q, dq)
+    N = np.eye(7) - np.linalg.pinv(J) @ J
+    Jd = J @ dq
+    D = np.diag([2 * math.sqrt(1000.0)] * 3 + [0.7 * math.sqrt(50.0)] * 3)
+    ref = J.T @ (-D @ Jd) + N @ (2.0 * (q_null - q) - 2 * math.sqrt(2.0) * dq) + kin.nonlinear_effects(q, dq)
+    np.testing.assert_allclose(tau, np.clip(ref, -PANDA_TORQUE_LIMITS, PANDA_TORQUE_LIMITS), atol=1e-7)
+
+
+def test_rotational_spring_beyond_174_degrees_turns_the_short_way() -> None:
+    kin = PandaModel()
+    cfg = ImpedanceConfig(max_torque_rate_nm=math.inf, safe_torque_nm=math.inf)
+    ctl = CartesianImpedanceController(kin, cfg)
+    q = PANDA_READY_Q.copy()
+    T = kin.tip_pose(q)
+    T_d = T.copy()
+    axis = (0.0, 0.6, 0.8)
+    T_d[:3, :3] = rot(axis, 178.0) @ T[:3, :3]
+    ctl.reset(q, T_d)
+    ctl.compute(q, np.zeros(7))
+    m = ctl.wrench[3:]
+    # spring torque K_r sin(89 deg) about the axis that turns the probe toward T_d
+    np.testing.assert_allclose(m, 50.0 * math.sin(math.radians(89.0)) * np.array(axis), atol=1e-9)

@@ -4,7 +4,8 @@ Public entry points:
 
 * :class:`SimRobot` -- physics + 1 kHz Cartesian impedance control, reset/step/actions.
 * :func:`build_scene` -- the MuJoCo model (arm from example-robot-data, probe, bed, neck).
-* :class:`CartesianImpedanceController` -- the paper's control law on Pinocchio.
+* :class:`CartesianImpedanceController` -- the paper's control law on Pinocchio (the per-tick
+  arithmetic compiled with numba in :mod:`ultrahit.robot.control_law`).
 * :data:`ACTIONS`, :func:`get_action`, :func:`apply_action` -- the 12 probe-frame actions.
 """
 

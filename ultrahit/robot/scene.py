@@ -294,6 +294,9 @@ def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | 
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    # Every collision pair is probe vs patient/bed (a dozen small geoms a side): the BVH
+    # midphase costs more than it prunes there, ~8 of ~40 us per step in contact.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
     spec.worldbody.add_light(name="top", pos=[0.5, 0.0, 2.0], dir=[0, 0, -1])
     bodies = _add_arm(spec, arm, cfg)
     _add_tool(spec, bodies, cfg)

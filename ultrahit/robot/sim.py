@@ -29,6 +29,8 @@ from ultrahit.robot.controller import CartesianImpedanceController, ImpedanceCon
 from ultrahit.robot.kinematics import IKConfig, PandaModel
 from ultrahit.robot.scene import Capsule, SceneConfig, build_scene, validate_pose
 
+_SENSOR_OFF = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+
 
 @dataclass(frozen=True)
 class WorkspaceBox:
@@ -140,6 +142,9 @@ class SimRobot:
         self._is_patient[sorted(sc.patient_geoms)] = True
         self._T_wp = validate_pose(self._mocap_pose(), "T_world_patient")
         self._q_home = PANDA_READY_Q.copy()
+        # The F/T sensor is read a few times a second, not every tick; its acceleration-stage
+        # pass (mj_rnePostConstraint) costs ~3 us a step, so ``ft_reading`` runs it on demand.
+        self.model.opt.disableflags |= _SENSOR_OFF
 
     # ---- state access -------------------------------------------------------------------
     @property
@@ -202,7 +207,14 @@ class SimRobot:
         of the face; pressing into the neck gives ``fz < 0``. Like a tared real sensor, the
         probe's static weight is removed; probe accelerations still show up (as on hardware).
         """
-        sc, d = self.scene, self.data
+        sc, m, d = self.scene, self.model, self.data
+        # The sensor pass uses the forces and kinematics MuJoCo kept from the start of the last
+        # step, so this is the instant ``contact_force`` and ``probe_pose`` describe.
+        m.opt.disableflags &= ~_SENSOR_OFF
+        try:
+            mujoco.mj_sensorAcc(m, d)
+        finally:
+            m.opt.disableflags |= _SENSOR_OFF
         Rs = d.site_xmat[sc.ft_site].reshape(3, 3)
         ps = d.site_xpos[sc.ft_site]
         # MuJoCo's force/torque sensor: wrench of the parent (sensor body) on the probe, site axes.
