@@ -7,7 +7,8 @@ after each decision and answers by posting its :class:`~ultrahit.policies.Decisi
 simulation thread's command queue.
 
 The result uses the paper's metrics exactly as :func:`ultrahit.evaluation.trials.run_scan`
-computes them (Final-ICA, Pass-ICA, corrections, failure class, the 12-decision lost abort).
+computes them: both count with a :class:`~ultrahit.evaluation.ScanTally` (Final-ICA, Pass-ICA,
+corrections, failure class, the 12-decision lost abort).
 """
 from __future__ import annotations
 
@@ -18,10 +19,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from ultrahit.evaluation.trials import LOST_ABORT_STEPS, ScanResult, classify_failure
+from ultrahit.evaluation import ScanTally
 from ultrahit.policies import Decision, Policy
-from ultrahit.policies.base import STOP
-from ultrahit.policies.rule_based import ROUTINE
 from ultrahit.robot.backend import EpisodeSpec
 
 log = logging.getLogger(__name__)
@@ -39,10 +38,7 @@ class ScanRun:
     started_wall: float = field(default_factory=time.time)
     state: str = "running"  # running | done | aborted | failed
     decisions: int = 0
-    corrections: int = 0
-    lost_run: int = 0
-    lost_abort: bool = False
-    actions: list[str] = field(default_factory=list)
+    tally: ScanTally = field(default_factory=ScanTally)
     last_gate: int | None = None
     last_note: str = ""
     waiting_for_policy: bool = False
@@ -51,21 +47,19 @@ class ScanRun:
     ended_wall: float | None = None
 
     def note_decision(self, dec: Decision, stage: int) -> None:
-        """Count a decision the way run_scan does (corrections = non-routine motions)."""
+        """Count a decision taken in ``stage`` (before it executes)."""
         self.decisions += 1
         self.last_gate = dec.gate
         self.last_note = dec.note
-        if dec.action != STOP:
-            self.actions.append(dec.action)
-            if dec.action != ROUTINE[stage]:
-                self.corrections += 1
+        self.tally.note_action(dec.action, stage)
 
     def note_outcome(self, info: dict[str, Any]) -> bool:
-        """Track consecutive lost views; True when the run_scan manual-abort rule fires."""
-        self.lost_run = self.lost_run + 1 if info.get("lost") else 0
-        if self.lost_run >= LOST_ABORT_STEPS:
-            self.lost_abort = True
-        return self.lost_abort
+        """Track consecutive lost views; True when the manual-abort rule fires."""
+        return self.tally.note_outcome(info)
+
+    @property
+    def corrections(self) -> int:
+        return self.tally.corrections
 
     def public(self) -> dict[str, Any]:
         return {
@@ -80,20 +74,13 @@ class ScanRun:
 
 def build_result(run: ScanRun, summary: dict[str, Any], final_info: dict[str, Any],
                  interrupted: str | None) -> dict[str, Any]:
-    """The scan's ScanResult (as a dict) plus how it ended.
-
-    ``interrupted`` names an emergency stop or operator abort; such a scan is a failure of
-    that name (it is not one of the paper's classes: nobody let the policy finish)."""
-    success = bool(summary["final_ica"]) and interrupted is None
-    failure = interrupted if interrupted else classify_failure(final_info, run.actions, run.lost_abort, success)
-    res = ScanResult(policy=run.policy_name, subject_id=run.spec.subject.subject_id, start=run.spec.start_label,
-                     motion=run.spec.motion or "still", seed=int(run.spec.seed), final_ica=success,
-                     pass_ica=bool(summary["pass_ica"]), scan_time_s=float(summary["scan_time_s"]),
-                     steps=int(summary["steps"]), corrections=run.corrections, failure=failure,
-                     final_stage2_score=float(final_info["scores"]["stage2"]),
-                     stage2_start_step=summary["stage2_start_step"], actions=list(run.actions))
+    """The scan's ScanResult (as a dict) plus how it ended (``interrupted``: an emergency stop
+    or operator abort, see :meth:`ScanTally.result`)."""
+    spec = run.spec
+    res = run.tally.result(run.policy_name, spec.subject.subject_id, spec.start_label, spec.motion,
+                           int(spec.seed), summary, final_info, interrupted)
     out = res.to_dict()
-    out["ended_by"] = interrupted or ("lost view" if run.lost_abort else (final_info.get("reason") or "stopped"))
+    out["ended_by"] = interrupted or ("lost view" if run.tally.aborted else (final_info.get("reason") or "stopped"))
     return out
 
 

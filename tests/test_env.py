@@ -55,6 +55,20 @@ def test_unknown_action_lists_valid_ones_and_moves_nothing(env, subject):
     assert np.allclose(env.probe_pose_patient(), T0, atol=1e-4)
 
 
+def test_hold_between_decisions_keeps_the_probe_and_the_scan_clock(env, subject):
+    obs, info = env.reset(subject, "good", seed=1)
+    env.step("forward")
+    T0, t0 = env.probe_pose_patient(), env.t
+    env.hold(1500)  # 1.5 s of an operator thinking
+    assert env.t == t0
+    assert np.linalg.norm(env.probe_pose_patient()[:3, 3] - T0[:3, 3]) < 5e-4  # settles the last step
+    assert env.begin_step("forward") is None
+    with pytest.raises(RuntimeError, match="executing"):
+        env.hold(10)
+    env.advance(10_000)
+    env.finish_step()
+
+
 def test_same_seed_same_scan(subject):
     a, b = ScanEnv(), ScanEnv()
     oa, ia = a.reset(subject, "poor", seed=7)

@@ -221,6 +221,19 @@ class ScanEnv:
         self.timing["physics_control_s"] += _time.perf_counter() - t0
         return self._pending_ticks
 
+    def hold(self, n_ticks: int) -> None:
+        """Run ``n_ticks`` control ticks between decisions, the probe held at its equilibrium.
+
+        What the real robot does while an operator or a slow policy decides: physics and the
+        1 kHz controller keep running, the scan clock (decisions x period) does not. Also
+        allowed after the episode ended. RuntimeError while a decision is executing.
+        """
+        if self._pending_ticks:
+            raise RuntimeError("a decision is executing; advance() it instead of holding")
+        t0 = _time.perf_counter()
+        self.robot.step(int(n_ticks))
+        self.timing["physics_control_s"] += _time.perf_counter() - t0
+
     def finish_step(self) -> tuple[dict, dict]:
         """Complete the decision whose period has run: observation, scores, bookkeeping."""
         if self._pending_ticks:

@@ -73,6 +73,53 @@ def classify_failure(final_info: dict, actions: list[str], aborted: bool, succes
     return "ICA not fully aligned"
 
 
+@dataclass
+class ScanTally:
+    """A scan's per-decision bookkeeping, counted as the paper counts it.
+
+    ``actions`` are the motions taken (stops excluded), ``corrections`` the non-routine ones
+    (anything but Forward in stage 1 / +Yaw in stage 2), and ``aborted`` the manual abort of a
+    sonographer who sees no carotid for ``LOST_ABORT_STEPS`` consecutive decisions. Shared by
+    :func:`run_scan` and the console's autonomous scans, so both report the same numbers.
+    """
+
+    actions: list[str] = field(default_factory=list)
+    corrections: int = 0
+    lost_run: int = 0
+    aborted: bool = False
+
+    def note_action(self, action: str, stage: int) -> None:
+        """Count the action decided in ``stage`` (before it executes)."""
+        if action != "stop":
+            self.actions.append(action)
+            if action != ROUTINE[stage]:
+                self.corrections += 1
+
+    def note_outcome(self, info: dict[str, Any]) -> bool:
+        """Track consecutive lost views after a decision; True once the manual abort fires."""
+        self.lost_run = self.lost_run + 1 if info.get("lost") else 0
+        if self.lost_run >= LOST_ABORT_STEPS:
+            self.aborted = True
+        return self.aborted
+
+    def result(self, policy: str, subject_id: str, start: str, motion: str | None, seed: int,
+               summary: dict[str, Any], final_info: dict[str, Any],
+               interrupted: str | None = None) -> ScanResult:
+        """The scan's :class:`ScanResult` from ``ScanEnv.episode_summary`` and the last info.
+
+        ``interrupted`` names an emergency stop or operator abort: such a scan is a failure of
+        that name (not one of the paper's classes: nobody let the policy finish).
+        """
+        success = bool(summary["final_ica"]) and interrupted is None
+        failure = interrupted or classify_failure(final_info, self.actions, self.aborted, success)
+        return ScanResult(policy=policy, subject_id=subject_id, start=start, motion=motion or "still",
+                          seed=int(seed), final_ica=success, pass_ica=bool(summary["pass_ica"]),
+                          scan_time_s=float(summary["scan_time_s"]), steps=int(summary["steps"]),
+                          corrections=self.corrections, failure=failure,
+                          final_stage2_score=float(final_info["scores"]["stage2"]),
+                          stage2_start_step=summary["stage2_start_step"], actions=list(self.actions))
+
+
 def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good",
              motion: str | None = None, seed: int = 0,
              on_step: Callable[[dict, dict, Decision], None] | None = None,
@@ -82,32 +129,18 @@ def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good"
     if on_reset is not None:
         on_reset(obs, info)
     policy.reset({"subject_id": subject.subject_id, "start": start, "seed": seed, "anatomy": env.anatomy})
-    actions: list[str] = []
-    corrections, lost_run, aborted = 0, 0, False
+    tally = ScanTally()
     while True:
         dec = policy.act(obs, info if policy.privileged else None)
-        stage = obs["stage"]
-        if dec.action != "stop":
-            actions.append(dec.action)
-            if dec.action != ROUTINE[stage]:
-                corrections += 1
+        tally.note_action(dec.action, obs["stage"])
         obs, info = env.step(dec.action)
         if on_step is not None:
             on_step(obs, info, dec)
-        lost_run = lost_run + 1 if info["lost"] else 0
-        if lost_run >= LOST_ABORT_STEPS:
-            aborted = True
+        if tally.note_outcome(info):
             info.update(done=True, reason="aborted")
         if info["done"]:
             break
-    s = env.episode_summary(info)
-    success = s["final_ica"]
-    return ScanResult(policy=policy.name, subject_id=subject.subject_id, start=start,
-                      motion=motion or "still", seed=seed, final_ica=success, pass_ica=s["pass_ica"],
-                      scan_time_s=s["scan_time_s"], steps=s["steps"], corrections=corrections,
-                      failure=classify_failure(info, actions, aborted, success),
-                      final_stage2_score=float(info["scores"]["stage2"]),
-                      stage2_start_step=s["stage2_start_step"], actions=actions)
+    return tally.result(policy.name, subject.subject_id, start, motion, seed, env.episode_summary(info), info)
 
 
 _WORKER_ENV: ScanEnv | None = None

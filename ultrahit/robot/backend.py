@@ -232,9 +232,7 @@ class SimBackend:
         env = self._require()
         robot = env.robot
         if stiffness_scale is None:
-            # Freeze the filtered equilibrium where it is: motion stops, contact force stays.
-            robot.controller.set_target(robot.equilibrium())
-            robot.controller.snap_to_target()
+            robot.freeze_equilibrium()
         else:
             if not (isinstance(stiffness_scale, (int, float)) and math.isfinite(stiffness_scale)):
                 raise ValueError(f"stiffness_scale must be a number in [0, 1], got {stiffness_scale!r}")
@@ -265,7 +263,7 @@ class SimBackend:
                 name, self._pending, self._period_ticks = self._pending or "", None, 0
                 return DecisionResult(name, obs, info)
             return None
-        env.robot.step(int(n_ticks))
+        env.hold(int(n_ticks))
         return None
 
     def render_display(self) -> np.ndarray:

@@ -262,6 +262,12 @@ class SimRobot:
         self.controller.set_target(T)
         self.controller.snap_to_target()
 
+    def freeze_equilibrium(self) -> None:
+        """Stop the equilibrium where the filter has brought it (no ramp): motion stops, the
+        pressing offset and so the contact force stay (unlike :meth:`hold`)."""
+        self.controller.set_target(self.controller.equilibrium)
+        self.controller.snap_to_target()
+
     def set_stiffness_scale(self, scale: float, immediate: bool = False) -> None:
         """Scale the impedance stiffness to ``scale`` in [0, 1] (see the controller)."""
         self.controller.set_stiffness_scale(scale, immediate)
