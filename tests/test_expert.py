@@ -44,3 +44,26 @@ def test_expert_needs_ground_truth():
     e = make_policy("expert")
     with pytest.raises(ValueError, match="anatomy"):
         e.reset({})
+
+
+def test_expert_eases_the_pressure_on_a_shallow_ica_pressed_out_of_focus():
+    # S0149's ICA lies shallow: aligned on it but pressed 3 mm in, the vessel leaves the focus.
+    from ultrahit.env.scoring import score_view
+
+    anat = Population().subject("S0149").anatomy()
+    ex = Expert(seed=0)
+    ex.reset({"anatomy": anat, "seed": 0})
+    target = ex._t2
+    pressed = target.copy()
+    pressed[:3, 3] += 0.003 * target[:3, 2]
+    s = score_view(anat, pressed).stage2
+    assert s < score_view(anat, target).stage2 - 0.1
+
+    def decide(T, score, force):
+        ex._stage, ex._stage_steps, ex._pending = 2, 10, []
+        info = {"T_patient_probe": T, "contact_force_n": force, "scores": {"stage2": score}}
+        return ex.act({"stage": 2}, info)
+
+    d = decide(pressed, s, force=5.8)
+    assert d.action == "up" and d.note == "pressure for focus" and d.gate == 1
+    assert decide(pressed, s, force=2.5).action != "up"  # never below the force band

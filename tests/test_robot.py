@@ -240,6 +240,26 @@ def test_contact_is_soft_like_a_neck(robot: SimRobot) -> None:
     assert 1500.0 < (f2 - f1) / (d2 - d1) < 3000.0  # 1.5..3 N/mm
 
 
+def test_a_neck_of_overlapping_capsules_is_felt_once() -> None:
+    # Real subjects' necks are chains of capsules that overlap at every joint. The skin must
+    # press like the single straight capsule, wherever the probe is along the neck (without
+    # one contact per face sphere the joints pressed up to 1.8x as hard).
+    from ultrahit.anatomy.geometry import NeckShape
+
+    chain = NeckShape(radius=0.06, curvature=0.0).capsules(8)
+    robots = [SimRobot(NECK), SimRobot(chain)]
+    for x_p in (0.02, 0.035, 0.047, 0.06, 0.075, 0.09):
+        T = skin_pose(x_p)
+        forces = []
+        for r in robots:
+            r.reset(T)
+            r.set_equilibrium(along_beam(T, 0.004))
+            r.step(1500)
+            forces.append(r.contact_force())
+            assert r.data.ncon <= 9  # one contact per face sphere, none doubled
+        assert forces[1] == pytest.approx(forces[0], rel=0.02), x_p
+
+
 def test_actions_move_the_probe_in_its_own_frame(robot: SimRobot) -> None:
     robot.reset(skin_pose(lift_m=0.03))
     robot.step(300)

@@ -8,7 +8,9 @@ paper's two stages:
   the skin (``roll±``/``pitch±``) and the contact force in a comfortable band (``down``/``up``);
   stop when the bifurcation is on screen.
 - **Stage 2**: rotate ``yaw+`` toward the longitudinal view, then correct position and tilt
-  for the subject's ICA course until the ICA longitudinal view is reached, then stop.
+  for the subject's ICA course until the ICA longitudinal view is reached, then stop. Aligned
+  but with a shallow ICA pressed out of focus (tissue compresses under the probe), it eases
+  the pressure (``up``); with a deep one it presses (``down``), within the force band.
 
 It takes the routine action (Forward / +Yaw) whenever that keeps the scan on track and
 corrects only when an error leaves its tolerance, so the routine/corrective labels mean what
@@ -112,6 +114,21 @@ class Expert:
                 "past_bif_mm": float(-(np.dot(T[:3, 0], self.anat.bifurcation - T[:3, 3]))
                                      - self.anat.lumen_separation()) / MM}
 
+    def _pressure_for_focus(self, T: np.ndarray, score: float, force: float) -> str | None:
+        """"up"/"down" when easing or adding ~1 mm of indentation would raise the view score
+        clearly (the vessel's depth in the image follows the compression), within the force
+        band with a margin of one step (~0.7 N); else None."""
+        from .env.scoring import score_view
+        lo, hi = self.config.force_band_n
+        for action, sign, allowed in (("up", -1.0, force > lo + 0.7), ("down", 1.0, force < hi - 0.7)):
+            if not allowed:
+                continue
+            Tm = T.copy()
+            Tm[:3, 3] += sign * MM * T[:3, 2]  # the beam axis points into the patient
+            if score_view(self.anat, Tm).stage2 > score + 0.05:
+                return action
+        return None
+
     # --- policy --------------------------------------------------------------------------
     def act(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> Decision:
         if info is None:
@@ -183,6 +200,9 @@ class Expert:
         }
         k, v = _argmax_abs(norm)
         if abs(v) <= 1.0:
+            press = self._pressure_for_focus(T, score, float(info["contact_force_n"]))
+            if press is not None:
+                return Decision(press, gate=1, note="pressure for focus")
             # Everything within tolerance but the score is not there yet: tighten on the
             # largest remaining error (fine adjustment).
             k, v = _argmax_abs({n: x for n, x in norm.items()})

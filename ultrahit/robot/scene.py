@@ -11,7 +11,10 @@ the compiled model's contact regulariser makes the force-indentation slope
 ``k / (invweight0 * (1 - d))`` with ``d`` the constant impedance from ``solimp``; the builder
 inverts that (:func:`contact_solref`) so :class:`ContactConfig` is stated in N/m. The probe face
 is a row of small spheres along the array, so the neck's response stiffens as the contact
-patch grows, as a real neck under a flat probe does.
+patch grows, as a real neck under a flat probe does. The neck is a chain of overlapping
+capsules; each face sphere touches it through one explicit contact pair, re-pointed every 10 ms
+at the capsule it penetrates most (:func:`assign_face_pairs`), so the skin is felt once and
+presses alike all along the neck.
 """
 
 from __future__ import annotations
@@ -22,14 +25,19 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
+from numba import njit
 
 from ultrahit.robot.arm import PANDA_TORQUE_LIMITS, ArmDescription, ToolConfig, arm_description, rpy_to_matrix
 
 Capsule = tuple[Sequence[float], Sequence[float], float]
 
-#: Collision bits: the probe (type 1) touches patient and bed (type 2), nothing else collides.
-_PROBE_BITS = (1, 2)  # contype, conaffinity
+#: Collision bits (contype, conaffinity). The probe housing (1) touches patient and bed (2);
+#: the face spheres (4) touch only the bed (8) by these bits -- their contacts with the neck
+#: come from explicit pairs, one per sphere (see :func:`assign_face_pairs`).
+_PROBE_BITS = (1, 2)
 _ENV_BITS = (2, 1)
+_FACE_BITS = (4, 8)
+_BED_BITS = (2 | 8, 1 | 4)
 
 
 def default_T_world_patient() -> np.ndarray:
@@ -123,6 +131,11 @@ class Scene:
     face_geoms: frozenset[int]
     patient_geoms: frozenset[int]
     patient_mocap: int  #: index into data.mocap_pos / mocap_quat
+    face_pairs: np.ndarray  #: explicit contact pair id of each face sphere
+    face_pair_geoms: np.ndarray  #: the face sphere geom of each of those pairs
+    neck_geoms: np.ndarray  #: geom id of each neck capsule (or sphere)
+    neck_segments: np.ndarray  #: (n, 6) capsule axis end points p0, p1 in the patient frame
+    neck_radii: np.ndarray  #: (n,) capsule radii
     tool_mass_kg: float  #: mass below the F/T sensor's measuring face
     tool_com_m: np.ndarray  #: its centre of mass in the ft_site frame
 
@@ -229,7 +242,7 @@ def _add_tool(spec: mujoco.MjSpec, bodies: dict[str, mujoco.MjsBody], cfg: Scene
     half = t.face_length_m / 2 - r
     for k, yk in enumerate(np.linspace(-half, half, cfg.face_spheres)):
         probe.add_geom(name=f"probe_face_{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0],
-                       pos=[0, yk, t.tip_offset_m - r], contype=_PROBE_BITS[0], conaffinity=_PROBE_BITS[1],
+                       pos=[0, yk, t.tip_offset_m - r], contype=_FACE_BITS[0], conaffinity=_FACE_BITS[1],
                        condim=3, friction=fr, group=1, rgba=[0.3, 0.4, 0.9, 1])
 
 
@@ -253,8 +266,54 @@ def _add_patient(spec: mujoco.MjSpec, capsules: list[tuple[np.ndarray, np.ndarra
     R = T_world_patient[:3, :3]
     spec.worldbody.add_geom(name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[bx / 2, by / 2, bz / 2],
                             pos=R @ centre_P + T_world_patient[:3, 3], quat=_quat(R),
-                            contype=_ENV_BITS[0], conaffinity=_ENV_BITS[1], friction=[0.5, 0.005, 0.0001],
+                            contype=_BED_BITS[0], conaffinity=_BED_BITS[1], friction=[0.5, 0.005, 0.0001],
                             rgba=[0.55, 0.65, 0.75, 1], group=1)
+
+
+def assign_face_pairs(scene: Scene, data: mujoco.MjData, T_world_patient: np.ndarray) -> np.ndarray:
+    """Point each face sphere's contact pair at the neck capsule it penetrates most.
+
+    The skin is a union of overlapping capsules. MuJoCo's automatic collisions would report a
+    sphere near a joint once per capsule it is in -- on the 8-capsule necks nearly always
+    twice -- and press it up to 1.8x as hard as :class:`ContactConfig` says. The union's
+    surface at a point is that of the capsule reaching farthest out, so one contact with that
+    capsule is the union's own contact. Uses the geom positions of the last ``mj_forward`` /
+    ``mj_step``; returns the chosen capsule index per face sphere. (``SimRobot`` calls the
+    compiled :func:`_deepest_capsules` directly, every 10 ms.)
+    """
+    best = np.zeros(len(scene.face_pairs), dtype=np.int64)
+    _deepest_capsules(data.geom_xpos, scene.face_pair_geoms, np.ascontiguousarray(T_world_patient, dtype=float),
+                      scene.neck_segments, scene.neck_radii, scene.neck_geoms, scene.face_pairs,
+                      scene.model.pair_geom2, best)
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _deepest_capsules(geom_xpos: np.ndarray, spheres: np.ndarray, T: np.ndarray, seg: np.ndarray,
+                      radii: np.ndarray, neck_geoms: np.ndarray, pairs: np.ndarray, pair_geom2: np.ndarray,
+                      best: np.ndarray) -> None:
+    n = radii.shape[0]
+    for k in range(spheres.shape[0]):
+        g = spheres[k]
+        wx, wy, wz = geom_xpos[g, 0] - T[0, 3], geom_xpos[g, 1] - T[1, 3], geom_xpos[g, 2] - T[2, 3]
+        px = T[0, 0] * wx + T[1, 0] * wy + T[2, 0] * wz  # R^T (x - t): the patient frame
+        py = T[0, 1] * wx + T[1, 1] * wy + T[2, 1] * wz
+        pz = T[0, 2] * wx + T[1, 2] * wy + T[2, 2] * wz
+        top, arg = -1e300, 0
+        for i in range(n):
+            ax, ay, az = seg[i, 0], seg[i, 1], seg[i, 2]
+            bx, by, bz = seg[i, 3] - ax, seg[i, 4] - ay, seg[i, 5] - az
+            vx, vy, vz = px - ax, py - ay, pz - az
+            den = bx * bx + by * by + bz * bz
+            u = 0.0
+            if den > 1e-18:  # a sphere "capsule" (p0 = p1) is its centre
+                u = min(1.0, max(0.0, (vx * bx + vy * by + vz * bz) / den))
+            dx, dy, dz = vx - u * bx, vy - u * by, vz - u * bz
+            depth = radii[i] - np.sqrt(dx * dx + dy * dy + dz * dz)
+            if depth > top:
+                top, arg = depth, i
+        best[k] = arg
+        pair_geom2[pairs[k]] = neck_geoms[arg]
 
 
 def contact_solref(contact: ContactConfig, invweight: float, n_points: int) -> tuple[float, float]:
@@ -313,21 +372,30 @@ def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | 
     model = spec.compile()
 
     probe_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "probe")
-    probe_geoms = [g for g in range(model.ngeom) if model.geom_contype[g] == _PROBE_BITS[0]
-                   and model.geom_conaffinity[g] == _PROBE_BITS[1]]
-    env_geoms = [g for g in range(model.ngeom) if model.geom_contype[g] == _ENV_BITS[0]]
+    colliding = [g for g in range(model.ngeom) if model.geom_contype[g] or model.geom_conaffinity[g]]
+    probe_geoms = [g for g in colliding if model.geom_bodyid[g] == probe_body]
+    env_geoms = [g for g in colliding if model.geom_bodyid[g] != probe_body]
+    face_names = [model.geom(g).name for g in probe_geoms if model.geom(g).name.startswith("probe_face_")]
     # The N/m calibration needs the compiled body_invweight0, hence a second compile. Contacts
     # mix both geoms' solref; both sides get the same values so the mix is exact. Writing them
     # into the spec (not only the model) keeps exported XML faithful.
     solref = contact_solref(cfg.contact, float(model.body_invweight0[probe_body, 0]), cfg.face_spheres)
     d = cfg.contact.impedance
+    solimp = [d, d, 0.001, 0.5, 2.0]
     for g in probe_geoms + env_geoms:  # every collision geom is named by the builders above
         sg = spec.geom(model.geom(g).name)
         sg.solref = solref
-        sg.solimp = [d, d, 0.001, 0.5, 2.0]
+        sg.solimp = solimp
+    # One explicit pair per face sphere; SimRobot points it at the neck capsule the sphere
+    # penetrates most (assign_face_pairs), so the skin is the capsules' union, felt once.
+    mu = cfg.contact.friction
+    for name in face_names:
+        spec.add_pair(name=f"{name}_skin", geomname1=name, geomname2="neck_0", condim=3,
+                      friction=[mu, mu, 0.005, 0.0001, 0.0001], solref=solref, solimp=solimp)
     model = spec.compile()
     patient_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "patient")
-    face = frozenset(g for g in probe_geoms if model.geom(g).name.startswith("probe_face_"))
+    face = frozenset(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in face_names)
+    neck = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"neck_{k}") for k in range(len(caps))]
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j.name) for j in arm.actuated]
     sens_f = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
     sens_t = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")
@@ -340,6 +408,11 @@ def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | 
         force_adr=int(model.sensor_adr[sens_f]), torque_adr=int(model.sensor_adr[sens_t]),
         probe_body=probe_body, face_geoms=face,
         patient_geoms=frozenset(g for g in env_geoms if model.geom_bodyid[g] == patient_body),
+        face_pairs=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_PAIR, f"{n}_skin") for n in face_names]),
+        face_pair_geoms=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in face_names]),
+        neck_geoms=np.array(neck),
+        neck_segments=np.array([np.concatenate([a, b]) for a, b, _ in caps]),
+        neck_radii=np.array([r for _, _, r in caps]),
         patient_mocap=int(model.body_mocapid[patient_body]),
         tool_mass_kg=float(model.body_mass[probe_body]),
         tool_com_m=np.array(model.body_ipos[probe_body]),
