@@ -13,7 +13,7 @@ inverts that (:func:`contact_solref`) so :class:`ContactConfig` is stated in N/m
 is a row of small spheres along the array, so the neck's response stiffens as the contact
 patch grows, as a real neck under a flat probe does. The neck is a chain of overlapping
 capsules; each face sphere touches it through one explicit contact pair, re-pointed every 10 ms
-at the capsule it penetrates most (:func:`assign_face_pairs`), so the skin is felt once and
+at the capsule it penetrates most (:class:`SkinPairs`), so the skin is felt once and
 presses alike all along the neck.
 """
 
@@ -33,7 +33,7 @@ Capsule = tuple[Sequence[float], Sequence[float], float]
 
 #: Collision bits (contype, conaffinity). The probe housing (1) touches patient and bed (2);
 #: the face spheres (4) touch only the bed (8) by these bits -- their contacts with the neck
-#: come from explicit pairs, one per sphere (see :func:`assign_face_pairs`).
+#: come from explicit pairs, one per sphere (see :class:`SkinPairs`).
 _PROBE_BITS = (1, 2)
 _ENV_BITS = (2, 1)
 _FACE_BITS = (4, 8)
@@ -270,22 +270,38 @@ def _add_patient(spec: mujoco.MjSpec, capsules: list[tuple[np.ndarray, np.ndarra
                             rgba=[0.55, 0.65, 0.75, 1], group=1)
 
 
-def assign_face_pairs(scene: Scene, data: mujoco.MjData, T_world_patient: np.ndarray) -> np.ndarray:
-    """Point each face sphere's contact pair at the neck capsule it penetrates most.
+class SkinPairs:
+    """Keeps each face sphere's contact pair pointed at the neck capsule it penetrates most.
 
     The skin is a union of overlapping capsules. MuJoCo's automatic collisions would report a
     sphere near a joint once per capsule it is in -- on the 8-capsule necks nearly always
     twice -- and press it up to 1.8x as hard as :class:`ContactConfig` says. The union's
     surface at a point is that of the capsule reaching farthest out, so one contact with that
-    capsule is the union's own contact. Uses the geom positions of the last ``mj_forward`` /
-    ``mj_step``; returns the chosen capsule index per face sphere. (``SimRobot`` calls the
-    compiled :func:`_deepest_capsules` directly, every 10 ms.)
+    capsule is the union's own contact. ``update`` (compiled, ~4 us) uses the geom positions of
+    the last ``mj_forward`` / ``mj_step``; :class:`~ultrahit.robot.sim.SimRobot` calls it every
+    10 ms. A single-capsule neck never needs it (``needed`` is False).
     """
-    best = np.zeros(len(scene.face_pairs), dtype=np.int64)
-    _deepest_capsules(data.geom_xpos, scene.face_pair_geoms, np.ascontiguousarray(T_world_patient, dtype=float),
-                      scene.neck_segments, scene.neck_radii, scene.neck_geoms, scene.face_pairs,
-                      scene.model.pair_geom2, best)
-    return best
+
+    def __init__(self, scene: Scene, data: mujoco.MjData, T_world_patient: np.ndarray) -> None:
+        self.needed = len(scene.neck_radii) > 1
+        # Views into MjModel/MjData and arrays made once: update() runs in the 1 kHz loop.
+        self._args = [data.geom_xpos, scene.face_pair_geoms, np.eye(4), scene.neck_segments, scene.neck_radii,
+                      scene.neck_geoms, scene.face_pairs, scene.model.pair_geom2,
+                      np.zeros(len(scene.face_pairs), dtype=np.int64)]
+        self.set_patient_pose(T_world_patient)
+
+    def set_patient_pose(self, T_world_patient: np.ndarray) -> None:
+        """Where the patient (and so the neck capsules) is now (4x4 world)."""
+        self._args[2] = np.ascontiguousarray(T_world_patient, dtype=float)
+
+    def update(self) -> None:
+        """Re-point every face sphere's pair at its deepest capsule."""
+        _deepest_capsules(*self._args)
+
+    @property
+    def capsule_of_sphere(self) -> np.ndarray:
+        """Index of the neck capsule each face sphere touches (after the last ``update``)."""
+        return self._args[-1].copy()
 
 
 @njit(cache=True, nogil=True)
@@ -387,7 +403,7 @@ def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | 
         sg.solref = solref
         sg.solimp = solimp
     # One explicit pair per face sphere; SimRobot points it at the neck capsule the sphere
-    # penetrates most (assign_face_pairs), so the skin is the capsules' union, felt once.
+    # penetrates most (SkinPairs), so the skin is the capsules' union, felt once.
     mu = cfg.contact.friction
     for name in face_names:
         spec.add_pair(name=f"{name}_skin", geomname1=name, geomname2="neck_0", condim=3,

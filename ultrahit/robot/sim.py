@@ -27,11 +27,11 @@ from ultrahit.robot.arm import PANDA_READY_Q
 from ultrahit.robot.actions import Action, ActionConfig, apply_action, get_action
 from ultrahit.robot.controller import CartesianImpedanceController, ImpedanceConfig
 from ultrahit.robot.kinematics import IKConfig, PandaModel
-from ultrahit.robot.scene import Capsule, SceneConfig, _deepest_capsules, assign_face_pairs, build_scene, validate_pose
+from ultrahit.robot.scene import Capsule, SceneConfig, SkinPairs, build_scene, validate_pose
 
 _SENSOR_OFF = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 #: Control ticks between re-assignments of the face spheres' skin capsules (see
-#: ``assign_face_pairs``): 10 ms, in which the probe moves some 50 um at most.
+#: :class:`SkinPairs`): 10 ms, in which the probe moves some 50 um at most.
 PAIR_UPDATE_TICKS = 10
 
 
@@ -148,12 +148,8 @@ class SimRobot:
         # The F/T sensor is read a few times a second, not every tick; its acceleration-stage
         # pass (mj_rnePostConstraint) costs ~3 us a step, so ``ft_reading`` runs it on demand.
         self.model.opt.disableflags |= _SENSOR_OFF
+        self._skin = SkinPairs(sc, self.data, self._T_wp)
         self._since_pairs = PAIR_UPDATE_TICKS  # re-assign before the first step
-        # Arguments of the compiled pair assignment, made once (views into MjModel/MjData).
-        self._pair_args = [self.data.geom_xpos, sc.face_pair_geoms, self._T_wp, sc.neck_segments,
-                           sc.neck_radii, sc.neck_geoms, sc.face_pairs, self.model.pair_geom2,
-                           np.zeros(len(sc.face_pairs), dtype=np.int64)]
-        self._multi_capsule = len(sc.neck_radii) > 1
 
     # ---- state access -------------------------------------------------------------------
     @property
@@ -290,7 +286,7 @@ class SimRobot:
         mujoco.mju_mat2Quat(q, np.ascontiguousarray(T[:3, :3]).ravel())
         self.data.mocap_quat[i] = q
         self._T_wp = T.copy()
-        self._pair_args[2] = self._T_wp
+        self._skin.set_patient_pose(self._T_wp)
 
     def reset(self, T_world_probe: np.ndarray, q_seed: np.ndarray | None = None) -> CommandReport:
         """Start over with the probe at ``T_world_probe`` (4x4 world), at rest.
@@ -323,7 +319,7 @@ class SimRobot:
         self.set_patient_pose(self._T_wp)
         self._qpos[:] = q
         mujoco.mj_forward(self.model, self.data)
-        assign_face_pairs(self.scene, self.data, self._T_wp)  # for this pose, then contacts again
+        self._skin.update()  # for this pose, then contacts again
         self._since_pairs = 0
         mujoco.mj_forward(self.model, self.data)
 
@@ -342,11 +338,11 @@ class SimRobot:
         m, d, ctrl = self.model, self.data, self._ctrl
         compute, qpos, qvel, mj_step = self.controller.compute, self._qpos, self._qvel, mujoco.mj_step
         # A single-capsule neck needs no re-assignment: its pairs never change.
-        every = PAIR_UPDATE_TICKS if self._multi_capsule else 1 << 62
-        since, pair_args = self._since_pairs, self._pair_args
+        every = PAIR_UPDATE_TICKS if self._skin.needed else 1 << 62
+        since, update_pairs = self._since_pairs, self._skin.update
         for _ in range(int(n_ticks)):
             if since >= every:
-                _deepest_capsules(*pair_args)
+                update_pairs()
                 since = 0
             compute(qpos, qvel, ctrl)
             mj_step(m, d)
