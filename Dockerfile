@@ -25,10 +25,11 @@ COPY ultrahit ultrahit
 COPY server server
 COPY web_static web_static
 COPY docs docs
-# The 1 kHz impedance law is compiled by numba on first use (~6 s); compile it into the image.
+# The 1 kHz loop's kernels are compiled by numba on first use (~6 s); one smoke-test scan at
+# build time compiles them into the image's cache.
 ENV NUMBA_CACHE_DIR=/app/.numba_cache
 RUN pip install -e . --no-deps \
-    && python -c "import numpy as np; from ultrahit.robot import PandaModel, CartesianImpedanceController as C; C(PandaModel()).compute(np.zeros(7), np.zeros(7))" \
+    && ultrahit scan --policy rule-based --subject standard --out /tmp/smoke_scan.png && rm /tmp/smoke_scan.png \
     && useradd --create-home --uid 1000 ultrahit \
     && mkdir -p /data/datasets /data/checkpoints \
     && chown -R ultrahit:ultrahit /data /app/.numba_cache
