@@ -488,3 +488,25 @@ def test_rotational_spring_beyond_174_degrees_turns_the_short_way() -> None:
     m = ctl.wrench[3:]
     # spring torque K_r sin(89 deg) about the axis that turns the probe toward T_d
     np.testing.assert_allclose(m, 50.0 * math.sin(math.radians(89.0)) * np.array(axis), atol=1e-9)
+
+
+def test_arm_links_keep_clear_of_the_patient_during_a_scan() -> None:
+    # Only the probe collides (by design); that is honest only while the arm never reaches
+    # into the patient or the bed. Checked on every decision of an expert scan.
+    from ultrahit.anatomy import Subject
+    from ultrahit.env import ScanEnv
+    from ultrahit.evaluation import run_scan
+    from ultrahit.policies import make_policy
+
+    env = ScanEnv()
+    clearance: list[float] = []
+
+    def check(obs: dict, info: dict, dec: object) -> None:
+        m, d = env.robot.model, env.robot.data
+        links = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
+        others = sorted(env.robot.scene.patient_geoms) + [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "bed")]
+        clearance.append(min(mujoco.mj_geomDistance(m, d, a, b, 0.5, None) for a in links for b in others))
+
+    res = run_scan(env, make_policy("expert"), Subject.standard(), "poor", None, seed=2, on_step=check)
+    assert res.steps > 20 and len(clearance) == res.steps + 2  # every decision, stops included
+    assert min(clearance) > 0.02  # 2 cm (the base stands 5 cm from the bed)
