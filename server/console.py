@@ -312,7 +312,7 @@ class ConsoleService:
                                     notes)
             try:
                 return self.loop.call("start_scan", run=run, spec=spec, prepared=prepared, policy=pol,
-                                      context_extra={})
+                                      context_extra={"scoring": self.env_config.scoring})
             except Exception:
                 if record:
                     self.recorder.discard()

@@ -82,10 +82,11 @@ class Expert:
         self._pending: list[str] = []
         self._stage = 1
         self._stage_steps = 0
-        from .env.scoring import ica_target_view, score_view
-        self._t2 = ica_target_view(self.anat)
+        from .env.scoring import ViewScoring, ica_target_view, score_view
+        self._scoring = context.get("scoring") or ViewScoring()  # the environment's thresholds
+        self._t2 = ica_target_view(self.anat, self._scoring)
         # Stop on a view nearly as good as the best reachable one (never below success).
-        best = score_view(self.anat, self._t2).stage2
+        best = score_view(self.anat, self._t2, self._scoring).stage2
         self._stop2 = max(0.62, min(self.config.stage2_stop, best - 0.05))
 
     # --- helpers -------------------------------------------------------------------------
@@ -125,7 +126,7 @@ class Expert:
                 continue
             Tm = T.copy()
             Tm[:3, 3] += sign * MM * T[:3, 2]  # the beam axis points into the patient
-            if score_view(self.anat, Tm).stage2 > score + 0.05:
+            if score_view(self.anat, Tm, self._scoring).stage2 > score + 0.05:
                 return action
         return None
 

@@ -128,7 +128,8 @@ def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good"
     obs, info = env.reset(subject, start=start, motion=motion, seed=seed)
     if on_reset is not None:
         on_reset(obs, info)
-    policy.reset({"subject_id": subject.subject_id, "start": start, "seed": seed, "anatomy": env.anatomy})
+    policy.reset({"subject_id": subject.subject_id, "start": start, "seed": seed, "anatomy": env.anatomy,
+                  "scoring": env.config.scoring})
     tally = ScanTally()
     while True:
         dec = policy.act(obs, info if policy.privileged else None)

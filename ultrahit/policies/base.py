@@ -25,7 +25,11 @@ class Decision:
 
 @runtime_checkable
 class Policy(Protocol):
-    """``reset`` once per scan, then ``act`` once per decision step."""
+    """``reset`` once per scan, then ``act`` once per decision step.
+
+    ``context`` at reset: ``subject_id``, ``start``, ``seed``; in simulation also the privileged
+    ``anatomy`` and the environment's ``scoring`` (:class:`~ultrahit.env.ViewScoring`).
+    """
 
     name: str
     privileged: bool  # True if it reads the simulator's ground truth (info)

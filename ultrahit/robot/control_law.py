@@ -116,9 +116,12 @@ def _rotation_vector_part(M: np.ndarray) -> tuple[float, float, float]:
 def _nullspace_torque(J: np.ndarray, tau0: np.ndarray, out: np.ndarray) -> None:
     """``out += (I - J^+ J) tau0`` (= franka_ros' ``I - J^T J^{+T}``, J^+ the pseudo-inverse).
 
-    At full rank ``J^+ J = J^T (J J^T)^-1 J``, one 6x6 Cholesky solve; near a singularity of J
-    (a pivot below 1e-10 of the largest diagonal entry) the SVD, where ``I - J^+ J`` is the
-    sum of ``n n^T`` over the right singular vectors of the zero singular values.
+    Well conditioned, ``J^+ J = J^T (J J^T)^-1 J``: one 6x6 Cholesky solve (~1 us). Forming
+    ``J J^T`` squares J's condition number, so once a pivot falls below 1e-4 of the largest
+    diagonal entry (cond(J) of the order of 100; in the scan workspace it is ~12) the SVD takes
+    over (~14 us), where ``I - J^+ J`` is the sum of ``n n^T`` over the right singular vectors
+    of the zero singular values (below 1e-10 of the largest): the projection stays accurate to
+    ~1e-10 up to the singularity.
     """
     A = np.empty((6, 6))
     y = np.empty(6)
@@ -141,7 +144,7 @@ def _nullspace_torque(J: np.ndarray, tau0: np.ndarray, out: np.ndarray) -> None:
             s = A[j, j]
             for k in range(j):
                 s -= A[j, k] * A[j, k]
-            if s <= 1e-10 * big:
+            if s <= 1e-4 * big:
                 ok = False
                 break
             d = math.sqrt(s)

@@ -214,7 +214,8 @@ class SimRobot:
         """
         sc, m, d = self.scene, self.model, self.data
         # The sensor pass uses the forces and kinematics MuJoCo kept from the start of the last
-        # step, so this is the instant ``contact_force`` and ``probe_pose`` describe.
+        # step -- the instant ``contact_force`` and ``probe_pose`` describe -- with the joint
+        # velocity after it (qacc dt later), a difference of ~2e-5 N even at 0.4 rad/s.
         m.opt.disableflags &= ~_SENSOR_OFF
         try:
             mujoco.mj_sensorAcc(m, d)
