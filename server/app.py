@@ -68,6 +68,7 @@ class ConsoleServer:
                 from .viser_console import ViserConsole
                 self.viser = ViserConsole(self.service, self.config.host, self.config.viser_port,
                                           detail=self.config.viser_detail)
+                self.service.viser_port = self.viser.port
         except OSError as e:  # e.g. the port is taken
             self.service.stop()
             raise RuntimeError(f"the viser console could not start on {self.config.host}:"

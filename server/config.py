@@ -57,6 +57,10 @@ class ConsoleConfig:
         plot_window_s: length of the force/torque plots (10).
         estop_stiffness_scale: impedance scale while the emergency stop is latched (0.3).
         max_trial_scans: largest scripted-trial batch accepted (2000).
+        max_body_bytes: largest request body accepted (64 KiB; a bigger one is a 413
+            before it is parsed; the emergency stop is never refused, its body is cut).
+        allowed_origins: web origins (``"https://lab.example:8443"``) whose pages may open the
+            console's WebSockets besides its own and the viser console's (none).
     """
 
     host: str = "127.0.0.1"
@@ -81,6 +85,8 @@ class ConsoleConfig:
     plot_window_s: float = 10.0
     estop_stiffness_scale: float = 0.3
     max_trial_scans: int = 2000
+    max_body_bytes: int = 65536
+    allowed_origins: tuple[str, ...] = ()
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -97,6 +103,12 @@ class ConsoleConfig:
             raise ValueError(f"ConsoleConfig.estop_stiffness_scale must be in [0, 1], got {self.estop_stiffness_scale}")
         if self.token is not None and len(self.token) < 8:
             raise ValueError("ConsoleConfig.token must be at least 8 characters (or unset to generate one)")
+        if not isinstance(self.max_body_bytes, int) or self.max_body_bytes < 1024:
+            raise ValueError(f"ConsoleConfig.max_body_bytes must be an integer >= 1024, got {self.max_body_bytes!r}")
+        if isinstance(self.allowed_origins, str) or not all(
+                isinstance(o, str) and o.startswith(("http://", "https://")) for o in self.allowed_origins):
+            raise ValueError("ConsoleConfig.allowed_origins must be a tuple of origins like 'https://host:port', "
+                             f"got {self.allowed_origins!r}")
         if not isinstance(self.max_trial_scans, int) or self.max_trial_scans < 1:
             raise ValueError(f"ConsoleConfig.max_trial_scans must be a positive integer, got {self.max_trial_scans!r}")
 

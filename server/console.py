@@ -1,7 +1,6 @@
 """The console's services behind one object, shared by the REST API and the viser console.
 
-Subjects named over the network resolve through :class:`SubjectCatalog` (standard subjects,
-population ids and split lists); unlike the CLI's resolver, never a file path.
+Subjects named over the network resolve through :class:`~server.subjects.SubjectCatalog`.
 
 :class:`ConsoleService` checks who is asking (token, control lease), validates values, does
 the slow preparation of a new episode on the caller's thread, and hands everything that
@@ -12,16 +11,13 @@ from __future__ import annotations
 
 import itertools
 import json
-import re
 import logging
 import sys
 import threading
 import time
-from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any
 
-from ultrahit.anatomy import SPLITS, Population, Subject
+from ultrahit.anatomy import Population
 from ultrahit.env import EnvConfig
 from ultrahit.policies import available_policies, make_policy
 from ultrahit.robot.actions import get_action
@@ -33,72 +29,10 @@ from .errors import Conflict, ConsoleError, InvalidRequest, NotFound
 from .recorder import RecorderService
 from .scan_run import ScanRun
 from .sim_loop import MODES, SimulationLoop
+from .subjects import STANDARD_IDS, SubjectCatalog, public_subject_id  # noqa: F401  (re-exported)
 from .trial_jobs import TrialManager, TrialSpec
 
 log = logging.getLogger(__name__)
-
-STANDARD_IDS = ("standard", "standard-F", "standard-M")
-_ID_RE = re.compile(r"^S\d{4}$")
-_SEED_RE = re.compile(r"^seed:(\d{1,9})$")
-
-
-@dataclass(frozen=True)
-class SubjectCatalog:
-    """Resolves subject ids of one population."""
-
-    population: Population
-
-    def describe_ids(self) -> str:
-        return (f"'standard', 'standard-F', 'standard-M', a population id S0000..S{self.population.size - 1:04d} "
-                f"or 'seed:N'")
-
-    def resolve(self, spec: str) -> Subject:
-        """The subject for an id; InvalidRequest with the valid forms otherwise."""
-        if not isinstance(spec, str) or not spec.strip():
-            raise InvalidRequest(f"subject must be one of {self.describe_ids()}")
-        spec = spec.strip()
-        if spec in STANDARD_IDS:
-            return Subject.standard() if spec == "standard" else Subject.standard(spec[-1])
-        m = _SEED_RE.match(spec)
-        if m:
-            return Subject.sample(int(m.group(1)))
-        if _ID_RE.match(spec):
-            try:
-                return self.population.subject(spec)
-            except ValueError as e:
-                raise InvalidRequest(str(e)) from None
-        raise InvalidRequest(f"unknown subject {spec!r}: use {self.describe_ids()}")
-
-    def validate(self, spec: str) -> str:
-        """Check an id without building the subject; returns it stripped."""
-        self.resolve(spec)
-        return spec.strip()
-
-    def split_of(self, spec: str) -> str:
-        """Dataset split of a subject: its population split, 'train' for the others."""
-        spec = spec.strip()
-        if _ID_RE.match(spec):
-            return self.population.split_of(spec)
-        return "train"
-
-    def splits(self) -> dict[str, list[str]]:
-        return _splits(self.population)
-
-    def split(self, name: str) -> list[str]:
-        if name not in SPLITS:
-            raise InvalidRequest(f"unknown split {name!r}; choose one of {list(SPLITS)}")
-        return self.splits()[name]
-
-    def listing(self) -> dict:
-        return {"population": {"seed": self.population.seed, "size": self.population.size},
-                "standard": list(STANDARD_IDS), "splits": self.splits(),
-                "forms": self.describe_ids()}
-
-
-@lru_cache(maxsize=4)
-def _splits(population: Population) -> dict[str, list[str]]:
-    return population.splits()
-
 
 START_CONDITIONS = ("good", "poor", "here")
 MOTIONS = ("still", "moderate")
@@ -120,6 +54,8 @@ class ConsoleService:
         self._prep_lock = threading.Lock()
         self._scan_ids = itertools.count(1)
         self.started_at = time.time()
+        #: The viser console's port once it listens (its pages may open the API's WebSockets).
+        self.viser_port: int | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -148,9 +84,11 @@ class ConsoleService:
         self.check_token(token)
         return self.leases.check(lease_id)
 
-    def acquire_control(self, token: str | None, client: str, force: bool = False) -> dict[str, Any]:
+    def acquire_control(self, token: str | None, client: str, force: bool = False,
+                        lease_id: str | None = None) -> dict[str, Any]:
+        """Take the control lease; ``lease_id`` (the caller's current lease, if any) renews it."""
         self.check_token(token)
-        lease = self.leases.acquire(client, force=force)
+        lease = self.leases.acquire(client, force=force, lease_id=lease_id)
         return {"lease_id": lease.lease_id, "holder": lease.holder, "timeout_s": self.leases.timeout_s,
                 "watchdog_s": self.config.teleop_watchdog_s}
 
@@ -184,8 +122,9 @@ class ConsoleService:
         if start == "here":
             cur = self.loop.call("probe_pose")
             if cur["subject"].fingerprint() != subj.fingerprint():
-                raise InvalidRequest(f"start 'here' continues the current subject ({cur['subject'].subject_id}); "
-                                     f"choose 'good' or 'poor' for {subj.subject_id}")
+                raise InvalidRequest(f"start 'here' continues the current subject "
+                                     f"({public_subject_id(cur['subject'].subject_id)}); "
+                                     f"choose 'good' or 'poor' for {public_subject_id(subj.subject_id)}")
             start_arg = cur["T_patient_probe"]
         return EpisodeSpec(subj, start_arg, None if motion == "still" else motion, int(seed))
 
@@ -261,7 +200,7 @@ class ConsoleService:
             except Exception:
                 self.recorder.discard()
                 raise
-            return {"episode_index": ep, "subject_id": spec.subject.subject_id, "start": spec.start_label,
+            return {"episode_index": ep, "subject_id": public_subject_id(spec.subject.subject_id), "start": spec.start_label,
                     "split": split, "operator": operator.strip()}
         finally:
             self._prep_lock.release()

@@ -5,7 +5,7 @@
   can see the console must be able to stop the robot.
 - The **lease** makes one client the controller at a time. A client acquires it with the token
   and sends its id (REST: ``X-Lease``) with each motion command; every such request and every
-  heartbeat renews it. It lapses after ``timeout_s`` of silence, and an operator may take it
+  heartbeat renews it. The lease is the client instance's, not its name's: only the id renews it. It lapses after ``timeout_s`` of silence, and an operator may take it
   over deliberately (``force``), e.g. from a crashed script.
 - The **teleop watchdog** asks :meth:`ControlLeases.silent_for`: how long the holder has been
   silent, counting a request still being served (a blocking ``wait`` call) as not silent.
@@ -65,17 +65,22 @@ class ControlLeases:
             return None
         return lease
 
-    def acquire(self, holder: str, force: bool = False) -> Lease:
-        """Become the controller. Conflict if another holder's lease is live and not forced;
-        the same holder re-acquiring gets its lease renewed (same id)."""
+    def acquire(self, holder: str, force: bool = False, lease_id: str | None = None) -> Lease:
+        """Become the controller. Conflict if a live lease exists and is not forced.
+
+        The lease belongs to a client *instance*, not to a name: re-acquiring renews the
+        lease (same id) only for the client that shows its id (``lease_id``); a second tab
+        with the same operator name is another client and needs ``force``."""
         holder = (holder or "").strip()[:64]
         if not holder:
             raise Conflict("say who you are: a non-empty client name is needed to take control")
         with self._lock:
             now = self._clock()
             cur = self._valid(now)
-            if cur is not None and cur.holder == holder:
+            if cur is not None and isinstance(lease_id, str) and lease_id and hmac.compare_digest(
+                    cur.lease_id.encode(), lease_id.strip().encode()):
                 cur.last_seen = now
+                cur.holder = holder
                 return cur
             if cur is not None and not force:
                 raise Conflict(f"'{cur.holder}' has control (silent for {now - cur.last_seen:.1f} s, lapses after "
@@ -85,7 +90,7 @@ class ControlLeases:
 
     def check(self, lease_id: str | None) -> Lease:
         """The live lease if ``lease_id`` is it (renewing it); else LeaseRequired/Conflict."""
-        if not lease_id:
+        if not isinstance(lease_id, str) or not lease_id.strip():
             raise LeaseRequired("motion commands need the control lease: POST /api/control/acquire, then send "
                                 "its id as the 'X-Lease' header")
         with self._lock:
@@ -104,7 +109,7 @@ class ControlLeases:
 
     def release(self, lease_id: str | None) -> None:
         with self._lock:
-            if self._lease is not None and lease_id and hmac.compare_digest(
+            if self._lease is not None and isinstance(lease_id, str) and lease_id and hmac.compare_digest(
                     self._lease.lease_id.encode(), lease_id.strip().encode()):
                 self._lease = None
 

@@ -27,6 +27,7 @@ from ultrahit.env.recording import EpisodeRecorder
 from ultrahit.policies.base import Decision
 
 from .errors import Conflict, ConsoleError, InvalidRequest
+from .subjects import public_subject_id
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,18 @@ class RecorderService:
         self._list_cache: tuple[tuple, list[dict]] | None = None
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
+        self.recover()
+
+    def recover(self) -> None:
+        """Open an existing dataset now, so that an episode a crash left in the journal is
+        saved (``recovered``, as a failure) and listed at once -- not only when the next
+        recording starts. A dataset another writer holds is left alone (logged)."""
+        if not (self.root / INFO_PATH).exists():
+            return
+        try:
+            self._call("open")
+        except ConsoleError as e:
+            log.warning("recorder: %s is not opened at start: %s", self.root, e.message)
 
     # --- called from any thread ----------------------------------------------------------
     def state(self) -> dict[str, Any]:
@@ -154,7 +167,7 @@ class RecorderService:
     def _run(self) -> None:
         handlers: dict[str, Callable[..., Any]] = {"start": self._start, "frame": self._frame, "save": self._save,
                                                    "discard": self._discard, "interrupt": self._interrupt,
-                                                   "close": self._close}
+                                                   "close": self._close, "open": self._open_writer}
         while True:
             kind, payload, reply = self._q.get()
             if kind == "quit":
@@ -206,7 +219,7 @@ class RecorderService:
                              notes=notes)
         self._last_ts = -1.0
         with self._lock:
-            self._state = RecordingState(active=True, episode_index=ep, subject_id=subject.subject_id,
+            self._state = RecordingState(active=True, episode_index=ep, subject_id=public_subject_id(subject.subject_id),
                                          start_condition=start_condition, operator=operator, notes=notes,
                                          split=split, started_at=time.monotonic(),
                                          last_saved=self._state.last_saved)

@@ -23,6 +23,8 @@ from ultrahit.evaluation import ScanTally
 from ultrahit.policies import Decision, Policy
 from ultrahit.robot.backend import EpisodeSpec
 
+from .subjects import public_subject_id
+
 log = logging.getLogger(__name__)
 
 
@@ -63,7 +65,8 @@ class ScanRun:
 
     def public(self) -> dict[str, Any]:
         return {
-            "scan_id": self.scan_id, "policy": self.policy_name, "subject_id": self.spec.subject.subject_id,
+            "scan_id": self.scan_id, "policy": self.policy_name,
+            "subject_id": public_subject_id(self.spec.subject.subject_id),
             "start": self.spec.start_label, "motion": self.spec.motion or "still", "seed": self.spec.seed,
             "record": self.record, "state": self.state, "decisions": self.decisions,
             "corrections": self.corrections, "last_gate": self.last_gate, "last_note": self.last_note,

@@ -29,8 +29,9 @@ from .config import ConsoleConfig
 from .control import ControlLeases
 from .errors import Conflict, ConsoleError, InvalidRequest, Unavailable
 from .recorder import RecorderService
+from .subjects import public_subject_id
 from .scan_run import PolicyWorker, ScanRun, build_result
-from .telemetry import RateMeter, RealTimeFactor, SignalHistory, build_snapshot
+from .telemetry import RateMeter, RealTimeFactor, SignalHistory, build_snapshot, total_force
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,7 @@ class SimulationLoop:
         self.message = "starting"
         self.dropped_ticks = 0
         self._frame: tuple[int, np.ndarray | None] = (0, None)
+        self._frame_labels: np.ndarray | None = None
         self.snapshot: dict[str, Any] = {"seq": 0, "message": "starting"}
         self._handlers: dict[str, Callable[..., Any]] = {
             "adopt": self._cmd_adopt, "set_mode": self._cmd_set_mode, "teleop": self._cmd_teleop,
@@ -122,19 +124,36 @@ class SimulationLoop:
         self._queue.put(_Command(kind, args, wait=False))
         self._wake.set()
 
-    def emergency_stop(self, source: str, timeout: float = 1.0) -> dict[str, Any]:
-        """Latch the emergency stop; returns once the hold is applied (with its latency)."""
-        req = {"source": str(source)[:80], "t": time.perf_counter(), "tick": self.ticks, "done": threading.Event()}
+    def request_estop(self, source: Any) -> dict[str, Any]:
+        """Latch the emergency stop without waiting: returns the request, whose ``done`` event
+        is set (and ``ack`` filled in) once the hold is applied. Never blocks, never refuses:
+        any ``source`` is turned into a short string (the asyncio API waits on it without
+        taking a worker thread)."""
+        try:
+            src = source if isinstance(source, str) else ("api" if source is None else repr(source))
+        except Exception:  # a repr that fails must not stop the stop
+            src = "api"
+        req = {"source": src[:80] or "api", "t": time.perf_counter(), "tick": self.ticks,
+               "done": threading.Event()}
         req["due"] = self._due(req["t"])
         self._estop_requests.append(req)
         self._estop_flag.set()
         self._wake.set()
+        return req
+
+    def emergency_stop(self, source: Any, timeout: float = 1.0) -> dict[str, Any]:
+        """Latch the emergency stop; returns once the hold is applied (with its latency)."""
+        req = self.request_estop(source)
         if not req["done"].wait(timeout):
             raise Unavailable("the emergency stop was not acknowledged within 1 s: switch the robot off")
         return req["ack"]
 
     def display_frame(self) -> tuple[int, np.ndarray | None]:
         return self._frame
+
+    def display_labels(self) -> np.ndarray | None:
+        """Tissue labels of the latest display frame (simulation only; may be one frame off)."""
+        return self._frame_labels
 
     def _due(self, t: float) -> int:
         return int((t - self._t0) / self.dt) if self._t0 else 0
@@ -209,7 +228,12 @@ class SimulationLoop:
 
     def _render(self) -> None:
         try:
-            img = self.backend.render_display()
+            env = self.backend.env
+            # The frame's per-pixel tissue labels place the optional vessel labels of the
+            # display (simulation only); a backend without them renders the image alone.
+            frame = env.render_live() if env is not None and hasattr(env, "render_live") else None
+            img = frame.image if frame is not None else self.backend.render_display()
+            self._frame_labels = getattr(frame, "labels", None)
         except Exception as e:  # a renderer problem must not stop the control loop
             log.exception("display render failed")
             self.message = f"display render failed: {e}"
@@ -222,7 +246,7 @@ class SimulationLoop:
         if b.ready:
             obs = b.get_observation()
             # The plots run on simulation time (the scan clock stands still between decisions).
-            self.history.append(done * self.dt, obs["contact_force_n"], obs["force_torque"])
+            self.history.append(done * self.dt, obs["contact_force_n"], obs["force_torque"], total_force(obs))
         else:
             obs = None
         self.snapshot = build_snapshot(self, obs, sim_time=done * self.dt, rtf=self._rtf.value())
@@ -257,6 +281,8 @@ class SimulationLoop:
                         "late_ticks": max(0, tick_hold - r["due"])}
             if i == 0 and not was_latched:
                 self.estop.update(latency_ms=r["ack"]["latency_ms"], late_ticks=r["ack"]["late_ticks"])
+        for r in reqs:  # the latched state itself, as of this ack (never a stale snapshot)
+            r["ack"]["estop"] = dict(self.estop)
             r["done"].set()
 
     def _refuse_if_estopped(self) -> None:
@@ -354,14 +380,18 @@ class SimulationLoop:
         self.backend.adopt(spec, prepared)
         self.queued, self.watchdog_hold, self.last_result, self.last_action = None, None, None, None
         self.history.clear()
-        self.message = f"episode ready: {spec.subject.subject_id}, {spec.start_label} start"
-        return {"subject_id": spec.subject.subject_id, "start": spec.start_label}
+        sid = public_subject_id(spec.subject.subject_id)
+        self.message = f"episode ready: {sid}, {spec.start_label} start"
+        return {"subject_id": sid, "start": spec.start_label}
 
     def _cmd_set_mode(self, mode: str) -> dict[str, Any]:
         if mode not in MODES:
             raise InvalidRequest(f"unknown mode {mode!r}; choose one of {list(MODES)}")
         if mode == self.mode:
             return {"mode": mode}
+        if self.estop["latched"]:
+            raise Conflict("emergency stop is latched: the mode cannot change until it is reset "
+                           "(POST /api/estop/reset)")
         if self.scan is not None and self.scan.state == "running":
             raise Conflict("an autonomous scan is running: abort it before changing mode")
         if self.backend.executing:
@@ -403,7 +433,7 @@ class SimulationLoop:
         self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post)
         self.scans[run.scan_id] = run.public()
         self._ask_policy()
-        self.message = f"scan {run.scan_id} running: {run.policy_name} on {spec.subject.subject_id}"
+        self.message = f"scan {run.scan_id} running: {run.policy_name} on {public_subject_id(spec.subject.subject_id)}"
         return run.public()
 
     def _cmd_abort_scan(self) -> dict[str, Any]:

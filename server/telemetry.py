@@ -13,18 +13,50 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import TYPE_CHECKING, Any
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 from ultrahit.env.scan_env import pose_to_vec
 from ultrahit.policies.rule_based import ROUTINE
 
-if TYPE_CHECKING:
-    from .sim_loop import SimulationLoop
+from .subjects import public_subject_id
 
-#: Columns of the force/torque history: contact normal force, then the F/T wrench.
-HISTORY_COLUMNS = ("contact_n", "fx", "fy", "fz", "tx", "ty", "tz")
+#: Columns of the force/torque history: contact normal force, then the F/T wrench, then the
+#: total contact force (the norm of all contact forces; see :func:`total_force`).
+HISTORY_COLUMNS = ("contact_n", "fx", "fy", "fz", "tx", "ty", "tz", "total_n")
+
+
+def total_force(obs: dict[str, Any]) -> float:
+    """Total contact force (N) of an observation: ``obs["total_force_n"]`` where the robot
+    reports it, else the norm of the F/T sensor's force ``force_torque[:3]`` (the same
+    quantity measured at the wrist), so the real value takes over as soon as it is there."""
+    v = obs.get("total_force_n")
+    if v is not None:
+        return float(v)
+    return float(np.linalg.norm(np.asarray(obs["force_torque"], dtype=float)[:3]))
+
+
+class SnapshotSource(Protocol):
+    """What :func:`build_snapshot` reads (the simulation loop). A protocol, so that this
+    module does not import :mod:`server.sim_loop`, which imports it."""
+
+    backend: Any
+    snapshot: dict[str, Any]
+    ticks: int
+    dropped_ticks: int
+    mode: str
+    estop: dict[str, Any]
+    message: str
+    display_rate: "RateMeter"
+    leases: Any
+    recorder: Any
+    watchdog_hold: str | None
+    scan: Any
+    last_result: dict[str, Any] | None
+    last_action: str | None
+    queued: str | None
+    display_frame: Callable[[], tuple[int, Any]]
 
 
 class SignalHistory:
@@ -39,12 +71,14 @@ class SignalHistory:
         self._n = 0  # samples ever appended
         self._lock = threading.Lock()
 
-    def append(self, t: float, contact_n: float, wrench: np.ndarray) -> None:
+    def append(self, t: float, contact_n: float, wrench: np.ndarray, total_n: float | None = None) -> None:
+        """One sample; ``total_n`` defaults to the norm of the wrench's force."""
         with self._lock:
             i = self._n % self.capacity
             self._t[i] = t
             self._v[i, 0] = contact_n
-            self._v[i, 1:] = wrench
+            self._v[i, 1:7] = wrench
+            self._v[i, 7] = float(np.linalg.norm(wrench[:3])) if total_n is None else total_n
             self._n += 1
 
     def clear(self) -> None:
@@ -113,7 +147,7 @@ def _r(v: Any, nd: int = 5) -> Any:
     return round(float(v), nd)
 
 
-def build_snapshot(loop: "SimulationLoop", obs: dict[str, Any] | None, sim_time: float, rtf: float) -> dict[str, Any]:
+def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: float, rtf: float) -> dict[str, Any]:
     """The current state; called on the simulation thread only."""
     b = loop.backend
     prev = loop.snapshot.get("seq", 0)
@@ -160,13 +194,14 @@ def build_snapshot(loop: "SimulationLoop", obs: dict[str, Any] | None, sim_time:
         "commanded": _r(pose_to_vec(poses["target"])),  # the impedance equilibrium target
         "force_torque": _r(obs["force_torque"], 4),
         "contact_force_n": _r(obs["contact_force_n"], 3),
+        "total_force_n": _r(total_force(obs), 3),
         "q": _r(obs["q"]),
         "stiffness_scale": _r(b.stiffness_scale(), 3),
         "safe_force_n": float(imp.safe_force_n),
         "workspace_clipped": bool(info.get("workspace_clipped", False)),
     }
     snap["episode"] = {
-        "state": ep_state, "subject_id": b.spec.subject.subject_id, "start": b.spec.start_label,
+        "state": ep_state, "subject_id": public_subject_id(b.spec.subject.subject_id), "start": b.spec.start_label,
         "motion": b.spec.motion or "still", "seed": int(b.spec.seed), "stage": stage,
         "steps": int(env.steps), "scan_time_s": round(b.scan_clock_s(), 2),
         "done": bool(b.episode_done), "reason": env.abort_reason or info.get("reason"),

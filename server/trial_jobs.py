@@ -14,16 +14,14 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.evaluation.trials import run_scan, summarize
 from ultrahit.policies import make_policy
 
 from .errors import Conflict, InvalidRequest, NotFound
-
-if TYPE_CHECKING:
-    from .console import SubjectCatalog
+from .subjects import SubjectCatalog
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +76,7 @@ class TrialJob:
 class TrialManager:
     """Queue and worker of scripted-trial batches (thread-safe)."""
 
-    def __init__(self, catalog: "SubjectCatalog", env_config: EnvConfig | None = None, keep: int = 50,
+    def __init__(self, catalog: SubjectCatalog, env_config: EnvConfig | None = None, keep: int = 50,
                  max_scans: int = 2000):
         self.catalog = catalog
         self.env_config = env_config or EnvConfig()

@@ -62,8 +62,9 @@ class Api:
         return self.http.put(path, json=json, headers=self.headers() if auth else {})
 
     def acquire(self, force: bool = False) -> str:
+        """Take control (renewing this client's own lease if it has one)."""
         r = self.http.post("/api/control/acquire", json={"client": self.name, "force": force},
-                           headers=self.headers(lease=False))
+                           headers=self.headers())
         assert r.status_code == 200, r.text
         self.lease = r.json()["lease_id"]
         return self.lease

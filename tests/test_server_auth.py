@@ -88,9 +88,11 @@ def test_lease_unit_behaviour():
     t = [0.0]
     leases = ControlLeases(timeout_s=2.0, clock=lambda: t[0])
     lease = leases.acquire("one")
-    assert leases.acquire("one").lease_id == lease.lease_id  # re-acquire renews
+    assert leases.acquire("one", lease_id=lease.lease_id).lease_id == lease.lease_id  # re-acquire renews
     with pytest.raises(Conflict):
         leases.acquire("two")
+    with pytest.raises(Conflict):  # the same name without the lease id is another client
+        leases.acquire("one")
     with pytest.raises(LeaseRequired):
         leases.check(None)
     t[0] = 1.0

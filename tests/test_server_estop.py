@@ -67,10 +67,7 @@ def test_motion_refused_until_reset(api):
                                ("post", "/api/scans", {"policy": "rule-based", "subject": "standard"}),
                                ("post", "/api/episode/reset", {"subject": "standard"}),
                                ("post", "/api/recordings/start", {"subject": "standard", "operator": "x"})]:
-        r = getattr(api, method)(path, body)
-        if path == "/api/mode":  # changing mode is allowed, moving is not
-            assert r.status_code == 200
-            continue
+        r = getattr(api, method)(path, body)  # the mode does not change either (issue 10)
         assert r.status_code == 409, (path, r.text)
         assert "emergency stop" in r.json()["detail"]
     r = api.post("/api/teleop/action", {"action": "forward"})
@@ -84,6 +81,7 @@ def test_motion_refused_until_reset(api):
     api.ok(api.post("/api/estop/reset", {"confirm": True}))
     s = fresh_state(api)
     assert s["estop"]["latched"] is False
+    api.ok(api.put("/api/mode", {"mode": "teleop"}))  # allowed again once reset
     # The aborted episode stays over: moving needs a new episode.
     assert api.post("/api/teleop/action", {"action": "forward"}).status_code == 409
     api.ok(api.post("/api/episode/reset", {"subject": "standard", "start": "here"}))

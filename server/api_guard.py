@@ -1,0 +1,185 @@
+"""What stands between the network and the API's handlers: the request-body size limit,
+the WebSocket Origin check, the error body of every refusal, and the e-stop's body parser.
+
+- **Body limit**: a body larger than ``max_body_bytes`` is a 413 before anything parses it
+  (a 5 MB JSON used to be parsed). The emergency stop is never refused: its body is cut to
+  :data:`ESTOP_BODY_BYTES` (it only names the source, for the log).
+- **Origin**: browsers send ``Origin`` with every WebSocket handshake, and WebSockets are not
+  covered by CORS; without a check any page a sonographer visits could read the console's
+  state. Accepted: the API's own origin, the viser console's (same host, its port), and the
+  configured ``allowed_origins``. Clients without an ``Origin`` (scripts) are not browsers.
+- **Errors**: a 422 names the field; non-finite numbers (``NaN``, ``Infinity``, which Python's
+  JSON parser accepts) are named as such and never echoed raw (that made the 422 handler
+  itself fail with a 500).
+"""
+from __future__ import annotations
+
+import json
+import math
+import urllib.parse
+from typing import Any, Awaitable, Callable, Iterable
+
+from pydantic import BaseModel, Field
+
+#: Bytes of an e-stop request body that are looked at (the rest is read and dropped).
+ESTOP_BODY_BYTES = 4096
+ESTOP_PATH = "/api/estop"
+
+Scope = dict[str, Any]
+Receive = Callable[[], Awaitable[dict[str, Any]]]
+Send = Callable[[dict[str, Any]], Awaitable[None]]
+
+
+class ErrorBody(BaseModel):
+    """Every refusal (4xx) of the API."""
+
+    detail: str = Field(..., description="what was wrong and what is allowed")
+
+
+#: What each documented status means (OpenAPI ``responses``).
+STATUS_TEXT = {
+    401: "no console token given", 403: "wrong console token", 404: "no such scan / trial / path",
+    409: "the console's state refuses it (e-stop latched, wrong mode, busy, another client has control)",
+    413: "request body too large", 422: "a value is wrong; `detail` names the field and what is allowed",
+    428: "the control lease is needed (`X-Lease` from POST /api/control/acquire)",
+    503: "the simulation thread did not answer",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for the given statuses, each with :class:`ErrorBody`."""
+    return {c: {"model": ErrorBody, "description": STATUS_TEXT[c]} for c in codes}
+
+
+def finite_safe(v: Any) -> Any:
+    """A JSON-serialisable copy: non-finite floats become their name, bytes and other
+    objects their ``str``."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else str(v)
+    if isinstance(v, (str, int, bool)) or v is None:
+        return v
+    if isinstance(v, dict):
+        return {str(k): finite_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [finite_safe(x) for x in v]
+    return str(v)
+
+
+def validation_detail(errors: Iterable[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    """``(detail, errors)`` of a request validation failure: one ``field: message`` per
+    error, non-finite numbers named; ``errors`` safe to serialise."""
+    parts, safe = [], []
+    for e in errors:
+        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+        msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+        inp = e.get("input")
+        if isinstance(inp, float) and not math.isfinite(inp):
+            msg = f"must be a finite number, got {inp} (NaN and Infinity are not allowed)"
+        parts.append(f"{loc}: {msg}" if loc else msg)
+        safe.append(finite_safe({k: v for k, v in e.items() if k in ("type", "loc", "msg", "input")}))
+    return "; ".join(parts) or "invalid request", safe
+
+
+def estop_source(body: bytes, content_type: str) -> str:
+    """Best-effort ``source`` of an e-stop body (JSON object or form); ``"api"`` otherwise.
+    Never raises: whatever the body is, the stop latches."""
+    text = body[:ESTOP_BODY_BYTES].decode("utf-8", "replace").strip()
+    if not text:
+        return "api"
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError):
+        data = None
+    if isinstance(data, dict):
+        src = data.get("source")
+        return src if isinstance(src, str) and src.strip() else ("api" if src is None else repr(finite_safe(src)))
+    if data is None and "form" in content_type:
+        vals = urllib.parse.parse_qs(text).get("source")
+        if vals:
+            return vals[0]
+    return "api"
+
+
+def origin_allowed(origin: str | None, host: str | None, extra_ports: Iterable[int] = (),
+                   allowed: Iterable[str] = ()) -> bool:
+    """Whether a WebSocket handshake's ``Origin`` may connect (see the module docstring)."""
+    if origin is None:
+        return True  # not a browser
+    origin = origin.strip().rstrip("/")
+    if origin in {a.strip().rstrip("/") for a in allowed}:
+        return True
+    try:
+        o = urllib.parse.urlsplit(origin)
+        h = urllib.parse.urlsplit(f"//{host or ''}")
+        if o.scheme not in ("http", "https") or not o.hostname:
+            return False
+        if h.hostname and o.netloc.lower() == (host or "").lower():
+            return True  # same origin
+        return bool(h.hostname) and o.hostname == h.hostname and o.port in set(extra_ports)
+    except ValueError:
+        return False
+
+
+class BodyLimit:
+    """ASGI middleware: buffer each HTTP request body up to ``max_bytes`` and answer 413
+    beyond it; the e-stop's body is cut instead (it is never refused)."""
+
+    def __init__(self, app: Callable[..., Awaitable[None]], max_bytes: int):
+        self.app = app
+        self.max_bytes = int(max_bytes)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope.get("type") != "http":
+            await self.app(scope, receive, send)
+            return
+        estop = scope.get("path") == ESTOP_PATH
+        limit = ESTOP_BODY_BYTES if estop else self.max_bytes
+        declared = next((v for k, v in scope.get("headers", []) if k == b"content-length"), None)
+        too_big = False
+        if declared is not None and not estop:
+            try:
+                too_big = int(declared) > limit
+            except ValueError:
+                too_big = False
+        chunks, size, more = [], 0, True
+        while more and not too_big:
+            msg = await receive()
+            if msg["type"] != "http.request":  # the client went away
+                await self.app(scope, _replay([], msg, receive), send)
+                return
+            body, more = msg.get("body", b""), msg.get("more_body", False)
+            if size + len(body) > limit:
+                if not estop:
+                    too_big = True
+                    break
+                body = body[:max(0, limit - size)]
+            size += len(body)
+            chunks.append(body)
+        if too_big:
+            await _send_json(send, 413, {"detail": f"request body too large: at most {self.max_bytes} bytes"})
+            return
+        scope = dict(scope)
+        scope["headers"] = [(k, v) for k, v in scope.get("headers", []) if k != b"content-length"] + [
+            (b"content-length", str(size).encode())]
+        await self.app(scope, _replay(chunks, None, receive), send)
+
+
+def _replay(chunks: list[bytes], after: dict[str, Any] | None, upstream: Receive) -> Receive:
+    """The buffered body as one message, then the client's own messages (a disconnect)."""
+    sent = [False]
+
+    async def receive() -> dict[str, Any]:
+        if not sent[0]:
+            sent[0] = True
+            if after is not None:
+                return after
+            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+        return await upstream()
+    return receive
+
+
+async def _send_json(send: Send, status: int, content: dict[str, Any]) -> None:
+    body = json.dumps(content).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
