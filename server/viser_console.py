@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .image_overlay import ImageGeometry, annotate
 from .viser_panel import ClientPanel
 from .viser_scene import SceneView
 
@@ -54,7 +55,7 @@ def status_html(snap: dict[str, Any]) -> str:
              f"{rec.get('frames')} frames, {html.escape(rec.get('operator', ''))}"
              + (f" <b>[{html.escape(rec['interrupted'])}]</b>" if rec.get("interrupted") else "")
              if rec.get("active") else "not recording")
-    force = rob.get("contact_force_n")
+    force, total = rob.get("contact_force_n"), rob.get("total_force_n")
     rows = [
         ("Recording", rec_s),
         ("Subject", f"{html.escape(str(ep.get('subject_id', '—')))} · {ep.get('start', '')} start · "
@@ -64,7 +65,8 @@ def status_html(snap: dict[str, Any]) -> str:
         ("Action", _fmt_action(act)),
         ("Last action", html.escape(str(act.get("last") or "—"))),
         ("Gate", html.escape(snap.get("gate") or "— (no gated policy)")),
-        ("Force", f"{force:.2f} N (safe {rob.get('safe_force_n', 0):g} N)" if force is not None else "—"),
+        ("Force", f"normal {force:.2f} N · total {total if total is not None else float('nan'):.2f} N "
+                  f"(safe {rob.get('safe_force_n', 0):g} N)" if force is not None else "—"),
         ("Scan timer", f"{ep.get('scan_time_s', 0):.1f} s · {ep.get('steps', 0)} decisions"),
         ("Real-time factor", f"{snap.get('rtf', 0):.2f} · display {snap.get('display', {}).get('fps', 0):.0f} fps"),
     ]
@@ -104,7 +106,8 @@ class ViserConsole:
         self.server = viser.ViserServer(host=host, port=port, label="UltraHiT Console", verbose=False)
         # Dark: the white Panda and the translucent neck need contrast to be read at a glance.
         self.server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False,
-                                        dark_mode=True, brand_color=(200, 30, 45))
+                                        dark_mode=True, brand_color=(47, 111, 179))
+        # (Blue brand: red belongs to the emergency stop alone.)
         # (The default environment map is bundled with viser; named presets are fetched from a
         # CDN, which a lab network may not reach -- so keep the default.)
         self.server.scene.configure_default_lights(True, cast_shadow=False)
@@ -112,6 +115,7 @@ class ViserConsole:
         self.scene = SceneView(self.server, probe.footprint_mm * 1e-3, probe.depth_mm * 1e-3,
                                service.env_config.sim.workspace, detail=detail)
         self.server.initial_camera.position, self.server.initial_camera.look_at = self.CAMERA
+        self.geometry = ImageGeometry(depth_mm=float(probe.depth_mm), width_mm=float(probe.footprint_mm))
         self.panels: dict[int, ClientPanel] = {}
         self._lock = threading.Lock()
         self.server.on_client_connect(self._connect)
@@ -185,9 +189,17 @@ class ViserConsole:
                 self.scene.update_patient(np.array(rob["patient_pose"]))
         fid, img = svc.loop.display_frame()
         if img is not None and fid != last_frame:
-            rgb = np.repeat(img[:, :, None], 3, axis=2)
+            # Depth scale (cm) and orientation marker always; vessel labels for the panels
+            # that asked (simulation only). annotate() gives BGR; viser wants RGB.
+            plain = annotate(img, self.geometry)[:, :, ::-1]
+            labelled = None
             for p in panels:
-                p.show_frame(rgb)
+                if p.labels_on.value:
+                    if labelled is None:
+                        labelled = annotate(img, self.geometry, svc.loop.display_labels())[:, :, ::-1]
+                    p.show_frame(labelled)
+                else:
+                    p.show_frame(plain)
             # The 3-D image plane at 4 Hz: each new texture costs the browser a decode (and a
             # visible hitch with software WebGL); the live panel image runs at full rate.
             if now - last_plane > 0.25:
@@ -198,8 +210,7 @@ class ViserConsole:
             t, v = svc.loop.history.series()
             safe = float((rob or {}).get("safe_force_n", 10.0))
             banner, status, scan = banner_html(snap), status_html(snap), scan_markdown(snap)
-            for p in panels:
-                p.heartbeat()
+            for p in panels:  # (no lease renewal here: each tab heartbeats itself, see viser_js)
                 p.show_state(snap, banner, status, scan)
                 p.show_plots(t, v, safe)
             last_slow = now

@@ -1,10 +1,15 @@
-"""End to end in a real headless Chromium: open the operator page, press the emergency stop
-with the mouse, see the robot state change (page and API)."""
+"""End to end in a real headless Chromium: the operator page and the viser tab as a
+sonographer uses them (issue 10: e-stop, one click, disabled controls that say why, the live
+force plot, the viser tab's own lease heartbeat and its e-stop shortcut)."""
 from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
 
 import pytest
 
-from console_helpers import Api, fresh_state, live_console
+from console_helpers import TOKEN, Api, fresh_state, live_console, wait_until
 from server.headless import HeadlessChromium, find_chromium
 
 pytestmark = pytest.mark.browser
@@ -13,14 +18,44 @@ if find_chromium() is None:
     pytest.skip("chromium is not installed: run scripts/install_test_deps.sh (make test does)",
                 allow_module_level=True)
 
+#: Where screenshots go besides the test's tmp dir (set to keep them).
+SHOTS = os.environ.get("ULTRAHIT_SCREENSHOTS")
 
-def _click(page, selector: str) -> None:
-    """A real mouse click (press + release) at the element's centre."""
-    box = page.evaluate(f"(() => {{ const r = document.querySelector({selector!r}).getBoundingClientRect();"
-                        f" return [r.x + r.width / 2, r.y + r.height / 2]; }})()")
-    for kind in ("mousePressed", "mouseReleased"):
-        page.call("Input.dispatchMouseEvent", {"type": kind, "x": box[0], "y": box[1], "button": "left",
-                                               "clickCount": 1})
+
+def _shot(page, tmp_path: Path, name: str) -> Path:
+    out = page.screenshot(tmp_path / name)
+    if SHOTS:
+        Path(SHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(Path(SHOTS) / name)
+    return out
+
+
+class Clicks:
+    """Real mouse clicks (press + release at the element's centre), counted."""
+
+    def __init__(self, page):
+        self.page, self.n = page, 0
+
+    def __call__(self, selector: str) -> None:
+        box = self.page.evaluate(f"(() => {{ const e = document.querySelector({selector!r}); e.scrollIntoView();"
+                                 f" const r = e.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2];"
+                                 f" }})()")
+        for kind in ("mousePressed", "mouseReleased"):
+            self.page.call("Input.dispatchMouseEvent", {"type": kind, "x": box[0], "y": box[1], "button": "left",
+                                                        "clickCount": 1})
+        self.n += 1
+
+
+def _type(page, selector: str, text: str) -> None:
+    page.evaluate(f"document.querySelector({selector!r}).focus()")
+    page.call("Input.insertText", {"text": text})
+    page.evaluate(f"document.querySelector({selector!r}).dispatchEvent(new Event('change'));"
+                  f"document.querySelector({selector!r}).blur()")
+
+
+def _live(page) -> None:
+    page.wait_for("document.getElementById('conn') && document.getElementById('conn').textContent === 'live'",
+                  timeout=30)
 
 
 def test_operator_page_emergency_stop(tmp_path):
@@ -29,13 +64,12 @@ def test_operator_page_emergency_stop(tmp_path):
         api.acquire()
         api.ok(api.post("/api/teleop/action", {"action": "forward"}))  # a motion in progress
         page = browser.open(srv.api_url + "/")
-        page.wait_for("document.getElementById('conn') && document.getElementById('conn').textContent === 'live'",
-                      timeout=30)
+        _live(page)
         page.wait_for("document.getElementById('s-estop').textContent === 'released'", timeout=10)
         assert "EMERGENCY" in page.evaluate("document.getElementById('estop').textContent")
         assert fresh_state(api)["estop"]["latched"] is False
 
-        _click(page, "#estop")
+        Clicks(page)("#estop")
 
         banner = page.wait_for("document.getElementById('banner').className.includes('stop') && "
                                "document.getElementById('banner').textContent", timeout=10)
@@ -46,5 +80,107 @@ def test_operator_page_emergency_stop(tmp_path):
         assert s["action"]["current"] is None
         r = api.post("/api/teleop/action", {"action": "forward"})
         assert r.status_code == 409
-        page.screenshot(tmp_path / "operator_estop.png")
+        _shot(page, tmp_path, "operator_estop.png")
+        page.close()
+
+
+def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
+    """With the token typed once, Start scan is ONE click: the page takes control, switches to
+    autonomous mode and starts (it took five steps before)."""
+    with live_console(tmp_path) as srv, HeadlessChromium(width=1400, height=1500) as browser:
+        api = Api(srv, "observer")
+        page = browser.open(srv.api_url + "/")
+        _live(page)
+        page.wait_for("document.querySelectorAll('#pad button').length === 12", timeout=20)
+        # Without the token, Start scan is disabled and says why.
+        assert page.evaluate("document.getElementById('start-scan').disabled") is True
+        assert "token" in page.evaluate("document.getElementById('why-scan').textContent")
+        # Nothing recorded: Save/Discard disabled with the reason; e-stop not latched: no reset.
+        assert page.evaluate("document.getElementById('rec-save').disabled") is True
+        assert "nothing is being recorded" in page.evaluate("document.getElementById('rec-save').title")
+        assert page.evaluate("document.getElementById('reset-estop').disabled") is True
+        _type(page, "#token", TOKEN)
+        page.wait_for("!document.getElementById('start-scan').disabled", timeout=5)
+        assert fresh_state(api)["mode"] == "teleop" and fresh_state(api)["control"] is None
+
+        click = Clicks(page)
+        click("#start-scan")
+        s = wait_until(lambda: (lambda st: st if (st.get("scan") or {}).get("state") == "running" else None)(
+            api.state()), 30, what="the scan to run")
+        assert click.n == 1
+        assert s["mode"] == "autonomous" and "operator page" in s["control"]["holder"]
+        # During the scan the teleop pad is disabled and says why.
+        page.wait_for("document.querySelector('#pad button').disabled", timeout=5)
+        assert "autonomous scan is running" in page.evaluate("document.getElementById('why-teleop').textContent")
+        # The force plot is drawn (normal + total + limit) and the legend shows values.
+        page.wait_for("document.getElementById('force-legend').textContent.includes('total')", timeout=10)
+        lit = page.evaluate("(() => { const c = document.getElementById('force-plot'); const d = c.getContext('2d')"
+                            ".getImageData(0, 0, c.width, c.height).data; let n = 0;"
+                            " for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; })()")
+        assert lit > 500
+        time.sleep(1.5)
+        _shot(page, tmp_path, "operator_scan.png")
+        click("#abort-scan")
+        wait_until(lambda: (api.state().get("scan") or {}).get("state") == "aborted", 10, what="abort")
+        # Start recording: one click too (back to teleop).
+        click("#rec-start")
+        wait_until(lambda: api.state()["recording"]["active"], 20, what="recording")
+        assert click.n == 3 and fresh_state(api)["mode"] == "teleop"
+        page.wait_for("!document.getElementById('rec-save').disabled", timeout=5)
+        assert page.evaluate("document.getElementById('why-rec').textContent").find("nothing is being") < 0
+        page.close()
+
+
+def _viser_panel(srv):
+    return wait_until(lambda: next(iter(srv.viser.panels.values()), None), 60, what="a viser client panel")
+
+
+def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
+    with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=3.0) as srv, \
+            HeadlessChromium(width=1300, height=900) as browser:
+        page = browser.open(srv.viser_url + "/")
+        panel = _viser_panel(srv)
+        page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP'))",
+                      timeout=60)
+        panel.token.value = TOKEN
+        panel._take()
+        assert panel.lease_id is not None
+        lease = srv.service.leases.current()
+        # The tab's own heartbeat renews it (software WebGL on a loaded machine: allow time to start).
+        wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 15, what="the tab's first heartbeat")
+        time.sleep(6.0)  # twice the lease timeout: the tab's heartbeat keeps it
+        assert srv.service.leases.current() is not None and "viser" in srv.service.leases.holder()
+        _shot(page, tmp_path, "viser.png")
+        page.call("Debugger.enable")
+        page.call("Debugger.pause")  # the tab freezes (its Javascript stops), the socket stays open
+        try:
+            wait_until(lambda: srv.service.leases.current() is None, 8, what="the frozen tab's lease to lapse")
+            assert srv.viser.panels  # still connected
+        finally:
+            page.call("Debugger.resume")
+        page.close()
+
+
+def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
+    with live_console(tmp_path, viser=True, viser_detail="light") as srv, \
+            HeadlessChromium(width=1300, height=900) as browser:
+        page = browser.open(srv.viser_url + "/")
+        _viser_panel(srv)
+        page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP') "
+                      "&& b.dataset.uhStyled)", timeout=60)
+        h = page.evaluate("[...document.querySelectorAll('button')].find(b => b.textContent.includes("
+                          "'EMERGENCY STOP')).getBoundingClientRect().height")
+        assert h >= 60  # as prominent as the operator page's
+        take_bg = page.evaluate("getComputedStyle([...document.querySelectorAll('button')].find(b => "
+                                "b.textContent.trim() === 'Take control')).backgroundColor")
+        stop_bg = page.evaluate("getComputedStyle([...document.querySelectorAll('button')].find(b => "
+                                "b.textContent.includes('EMERGENCY STOP'))).backgroundColor")
+        assert take_bg != stop_bg
+        page.evaluate("document.activeElement && document.activeElement.blur()")
+        for kind in ("keyDown", "keyUp"):
+            page.call("Input.dispatchKeyEvent", {"type": kind, "key": " ", "code": "Space", "windowsVirtualKeyCode": 32,
+                                                 **({"text": " "} if kind == "keyDown" else {})})
+        s = wait_until(lambda: (lambda st: st if st["estop"]["latched"] else None)(srv.service.state()), 10,
+                       what="the e-stop from the Space key")
+        assert s["estop"]["source"].startswith("viser")
         page.close()

@@ -3,6 +3,8 @@
 // (Authorization: Bearer) and the control lease (X-Lease). While this tab holds control it
 // sends a heartbeat every 150 ms: if it goes silent for 0.5 s during a teleop motion, the
 // robot holds (the console's watchdog).
+// One click: once the token is entered, Start scan / Start recording take control and set
+// the mode themselves. Controls that cannot act are disabled and say why.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -78,6 +80,20 @@ $("release").addEventListener("click", async () => {
   lease = null; store.removeItem("ultrahit.lease");
 });
 $("set-mode").addEventListener("click", () => api("PUT", "/api/mode", {mode: $("mode").value}).catch(() => {}));
+
+// One click: have the control lease (this tab's own, renewed by showing it) and the mode.
+async function ensureControl() {
+  if (!$("token").value.trim()) { toast("enter the console token first (printed in the terminal at start)", true); throw new Error("no token"); }
+  const who = ($("operator").value.trim() || "operator") + " (operator page)";
+  const d = await api("POST", "/api/control/acquire", {client: who, force: false});
+  lease = d.lease_id; store.setItem("ultrahit.lease", lease);
+}
+async function ensureMode(mode) {
+  if (!lastState || lastState.mode !== mode) await api("PUT", "/api/mode", {mode});
+}
+async function oneClick(mode, fn) {
+  try { await ensureControl(); await ensureMode(mode); return await fn(); } catch (e) { return null; }
+}
 $("reset-estop").addEventListener("click", () => {
   if (!confirm("Reset the emergency stop? The robot stays where it is; motion is allowed again.")) return;
   api("POST", "/api/estop/reset", {confirm: true}).then(() => toast("emergency stop reset")).catch(() => {});
@@ -133,12 +149,12 @@ document.addEventListener("keydown", (ev) => {
 });
 
 // --- autonomous / recording / trials ------------------------------------------------------
-$("start-scan").addEventListener("click", () => api("POST", "/api/scans", {
+$("start-scan").addEventListener("click", () => oneClick("autonomous", () => api("POST", "/api/scans", {
   policy: $("policy").value, ...episodeBody(), record: $("record-scan").checked,
-  operator: $("operator").value.trim() || null, notes: $("notes").value}).then((d) => toast("scan " + d.scan_id + " started")).catch(() => {}));
+  operator: $("operator").value.trim() || null, notes: $("notes").value}).then((d) => toast("scan " + d.scan_id + " started"))));
 $("abort-scan").addEventListener("click", () => api("POST", "/api/scans/abort").catch(() => {}));
-$("rec-start").addEventListener("click", () => api("POST", "/api/recordings/start", {
-  ...episodeBody(), operator: $("operator").value.trim(), notes: $("notes").value}).then((d) => toast("recording episode " + d.episode_index)).catch(() => {}));
+$("rec-start").addEventListener("click", () => oneClick("teleop", () => api("POST", "/api/recordings/start", {
+  ...episodeBody(), operator: $("operator").value.trim() || "operator", notes: $("notes").value}).then((d) => toast("recording episode " + d.episode_index))));
 $("rec-save").addEventListener("click", () => api("POST", "/api/recordings/save", {notes: $("notes").value || null})
   .then((d) => { toast("saved episode " + d.episode_index + (d.success ? " (success)" : " (not a success)")); refreshRecordings(); }).catch(() => {}));
 $("rec-discard").addEventListener("click", () => { if (confirm("Discard the episode being recorded?")) api("POST", "/api/recordings/discard").then(() => toast("discarded")).catch(() => {}); });
@@ -152,7 +168,7 @@ async function refreshRecordings() {
     const d = await api("GET", "/api/recordings", undefined, {quiet: true});
     $("dataset").textContent = d.dataset;
     $("recordings").querySelector("tbody").innerHTML = d.episodes.slice().reverse().map((e) =>
-      `<tr><td>${e.episode_index}</td><td>${esc(e.subject_id)}</td><td>${esc(e.start_condition)}</td><td>${e.length}</td>` +
+      `<tr><td>${e.episode_index}${e.recovered ? ' <span class="badge" title="saved after a crash from the journal">recovered</span>' : ""}</td><td>${esc(e.subject_id === "standard-X" ? "standard" : e.subject_id)}</td><td>${esc(e.start_condition)}</td><td>${e.length}</td>` +
       `<td class="${e.success ? "yes" : "no"}">${e.success ? "yes" : "no"}${e.recovered ? " (recovered)" : ""}</td>` +
       `<td>${esc(e.operator)}</td><td>${esc(e.notes)}</td><td>${esc((e.recorded_at || "").slice(5, 16).replace("T", " "))}</td></tr>`).join("")
       || `<tr><td colspan="8" class="hint">no recordings yet</td></tr>`;
@@ -201,10 +217,15 @@ function render(s) {
   $("s-action").textContent = act.current ? `${act.current} ${Math.round(100 * act.progress)}%` + (act.queued ? ` (next ${act.queued})` : "") : "—";
   $("s-last").textContent = act.last || "—";
   $("s-gate").textContent = s.gate || "— (no gated policy)";
-  $("s-force").textContent = rob.contact_force_n !== undefined ? `${rob.contact_force_n.toFixed(2)} N (safe ${rob.safe_force_n} N)` : "—";
+  if (rob.contact_force_n !== undefined) {
+    const lvl = forceLevel(Math.max(rob.contact_force_n, rob.total_force_n || 0), rob.safe_force_n);
+    $("s-force").innerHTML = `<span class="force-${lvl}">normal ${rob.contact_force_n.toFixed(2)} N · total ${(rob.total_force_n ?? NaN).toFixed(2)} N</span> (limit ${rob.safe_force_n} N)`;
+    pushForce(s);
+  } else { $("s-force").textContent = "—"; }
   $("s-timer").textContent = ep.scan_time_s !== undefined ? `${ep.scan_time_s.toFixed(1)} s · ${ep.steps} decisions` : "—";
   $("s-rtf").textContent = `${(s.rtf || 0).toFixed(2)} · display ${Math.round((s.display || {}).fps || 0)} fps`;
   $("s-control").textContent = s.control ? s.control.holder + (lease ? " (this tab?)" : "") : "nobody";
+  showDisabled(s);
   $("s-message").textContent = s.message || "";
   document.querySelectorAll(".pad button").forEach((b) => b.classList.toggle("active", b.dataset.action === act.current));
   const sc = s.scan;
@@ -214,6 +235,83 @@ function render(s) {
     $("scan-status").textContent = t;
   }
 }
+
+// --- controls that cannot act: disabled, with the reason shown -------------------------------
+function reasons(s) {
+  const latched = !!(s.estop || {}).latched, scanRunning = ((s.scan || {}).state) === "running";
+  const rec = !!(s.recording || {}).active, token = !!$("token").value.trim();
+  const stop = "the emergency stop is latched (reset it first)";
+  return {
+    teleop: latched ? stop : scanRunning ? "an autonomous scan is running (abort it to steer by hand)"
+      : s.mode === "autonomous" ? "the console is in autonomous mode (Start recording or Set mode: teleop)" : null,
+    save: rec ? null : "nothing is being recorded", discard: rec ? null : "nothing is being recorded",
+    reset: latched ? null : "the emergency stop is not latched",
+    start_scan: !token ? "enter the console token first" : latched ? stop : scanRunning ? "a scan is running"
+      : rec ? "an episode is being recorded (save or discard it)" : null,
+    abort: scanRunning ? null : "no scan is running",
+    start_recording: !token ? "enter the console token first" : latched ? stop : scanRunning ? "a scan is running"
+      : rec ? "already recording" : null,
+    take: !token ? "enter the console token first" : null,
+    mode: latched ? stop : scanRunning ? "a scan is running" : null,
+  };
+}
+function setDisabled(el, why) { el.disabled = !!why; el.title = why ? "disabled: " + why : (el.dataset.title || ""); }
+function showDisabled(s) {
+  const w = reasons(s);
+  document.querySelectorAll(".pad button").forEach((b) => setDisabled(b, w.teleop));
+  setDisabled($("stop-stage"), w.teleop);
+  setDisabled($("rec-save"), w.save); setDisabled($("rec-discard"), w.discard);
+  setDisabled($("reset-estop"), w.reset); setDisabled($("start-scan"), w.start_scan);
+  setDisabled($("abort-scan"), w.abort); setDisabled($("rec-start"), w.start_recording);
+  setDisabled($("take"), w.take); setDisabled($("set-mode"), w.mode);
+  $("why-teleop").textContent = w.teleop ? "Teleop pad disabled: " + w.teleop + "." : "";
+  $("why-scan").textContent = [w.start_scan && "Start scan: " + w.start_scan, w.abort && "Abort: " + w.abort].filter(Boolean).join(" · ");
+  $("why-rec").textContent = [w.start_recording && "Start recording: " + w.start_recording, w.save && "Save / Discard: " + w.save].filter(Boolean).join(" · ");
+  $("why-control").textContent = [w.reset && "Reset e-stop: " + w.reset, w.mode && "Set mode: " + w.mode].filter(Boolean).join(" · ");
+}
+$("token").addEventListener("input", () => { if (lastState) showDisabled(lastState); });
+
+// --- live force plot: normal and total force, the limit line, colour as it nears the limit ---
+const forceHist = [];
+function forceLevel(f, safe) { const r = f / (safe || 1); return r >= 0.9 ? "over" : r >= 0.7 ? "near" : "ok"; }
+const LEVEL_COLOR = {ok: "#22c55e", near: "#f59e0b", over: "#ef4444"};
+function pushForce(s) {
+  const rob = s.robot || {}, t = s.sim_time_s;
+  if (forceHist.length && t < forceHist[forceHist.length - 1].t) forceHist.length = 0;  // a new episode
+  if (forceHist.length && t === forceHist[forceHist.length - 1].t) return;
+  forceHist.push({t, n: rob.contact_force_n, tot: rob.total_force_n ?? rob.contact_force_n, safe: rob.safe_force_n});
+  while (forceHist.length && t - forceHist[0].t > 10) forceHist.shift();
+}
+function drawForce() {
+  const c = $("force-plot"), g = c.getContext("2d"), W = c.width, H = c.height, L = 34, B = 18;
+  g.clearRect(0, 0, W, H);
+  const last = forceHist[forceHist.length - 1];
+  const safe = last ? last.safe : 10;
+  const top = Math.max(safe * 1.3, ...forceHist.map((p) => Math.max(p.n, p.tot)));
+  const x = (t) => L + (W - L - 6) * (1 - ((last ? last.t : 0) - t) / 10);
+  const y = (f) => H - B - (H - B - 6) * Math.max(0, f) / top;
+  g.font = "11px system-ui"; g.fillStyle = "#9ca3af"; g.strokeStyle = "#1f2937"; g.lineWidth = 1;
+  for (let f = 0; f <= top; f += top > 20 ? 5 : 2) { g.beginPath(); g.moveTo(L, y(f)); g.lineTo(W - 6, y(f)); g.stroke(); g.fillText(f + " N", 2, y(f) + 4); }
+  for (let s = 0; s <= 10; s += 2) g.fillText(`-${10 - s} s`, x((last ? last.t : 0) - 10 + s) - 10, H - 4);
+  g.setLineDash([6, 4]); g.strokeStyle = "#f97316"; g.beginPath(); g.moveTo(L, y(safe)); g.lineTo(W - 6, y(safe)); g.stroke(); g.setLineDash([]);
+  g.fillStyle = "#f97316"; g.fillText(`limit ${safe} N`, W - 70, y(safe) - 4);
+  g.lineWidth = 1.5; g.strokeStyle = "#60a5fa"; g.beginPath();
+  forceHist.forEach((p, i) => (i ? g.lineTo(x(p.t), y(p.tot)) : g.moveTo(x(p.t), y(p.tot)))); g.stroke();
+  g.lineWidth = 2.5;
+  for (let i = 1; i < forceHist.length; i++) {  // the normal force, coloured by how near the limit it is
+    const a = forceHist[i - 1], b = forceHist[i];
+    g.strokeStyle = LEVEL_COLOR[forceLevel(b.n, safe)]; g.beginPath(); g.moveTo(x(a.t), y(a.n)); g.lineTo(x(b.t), y(b.n)); g.stroke();
+  }
+  $("force-legend").innerHTML = last ? `<span class="force-${forceLevel(Math.max(last.n, last.tot), safe)}">normal ${last.n.toFixed(2)} N</span> · <span style="color:#3b82f6">total ${last.tot.toFixed(2)} N</span> · <span style="color:#f97316">limit</span>` : "";
+}
+setInterval(drawForce, 100);
+
+// --- tabs: the scripted trials are a researcher's tool, on their own tab ---------------------
+for (const b of document.querySelectorAll(".tabs .tab")) b.addEventListener("click", () => {
+  for (const o of document.querySelectorAll(".tabs .tab")) o.classList.toggle("on", o === b);
+  $("operate").classList.toggle("hidden", b.dataset.tab !== "operate");
+  $("research").classList.toggle("hidden", b.dataset.tab !== "research");
+});
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
@@ -229,9 +327,12 @@ function connect() {
 
 // Live ultrasound: binary JPEG frames over /api/ws/frames, shown as they arrive.
 let liveFrames = 0;
+let fws = null;
 function connectFrames() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const fws = new WebSocket(`${proto}//${location.host}/api/ws/frames`);
+  const labels = $("vessel-labels").checked ? "true" : "false";
+  fws = new WebSocket(`${proto}//${location.host}/api/ws/frames?annotated=true&labels=${labels}`);
+  const mine = fws;
   fws.binaryType = "blob";
   let url = null;
   fws.onmessage = (m) => {
@@ -241,8 +342,9 @@ function connectFrames() {
     url = next;
     liveFrames++;
   };
-  fws.onclose = () => setTimeout(connectFrames, 1000);
+  fws.onclose = () => { if (fws === mine) setTimeout(connectFrames, 1000); };
 }
+$("vessel-labels").addEventListener("change", () => { const old = fws; fws = null; if (old) old.close(); connectFrames(); });
 setInterval(() => { $("live-fps").textContent = liveFrames ? `${liveFrames} frames/s` : "no frames"; liveFrames = 0; }, 1000);
 
 async function init() {
