@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 
-ESTOP_LABEL = "EMERGENCY STOP (Space / Esc)"
+ESTOP_LABEL = "EMERGENCY STOP (Space/Esc)"
 
 _ESTOP = """
 (() => {
@@ -23,7 +23,7 @@ _ESTOP = """
     const b = find();
     if (!b || b.dataset.uhStyled) return;
     b.dataset.uhStyled = "1";
-    Object.assign(b.style, {height: "64px", fontSize: "20px", fontWeight: "800", letterSpacing: "1px",
+    Object.assign(b.style, {height: "64px", fontSize: "17px", fontWeight: "800", letterSpacing: "0.5px",
                             background: "#c8102e", border: "3px solid #fff", boxShadow: "0 0 0 3px #c8102e"});
     b.title = "Emergency stop: latches; the robot holds with reduced stiffness (keys: Space or Esc)";
   };

@@ -88,3 +88,42 @@ def test_recorded_autonomous_scan_is_saved_when_it_ends(api):
     assert s["recording"]["active"]
     api.ok(api.post("/api/recordings/discard"))
     api.ok(api.put("/api/mode", {"mode": "teleop"}))
+
+
+CRASHING_CONSOLE = """
+import os, signal, sys, time
+sys.path[:0] = [{root!r}, {tests!r}]
+from pathlib import Path
+from console_helpers import Api, live_console, wait_until
+with live_console(Path({tmp!r})) as srv:
+    a = Api(srv, "crash")
+    a.acquire()
+    a.ok(a.post("/api/recordings/start", {{"subject": "standard", "operator": "Dr Crash"}}))
+    for _ in range(3):
+        a.ok(a.post("/api/teleop/action", {{"action": "forward", "wait": True}}))
+    a.ok(a.post("/api/estop", {{}}, auth=False))  # flushes the episode to the journal
+    wait_until(lambda: a.state()["recording"].get("interrupted"), 10)
+    time.sleep(0.5)
+    print("KILLING", flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_crash_recovered_recording_is_listed_at_once_after_restart(tmp_path):
+    """A console SIGKILLed while recording: on the next start the episode is in the list at
+    once (recovered, saved as a failure), not only after the next recording starts."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    code = CRASHING_CONSOLE.format(root=str(root), tests=str(root / "tests"), tmp=str(tmp_path))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240, cwd=root)
+    assert "KILLING" in p.stdout and p.returncode == -9, p.stderr[-2000:]
+    with live_console(tmp_path) as srv:
+        a = Api(srv, "after")
+        eps = a.ok(a.get("/api/recordings"))["episodes"]
+        assert len(eps) == 1, eps
+        assert eps[0]["recovered"] is True and eps[0]["success"] is False and eps[0]["operator"] == "Dr Crash"
+        assert eps[0]["length"] == 3
+        a.close()
