@@ -99,6 +99,9 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
         assert page.evaluate("document.getElementById('rec-save').disabled") is True
         assert "nothing is being recorded" in page.evaluate("document.getElementById('rec-save').title")
         assert page.evaluate("document.getElementById('reset-estop').disabled") is True
+        # Plain words: a cohort selector; the scripted trials on their own (research) tab.
+        assert page.evaluate("document.querySelector('#split').parentElement.textContent").startswith("Cohort")
+        assert page.evaluate("document.getElementById('trials-card').offsetParent") is None
         _type(page, "#token", TOKEN)
         page.wait_for("!document.getElementById('start-scan').disabled", timeout=5)
         assert fresh_state(api)["mode"] == "teleop" and fresh_state(api)["control"] is None
@@ -128,6 +131,8 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
         assert click.n == 3 and fresh_state(api)["mode"] == "teleop"
         page.wait_for("!document.getElementById('rec-save').disabled", timeout=5)
         assert page.evaluate("document.getElementById('why-rec').textContent").find("nothing is being") < 0
+        click("#tab-research")
+        assert page.evaluate("document.getElementById('trials-card').offsetParent !== null")
         page.close()
 
 
