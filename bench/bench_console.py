@@ -51,8 +51,8 @@ class Bench:
         self.acquire()
 
     def acquire(self) -> None:
-        # (Re)take control: a long measurement without heartbeats lets the lease lapse.
-        self.h.pop("X-Lease", None)
+        # (Re)take control: a long measurement without heartbeats lets the lease lapse. The
+        # current X-Lease goes along: the lease is this client's, renewed only with its id.
         self.h["X-Lease"] = self.post("/api/control/acquire", {"client": "bench"})["lease_id"]
 
     def post(self, path: str, body: dict | None = None) -> dict:

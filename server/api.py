@@ -66,6 +66,7 @@ def create_app(service: ConsoleService) -> FastAPI:
     geometry = ImageGeometry(depth_mm=float(probe.depth_mm), width_mm=float(probe.footprint_mm))
     AUTH = (401, 403, 413, 422)
     MOTION = (401, 403, 409, 413, 422, 428, 503)
+    MOTION_ERRORS = error_responses(*MOTION)
 
     # --- auth dependencies -----------------------------------------------------------------
     def token_only(authorization: Optional[str] = Header(None)) -> None:
@@ -77,6 +78,8 @@ def create_app(service: ConsoleService) -> FastAPI:
         lease = service.authorize(_bearer(authorization), x_lease)
         with service.leases.serving(lease):  # a client blocked on us is not silent
             yield
+
+    CONTROLLER = [Depends(controller)]
 
     def run(fn: Callable[..., Any], *a: Any, **kw: Any) -> Any:
         try:
@@ -162,23 +165,23 @@ def create_app(service: ConsoleService) -> FastAPI:
         return {"lease": service.leases.public()}
 
     # --- motion --------------------------------------------------------------------------------
-    @app.put("/api/mode", tags=["mode"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.put("/api/mode", tags=["mode"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def set_mode(body: ModeBody) -> dict:
         return service.set_mode(body.mode)
 
-    @app.post("/api/episode/reset", tags=["teleop"], dependencies=[Depends(controller)], responses=error_responses(*MOTION),
+    @app.post("/api/episode/reset", tags=["teleop"], dependencies=CONTROLLER, responses=MOTION_ERRORS,
               summary="Place the probe at a start condition for a subject")
     def reset_episode(body: EpisodeBody) -> dict:
         return run(service.reset_episode, body.subject, body.start, body.motion, body.seed)
 
-    @app.post("/api/teleop/action", tags=["teleop"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.post("/api/teleop/action", tags=["teleop"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def teleop_action(body: ActionBody) -> dict:
         out = run(service.teleop, body.action)
         if body.wait:
             out["state"] = service.wait_idle()
         return out
 
-    @app.post("/api/teleop/stop", tags=["teleop"], dependencies=[Depends(controller)], responses=error_responses(*MOTION),
+    @app.post("/api/teleop/stop", tags=["teleop"], dependencies=CONTROLLER, responses=MOTION_ERRORS,
               summary="End the current stage (UltraBot key x)")
     def teleop_stop() -> dict:
         return run(service.teleop, "stop")
@@ -188,21 +191,21 @@ def create_app(service: ConsoleService) -> FastAPI:
     def recordings() -> dict:
         return service.recordings()
 
-    @app.post("/api/recordings/start", tags=["recordings"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.post("/api/recordings/start", tags=["recordings"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def recording_start(body: RecordingStartBody) -> dict:
         return run(service.start_recording, body.subject, body.start, body.motion, body.seed, body.operator,
                    body.notes, body.split)
 
-    @app.post("/api/recordings/save", tags=["recordings"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.post("/api/recordings/save", tags=["recordings"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def recording_save(body: RecordingSaveBody = Body(default_factory=RecordingSaveBody)) -> dict:
         return service.save_recording(body.notes)
 
-    @app.post("/api/recordings/discard", tags=["recordings"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.post("/api/recordings/discard", tags=["recordings"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def recording_discard() -> dict:
         return service.discard_recording()
 
     # --- autonomous scans ------------------------------------------------------------------------
-    @app.post("/api/scans", tags=["scans"], dependencies=[Depends(controller)], responses=error_responses(*MOTION),
+    @app.post("/api/scans", tags=["scans"], dependencies=CONTROLLER, responses=MOTION_ERRORS,
               summary="Start an autonomous scan (console in autonomous mode)")
     def scan_start(body: ScanBody) -> dict:
         return run(service.start_scan, body.policy, body.subject, body.start, body.motion, body.seed, body.record,
@@ -212,7 +215,7 @@ def create_app(service: ConsoleService) -> FastAPI:
     def scan_current() -> dict:
         return {"scan": service.current_scan()}
 
-    @app.post("/api/scans/abort", tags=["scans"], dependencies=[Depends(controller)], responses=error_responses(*MOTION))
+    @app.post("/api/scans/abort", tags=["scans"], dependencies=CONTROLLER, responses=MOTION_ERRORS)
     def scan_abort() -> dict:
         return service.abort_scan()
 
@@ -254,9 +257,10 @@ def create_app(service: ConsoleService) -> FastAPI:
 
     @app.post("/api/estop", tags=["safety"], summary="EMERGENCY STOP (no token needed; latches; any body)",
               responses=error_responses(503),
-              openapi_extra={"requestBody": {"required": False, "description": "optional; any body is accepted "
-                                             "(a JSON object's 'source' string is logged)",
-                                             "content": {"application/json": {"schema": EstopBody.model_json_schema()}}}})
+              openapi_extra={"requestBody": {
+                  "required": False, "description": "optional; any body is accepted (a JSON object's 'source' "
+                                                    "string is logged)",
+                  "content": {"application/json": {"schema": EstopBody.model_json_schema()}}}})
     async def estop(request: Request) -> dict:
         """Latches whatever the request carries: the body (empty, JSON, a form, garbage, too
         long) is only looked at for a ``source`` to log."""

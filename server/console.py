@@ -29,7 +29,7 @@ from .errors import Conflict, ConsoleError, InvalidRequest, NotFound
 from .recorder import RecorderService
 from .scan_run import ScanRun
 from .sim_loop import MODES, SimulationLoop
-from .subjects import STANDARD_IDS, SubjectCatalog, public_subject_id  # noqa: F401  (re-exported)
+from .subjects import SubjectCatalog, public_subject_id
 from .trial_jobs import TrialManager, TrialSpec
 
 log = logging.getLogger(__name__)
@@ -200,7 +200,8 @@ class ConsoleService:
             except Exception:
                 self.recorder.discard()
                 raise
-            return {"episode_index": ep, "subject_id": public_subject_id(spec.subject.subject_id), "start": spec.start_label,
+            return {"episode_index": ep, "subject_id": public_subject_id(spec.subject.subject_id),
+                    "start": spec.start_label,
                     "split": split, "operator": operator.strip()}
         finally:
             self._prep_lock.release()

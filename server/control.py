@@ -5,7 +5,8 @@
   can see the console must be able to stop the robot.
 - The **lease** makes one client the controller at a time. A client acquires it with the token
   and sends its id (REST: ``X-Lease``) with each motion command; every such request and every
-  heartbeat renews it. The lease is the client instance's, not its name's: only the id renews it. It lapses after ``timeout_s`` of silence, and an operator may take it
+  heartbeat renews it. The lease is the client instance's, not its name's: only the id renews
+  it. It lapses after ``timeout_s`` of silence, and an operator may take it
   over deliberately (``force``), e.g. from a crashed script.
 - The **teleop watchdog** asks :meth:`ControlLeases.silent_for`: how long the holder has been
   silent, counting a request still being served (a blocking ``wait`` call) as not silent.

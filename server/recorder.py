@@ -219,7 +219,8 @@ class RecorderService:
                              notes=notes)
         self._last_ts = -1.0
         with self._lock:
-            self._state = RecordingState(active=True, episode_index=ep, subject_id=public_subject_id(subject.subject_id),
+            self._state = RecordingState(active=True, episode_index=ep,
+                                         subject_id=public_subject_id(subject.subject_id),
                                          start_condition=start_condition, operator=operator, notes=notes,
                                          split=split, started_at=time.monotonic(),
                                          last_saved=self._state.last_saved)

@@ -76,4 +76,5 @@ def lease_heartbeat_js(lease_id: str | None, api_port: int, period_ms: int = 150
 def run_js(client: object, source: str) -> None:
     """Run ``source`` in one viser client's tab."""
     from viser import _messages
-    client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=source))  # type: ignore[attr-defined]
+    conn = client._websock_connection  # type: ignore[attr-defined]
+    conn.queue_message(_messages.RunJavascriptMessage(source=source))

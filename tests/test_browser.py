@@ -38,8 +38,8 @@ class Clicks:
 
     def __call__(self, selector: str) -> None:
         box = self.page.evaluate(f"(() => {{ const e = document.querySelector({selector!r}); e.scrollIntoView();"
-                                 f" const r = e.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2];"
-                                 f" }})()")
+                                 f" const r = e.getBoundingClientRect();"
+                                 f" return [r.x + r.width / 2, r.y + r.height / 2]; }})()")
         for kind in ("mousePressed", "mouseReleased"):
             self.page.call("Input.dispatchMouseEvent", {"type": kind, "x": box[0], "y": box[1], "button": "left",
                                                         "clickCount": 1})

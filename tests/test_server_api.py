@@ -23,7 +23,8 @@ def test_health_and_state(api):
     assert h["status"] == "ok" and h["simulation_alive"] and h["backend"] == "sim"
     s = fresh_state(api)
     assert s["mode"] == "teleop" and s["estop"]["latched"] is False
-    assert s["episode"]["state"] == "ready" and s["episode"]["subject_id"] == "standard"  # as listed (issue 10), not the simulator's "standard-X"
+    # "standard" as listed (issue 10), not the simulator's "standard-X"
+    assert s["episode"]["state"] == "ready" and s["episode"]["subject_id"] == "standard"
     rob = s["robot"]
     assert len(rob["pose"]) == 7 and len(rob["force_torque"]) == 6 and len(rob["q"]) == 7
     assert 1.0 < rob["contact_force_n"] < 8.0  # pressed onto the neck at start
