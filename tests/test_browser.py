@@ -113,8 +113,9 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
         assert click.n == 1
         assert s["mode"] == "autonomous" and "operator page" in s["control"]["holder"]
         # During the scan the teleop pad is disabled and says why.
-        page.wait_for("document.querySelector('#pad button').disabled", timeout=5)
-        assert "autonomous scan is running" in page.evaluate("document.getElementById('why-teleop').textContent")
+        page.wait_for("document.getElementById('why-teleop').textContent.includes('autonomous scan is running')",
+                      timeout=10)
+        assert page.evaluate("document.querySelector('#pad button').disabled") is True
         # The force plot is drawn (normal + total + limit) and the legend shows values.
         page.wait_for("document.getElementById('force-legend').textContent.includes('total')", timeout=10)
         lit = page.evaluate("(() => { const c = document.getElementById('force-plot'); const d = c.getContext('2d')"
@@ -140,26 +141,39 @@ def _viser_panel(srv):
     return wait_until(lambda: next(iter(srv.viser.panels.values()), None), 60, what="a viser client panel")
 
 
+def _settled(page, timeout: float = 90.0) -> None:
+    """Wait until the tab's Javascript answers promptly (loading the 3-D scene with software
+    WebGL blocks it for seconds: a tab that busy *should* lose a lease, so tests take control
+    only once it is responsive, as a person clicking would)."""
+    end, quick = time.monotonic() + timeout, 0
+    while time.monotonic() < end and quick < 5:
+        t = time.monotonic()
+        page.evaluate("1")
+        quick = quick + 1 if time.monotonic() - t < 0.25 else 0
+        time.sleep(0.3)
+
+
 def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
-    with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=3.0) as srv, \
+    with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=5.0) as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
         panel = _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP'))",
                       timeout=60)
+        _settled(page)
         panel.token.value = TOKEN
         panel._take()
         assert panel.lease_id is not None
         lease = srv.service.leases.current()
         # The tab's own heartbeat renews it (software WebGL on a loaded machine: allow time to start).
-        wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 15, what="the tab's first heartbeat")
-        time.sleep(6.0)  # twice the lease timeout: the tab's heartbeat keeps it
+        wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 30, what="the tab's first heartbeat")
+        time.sleep(8.0)  # well past the lease timeout: the tab's heartbeat keeps it
         assert srv.service.leases.current() is not None and "viser" in srv.service.leases.holder()
         _shot(page, tmp_path, "viser.png")
         page.call("Debugger.enable")
         page.call("Debugger.pause")  # the tab freezes (its Javascript stops), the socket stays open
         try:
-            wait_until(lambda: srv.service.leases.current() is None, 8, what="the frozen tab's lease to lapse")
+            wait_until(lambda: srv.service.leases.current() is None, 15, what="the frozen tab's lease to lapse")
             assert srv.viser.panels  # still connected
         finally:
             page.call("Debugger.resume")
