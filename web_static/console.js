@@ -267,7 +267,8 @@ function showDisabled(s) {
   $("why-teleop").textContent = w.teleop ? "Teleop pad disabled: " + w.teleop + "." : "";
   $("why-scan").textContent = [w.start_scan && "Start scan: " + w.start_scan, w.abort && "Abort: " + w.abort].filter(Boolean).join(" · ");
   $("why-rec").textContent = [w.start_recording && "Start recording: " + w.start_recording, w.save && "Save / Discard: " + w.save].filter(Boolean).join(" · ");
-  $("why-control").textContent = [w.reset && "Reset e-stop: " + w.reset, w.mode && "Set mode: " + w.mode].filter(Boolean).join(" · ");
+  $("why-control").textContent = [w.take && "Take control: " + w.take, w.reset && "Reset e-stop: " + w.reset,
+                                   w.mode && "Set mode: " + w.mode].filter(Boolean).join(" · ");
 }
 $("token").addEventListener("input", () => { if (lastState) showDisabled(lastState); });
 
