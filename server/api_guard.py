@@ -122,7 +122,7 @@ def origin_allowed(origin: str | None, host: str | None, extra_ports: Iterable[i
 
 class BodyLimit:
     """ASGI middleware: buffer each HTTP request body up to ``max_bytes`` and answer 413
-    beyond it; the e-stop's body is cut instead (it is never refused)."""
+    beyond it; the e-stop's body is passed through cut instead (it is never refused)."""
 
     def __init__(self, app: Callable[..., Awaitable[None]], max_bytes: int):
         self.app = app
@@ -132,11 +132,15 @@ class BodyLimit:
         if scope.get("type") != "http":
             await self.app(scope, receive, send)
             return
-        estop = scope.get("path") == ESTOP_PATH
-        limit = ESTOP_BODY_BYTES if estop else self.max_bytes
+        if scope.get("path") == ESTOP_PATH:
+            # Never buffered here: the handler reads what arrives within 0.2 s (cut to
+            # ESTOP_BODY_BYTES) and latches; a slow or endless body cannot delay the stop.
+            await self.app(scope, _truncating(receive, ESTOP_BODY_BYTES), send)
+            return
+        limit = self.max_bytes
         declared = next((v for k, v in scope.get("headers", []) if k == b"content-length"), None)
         too_big = False
-        if declared is not None and not estop:
+        if declared is not None:
             try:
                 too_big = int(declared) > limit
             except ValueError:
@@ -149,10 +153,8 @@ class BodyLimit:
                 return
             body, more = msg.get("body", b""), msg.get("more_body", False)
             if size + len(body) > limit:
-                if not estop:
-                    too_big = True
-                    break
-                body = body[:max(0, limit - size)]
+                too_big = True
+                break
             size += len(body)
             chunks.append(body)
         if too_big:
@@ -162,6 +164,21 @@ class BodyLimit:
         scope["headers"] = [(k, v) for k, v in scope.get("headers", []) if k != b"content-length"] + [
             (b"content-length", str(size).encode())]
         await self.app(scope, _replay(chunks, None, receive), send)
+
+
+def _truncating(upstream: Receive, limit: int) -> Receive:
+    """The client's body messages, cut after ``limit`` bytes in all."""
+    seen = [0]
+
+    async def receive() -> dict[str, Any]:
+        msg = await upstream()
+        if msg["type"] == "http.request":
+            body = msg.get("body", b"")
+            keep = body[:max(0, limit - seen[0])]
+            seen[0] += len(keep)
+            msg = {**msg, "body": keep}
+        return msg
+    return receive
 
 
 def _replay(chunks: list[bytes], after: dict[str, Any] | None, upstream: Receive) -> Receive:

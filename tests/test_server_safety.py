@@ -70,6 +70,23 @@ def test_estop_with_a_huge_body_still_latches(api):
     _reset(api)
 
 
+def test_estop_with_a_body_that_never_ends_still_latches_at_once(api):
+    """A client that announces a body and stalls (slow network, broken script) cannot delay
+    the stop: the ack comes within a second while the body is still unfinished."""
+    import socket
+    import time as _time
+    host, port = api.srv.api_url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=5) as sock:
+        t0 = _time.monotonic()
+        sock.sendall(b"POST /api/estop HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 1000\r\n\r\n{\"source\": \"sl")
+        reply = sock.recv(65536).decode("utf-8", "replace")
+        dt = _time.monotonic() - t0
+    assert reply.startswith("HTTP/1.1 200"), reply[:200]
+    assert dt < 1.5 and fresh_state(api)["estop"]["latched"] is True
+    _reset(api)
+
+
 def test_websocket_estop_whatever_the_message_and_bad_heartbeat_gets_an_error(srv, api):
     with connect(_ws_url(srv)) as ws:
         assert json.loads(ws.recv())["type"] == "state"
