@@ -184,9 +184,19 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
     with live_console(tmp_path, viser=True, viser_detail="light") as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
-        _viser_panel(srv)
+        panel = _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP') "
                       "&& b.dataset.uhStyled)", timeout=60)
+        _settled(page)
+        # One click in the viser tab too: Start scan's handler takes control and sets the mode.
+        panel.token.value = TOKEN
+        assert panel.go_btn.disabled is False and srv.service.state()["mode"] == "teleop"
+        panel._do("Start scan", panel._start_scan, auto="autonomous")  # what the button's click runs
+        st = wait_until(lambda: (lambda s: s if (s.get("scan") or {}).get("state") == "running" else None)(
+            srv.service.state()), 30, what="the viser scan")
+        assert st["mode"] == "autonomous" and "viser" in st["control"]["holder"]
+        wait_until(lambda: panel.go_btn.disabled and not panel.teleop_groups[0].visible, 10,
+                   what="Start scan disabled, teleop pad hidden")
         h = page.evaluate("[...document.querySelectorAll('button')].find(b => b.textContent.includes("
                           "'EMERGENCY STOP')).getBoundingClientRect().height")
         assert h >= 60  # as prominent as the operator page's
@@ -202,4 +212,5 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
         s = wait_until(lambda: (lambda st: st if st["estop"]["latched"] else None)(srv.service.state()), 10,
                        what="the e-stop from the Space key")
         assert s["estop"]["source"].startswith("viser")
+        assert s["scan"]["state"] == "aborted"
         page.close()

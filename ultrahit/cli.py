@@ -280,6 +280,9 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
     p.add_argument("--display-fps", type=float, default=20.0, help="ultrasound display frames per second")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="another web origin (https://host:port) whose pages may open the console's WebSockets "
+                        "(repeatable; the console's own and the viser console's are always allowed)")
     _add_population(p)
 
 
@@ -292,7 +295,8 @@ def _run_serve(args: argparse.Namespace) -> int:
                         public_host=args.public_host, dataset_root=Path(args.dataset),
                         checkpoints_root=Path(args.checkpoints), population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,
-                        display_fps=args.display_fps, log_level=args.log_level)
+                        display_fps=args.display_fps, log_level=args.log_level,
+                        allowed_origins=tuple(args.allow_origin))
     return serve(cfg)
 
 
