@@ -15,6 +15,13 @@ so that the robot moves and decisions execute, and measures while it runs:
   before the hold; 0 means the hold preceded every later tick).
 
 Figures are printed; nothing is asserted (the tests check behaviour, not speed).
+
+    .venv/bin/python bench/bench_console.py --fuzz /work/venv-fuzz/bin/schemathesis \
+        [--fuzz-examples 150] [--fuzz-seconds 420]
+
+instead runs a bounded schema-driven fuzz of the OpenAPI (schemathesis, installed in a side
+venv, never in the project's) against a console on 127.0.0.1 and counts the responses by
+status from its HAR report: the 5xx count must be 0.
 """
 from __future__ import annotations
 
@@ -82,7 +89,13 @@ def main() -> int:
     ap.add_argument("--estops", type=int, default=10, help="emergency stops to time")
     ap.add_argument("--no-browser", action="store_true", help="skip the headless-Chromium measurement")
     ap.add_argument("--viser-detail", default="full", choices=["full", "light"], help="3-D detail of viser")
+    ap.add_argument("--fuzz", metavar="SCHEMATHESIS", default=None,
+                    help="run a bounded schemathesis fuzz (path of its executable) instead of the benchmark")
+    ap.add_argument("--fuzz-examples", type=int, default=150, help="fuzz: examples per operation")
+    ap.add_argument("--fuzz-seconds", type=int, default=420, help="fuzz: time budget")
     args = ap.parse_args()
+    if args.fuzz:
+        return fuzz(args.fuzz, args.fuzz_examples, args.fuzz_seconds)
 
     tmp = Path(tempfile.mkdtemp(prefix="ultrahit-bench-"))
     cfg = ConsoleConfig(api_port=free_port(), viser_port=free_port(), token=TOKEN, dataset_root=tmp / "ds",
@@ -154,6 +167,37 @@ def main() -> int:
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
     return 0
+
+
+def fuzz(schemathesis: str, examples: int, seconds: int) -> int:
+    """Bounded fuzz of the live API; prints the requests by status and the 5xx count."""
+    import collections
+    import json
+    import subprocess
+    tmp = Path(tempfile.mkdtemp(prefix="ultrahit-fuzz-"))
+    cfg = ConsoleConfig(api_port=free_port(), viser=False, token=TOKEN, dataset_root=tmp / "ds", log_level="error")
+    srv = ConsoleServer(cfg).start()
+    try:
+        lease = Bench(srv).h["X-Lease"]
+        cmd = [schemathesis, "run", srv.api_url + "/openapi.json", "--checks", "not_a_server_error",
+               "--max-examples", str(examples), "--max-time", str(seconds), "-H", f"Authorization: Bearer {TOKEN}",
+               "-H", f"X-Lease: {lease}", "--request-timeout", "20", "--continue-on-failure", "--report", "har",
+               "--report-dir", str(tmp / "report"), "--seed", "10", "-w", "1", "--no-color"]
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
+        statuses: collections.Counter = collections.Counter()
+        estop: collections.Counter = collections.Counter()
+        for har in (tmp / "report").glob("har-*"):
+            for e in json.loads(har.read_text())["log"]["entries"]:
+                statuses[e["response"]["status"]] += 1
+                if e["request"]["url"].split("?")[0].endswith("/api/estop") and e["request"]["method"] == "POST":
+                    estop[e["response"]["status"]] += 1
+        alive = srv.service.loop.alive
+    finally:
+        srv.stop()
+    print(f"schemathesis exit {p.returncode}; {sum(statuses.values())} requests; by status "
+          f"{dict(sorted(statuses.items()))}; 5xx: {sum(v for k, v in statuses.items() if k >= 500)}; "
+          f"POST /api/estop by status {dict(estop)}; simulation alive after: {alive}")
+    return 0 if not any(k >= 500 for k in statuses) else 1
 
 
 if __name__ == "__main__":

@@ -124,12 +124,14 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
         assert lit > 500
         time.sleep(1.5)
         _shot(page, tmp_path, "operator_scan.png")
-        click("#abort-scan")
-        wait_until(lambda: (api.state().get("scan") or {}).get("state") == "aborted", 10, what="abort")
+        if not page.evaluate("document.getElementById('abort-scan').disabled"):  # (a quick scan may be over)
+            click("#abort-scan")
+        wait_until(lambda: (api.state().get("scan") or {}).get("state") in ("aborted", "done"), 30, what="scan end")
         # Start recording: one click too (back to teleop).
+        before = click.n
         click("#rec-start")
         wait_until(lambda: api.state()["recording"]["active"], 20, what="recording")
-        assert click.n == 3 and fresh_state(api)["mode"] == "teleop"
+        assert click.n - before == 1 and fresh_state(api)["mode"] == "teleop"
         page.wait_for("!document.getElementById('rec-save').disabled", timeout=5)
         assert page.evaluate("document.getElementById('why-rec').textContent").find("nothing is being") < 0
         click("#tab-research")
