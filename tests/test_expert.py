@@ -5,7 +5,7 @@ import pytest
 from ultrahit.anatomy import Population, Subject
 from ultrahit.env import ScanEnv
 from ultrahit.evaluation import run_scan
-from ultrahit.expert import Expert
+from ultrahit.policies.expert import Expert
 from ultrahit.policies import make_policy
 
 

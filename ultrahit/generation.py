@@ -133,7 +133,7 @@ def run_job(job: Job, population_seed: int, population_size: int) -> dict[str, A
     # Imported here so that worker processes pay for the heavy modules themselves.
     from .env import ScanEnv
     from .evaluation.trials import run_scan
-    from .expert import Expert
+    from .policies.expert import Expert
     env = _worker_env()
     pop = Population(seed=population_seed, size=population_size)
     subject = pop.subject(job.subject_id)

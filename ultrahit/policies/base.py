@@ -69,6 +69,6 @@ def _load_builtin() -> None:
     # interface never pulls in heavy dependencies.
     from . import rule_based  # noqa: F401
     try:
-        from .. import expert  # noqa: F401
+        from . import expert  # noqa: F401
     except ImportError:
         pass

@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from .anatomy import Anatomy, transverse_view
-from .env.scan_env import pose_error
-from .policies.base import STOP, Decision, register_policy
-from .policies.rule_based import OPPOSITE, ROUTINE
+from ..anatomy import Anatomy, transverse_view
+from ..env.scan_env import pose_error
+from .base import STOP, Decision, register_policy
+from .rule_based import OPPOSITE, ROUTINE
 
 MM = 1e-3
 
@@ -82,7 +82,7 @@ class Expert:
         self._pending: list[str] = []
         self._stage = 1
         self._stage_steps = 0
-        from .env.scoring import ViewScoring, ica_target_view, score_view
+        from ..env.scoring import ViewScoring, ica_target_view, score_view
         self._scoring = context.get("scoring") or ViewScoring()  # the environment's thresholds
         self._t2 = ica_target_view(self.anat, self._scoring)
         # Stop on a view nearly as good as the best reachable one (never below success).
@@ -119,7 +119,7 @@ class Expert:
         """"up"/"down" when easing or adding ~1 mm of indentation would raise the view score
         clearly (the vessel's depth in the image follows the compression), within the force
         band with a margin of one step (~0.7 N); else None."""
-        from .env.scoring import score_view
+        from ..env.scoring import score_view
         lo, hi = self.config.force_band_n
         for action, sign, allowed in (("up", -1.0, force > lo + 0.7), ("down", 1.0, force < hi - 0.7)):
             if not allowed:
