@@ -10,7 +10,7 @@ whether it is already done, so a save interrupted at any point is finished by ru
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -21,9 +21,35 @@ from .atomic import atomic_write_parquet
 from .journal import EpisodeJournal
 from .layout import DatasetFormatError, FileRef
 from .meta import EpisodeMeta, episodes_table
+from .schema import DatasetSchema
 
-if TYPE_CHECKING:
-    from .writer import DatasetWriter
+
+class _Config(Protocol):
+    episodes_per_meta_file: int
+    row_group_size: int
+
+
+class CommitTarget(Protocol):
+    """What a save needs of the dataset it goes into (:class:`~ultrahit.data.DatasetWriter`
+    provides it). A protocol rather than the writer class, so that this module does not
+    import the writer that imports it."""
+
+    root: Path
+    schema: DatasetSchema
+    config: _Config
+    chunks_size: int
+    data_files_size_in_mb: float
+    rows: list[dict[str, Any]]
+    tasks: list[str]
+
+    @property
+    def num_episodes(self) -> int: ...
+
+    @property
+    def total_frames(self) -> int: ...
+
+    def write_dataset_meta(self) -> None:
+        """Rewrite tasks, stats and info from ``rows`` and ``tasks``."""
 
 PLAN_VERSION = 1
 # Rough bytes per frame of the non-image columns, for the file-size rule.
@@ -40,7 +66,7 @@ def meta_ref(row: dict[str, Any]) -> FileRef:
     return FileRef(row["meta/episodes/chunk_index"], row["meta/episodes/file_index"])
 
 
-def _episode_stats(writer: DatasetWriter, frames: pa.Table, episode_index: int, from_index: int,
+def _episode_stats(writer: CommitTarget, frames: pa.Table, episode_index: int, from_index: int,
                    task_index: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
     n = frames.num_rows
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -66,7 +92,7 @@ def _column_values(table: pa.Table, key: str, dim: int) -> np.ndarray:
     return np.asarray(col.to_numpy(zero_copy_only=False)).reshape(len(col), 1)
 
 
-def _stage2_start(writer: DatasetWriter, frames: pa.Table, given: int | None) -> int:
+def _stage2_start(writer: CommitTarget, frames: pa.Table, given: int | None) -> int:
     if "label.stage" not in writer.schema.features:
         return -1 if given is None else int(given)
     stage = _column_values(frames, "label.stage", 1)[:, 0]
@@ -78,7 +104,7 @@ def _stage2_start(writer: DatasetWriter, frames: pa.Table, given: int | None) ->
     return derived
 
 
-def plan_commit(writer: DatasetWriter, journal: EpisodeJournal, frames: pa.Table, meta: EpisodeMeta,
+def plan_commit(writer: CommitTarget, journal: EpisodeJournal, frames: pa.Table, meta: EpisodeMeta,
                 success: bool, stage2_start_frame: int | None, recovered: bool) -> dict[str, Any]:
     """Decide the save of ``journal``'s episode; JSON-able, nothing is written."""
     ep = journal.episode_index
@@ -144,7 +170,7 @@ def plan_commit(writer: DatasetWriter, journal: EpisodeJournal, frames: pa.Table
     }
 
 
-def data_table(writer: DatasetWriter, frames: pa.Table, plan: dict[str, Any]) -> pa.Table:
+def data_table(writer: CommitTarget, frames: pa.Table, plan: dict[str, Any]) -> pa.Table:
     """The episode's rows in the final data-file layout."""
     row = plan["row"]
     n = frames.num_rows
@@ -165,7 +191,7 @@ def data_table(writer: DatasetWriter, frames: pa.Table, plan: dict[str, Any]) ->
     return pa.Table.from_arrays(cols, schema=schema)
 
 
-def apply_commit(writer: DatasetWriter, journal: EpisodeJournal, plan: dict[str, Any],
+def apply_commit(writer: CommitTarget, journal: EpisodeJournal, plan: dict[str, Any],
                  frames: pa.Table | None) -> None:
     """Perform (or finish) the planned save, then delete the journal."""
     if plan.get("version") != PLAN_VERSION:
@@ -188,11 +214,11 @@ def apply_commit(writer: DatasetWriter, journal: EpisodeJournal, plan: dict[str,
                              compression="snappy")
         writer.rows.append(row)
     writer.tasks = list(plan["tasks"])
-    writer._write_dataset_meta()
+    writer.write_dataset_meta()
     journal.remove(writer.root)
 
 
-def _write_data(writer: DatasetWriter, ref: FileRef, new: pa.Table, rows_before: int, ep: int) -> None:
+def _write_data(writer: CommitTarget, ref: FileRef, new: pa.Table, rows_before: int, ep: int) -> None:
     path: Path = ref.data_path(writer.root)
     if path.exists():
         try:

@@ -156,7 +156,7 @@ class DatasetWriter:
         self.data_files_size_in_mb = self.config.data_files_size_in_mb
         self.rows: list[dict[str, Any]] = []
         self.tasks: list[str] = []
-        self._write_dataset_meta()
+        self.write_dataset_meta()
 
     @classmethod
     def open(cls, root: str | os.PathLike[str], schema: DatasetSchema | None = None,
@@ -191,7 +191,7 @@ class DatasetWriter:
             info = read_info(root)  # recovery may have rewritten it
             if info.get("total_episodes") != len(self.rows) or info.get("total_frames") != self.total_frames:
                 log.warning("%s: info.json totals disagreed with the episodes table; rewriting them", root)
-                self._write_dataset_meta()
+                self.write_dataset_meta()
         except BaseException:
             self._release_lock()
             raise
@@ -397,7 +397,7 @@ class DatasetWriter:
             raise RuntimeError(f"saving episode {journal.episode_index} of {self.root} failed midway ({e}); "
                                "the writer is closed. DatasetWriter.open() will finish the save.") from e
 
-    def _write_dataset_meta(self) -> None:
+    def write_dataset_meta(self) -> None:
         """Rewrite tasks.parquet, stats.json and info.json from the episodes table (atomic each)."""
         atomic_write_parquet(self.root / TASKS_PATH, tasks_table(self.tasks))
         agg = _stats.aggregate([r["stats"] for r in self.rows]) if self.rows else {}

@@ -13,9 +13,8 @@ import numpy as np
 
 from ..anatomy import Subject
 from ..data import NO_ACTION, DatasetWriter, EpisodeMeta
-from ..policies.base import STOP, Decision
-from ..policies.rule_based import ROUTINE
-from ..robot.actions import get_action
+from ..policies.base import Decision
+from ..robot.actions import ROUTINE, STOP, get_action
 
 
 def scan_frame(obs: dict[str, Any], info: dict[str, Any], decision: Decision | str) -> dict[str, Any]:

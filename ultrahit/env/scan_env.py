@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..anatomy import Anatomy, Subject, standard_views
-from ..policies.base import STOP
-from ..robot.actions import ActionConfig, get_action
+from ..robot.actions import STOP, ActionConfig, get_action
 from ..robot.sim import SimConfig, SimRobot
 from ..ultrasound import ProbeSpec, UltrasoundRenderer
 from .conditions import START_KINDS, MotionSchedule, start_pose

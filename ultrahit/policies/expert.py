@@ -28,7 +28,8 @@ import numpy as np
 
 from ..anatomy import Anatomy, transverse_view
 from ..env.scan_env import pose_error
-from .base import STOP, Decision, register_policy
+from ..robot.actions import STOP
+from .base import Decision
 from .rule_based import OPPOSITE, ROUTINE
 
 MM = 1e-3
@@ -61,11 +62,11 @@ def _argmax_abs(errs: dict[str, float]) -> tuple[str, float]:
     return k, errs[k]
 
 
-@register_policy("expert", "Privileged expert (ground truth): sonographer-like two-stage scan")
 class Expert:
     """Ground-truth expert policy; needs ``context['anatomy']`` at reset."""
 
     name = "expert"
+    description = "Privileged expert (ground truth): sonographer-like two-stage scan"
     privileged = True
 
     def __init__(self, config: ExpertConfig | None = None, **kwargs: Any):

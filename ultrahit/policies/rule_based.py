@@ -10,9 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from .base import STOP, Decision, register_policy
+from ..robot.actions import ROUTINE, STOP
+from .base import Decision
 
-ROUTINE = {1: "forward", 2: "yaw+"}
+__all__ = ["ROUTINE", "EXPLORE_DIRECTIONS", "OPPOSITE", "ExecutorConfig", "RuleBasedExplore",
+           "StandardizedPathExecutor"]
 
 
 @dataclass
@@ -30,11 +32,11 @@ class ExecutorConfig:
             raise ValueError(f"stop must be 'oracle' or 'budget', got {self.stop!r}")
 
 
-@register_policy("rule-based", "Standardized Path Executor: Forward in stage 1, +Yaw in stage 2")
 class StandardizedPathExecutor:
     """Routine actions only; the paper's 'Rule-based' baseline."""
 
     name = "rule-based"
+    description = "Standardized Path Executor: Forward in stage 1, +Yaw in stage 2"
 
     def __init__(self, config: ExecutorConfig | None = None, **kwargs: Any):
         self.config = config or ExecutorConfig(**kwargs)
@@ -78,9 +80,11 @@ OPPOSITE = {"right": "left", "left": "right", "forward": "back", "back": "forwar
             "pitch+": "pitch-", "pitch-": "pitch+", "down": "up", "up": "down"}
 
 
-@register_policy("rule-based-explore", "Rule-based + Explore: routine path, then 12 directional searches")
 class RuleBasedExplore(StandardizedPathExecutor):
+    """The paper's 'Rule-based + Explore' baseline."""
+
     name = "rule-based-explore"
+    description = "Rule-based + Explore: routine path, then 12 directional searches"
 
     def __init__(self, routine_steps: int = 45, steps_per_direction: int = 2, **kwargs: Any):
         super().__init__(**kwargs)

@@ -81,6 +81,15 @@ NUM_ACTIONS = len(ACTIONS)
 _BY_NAME = {a.name: a for a in ACTIONS}
 _BY_KEY = {a.key: a for a in ACTIONS}
 
+# The rest of the decision vocabulary (policies return these, the environment, backends and
+# datasets act on them). Kept here, with the actions, so that nothing below the policies has
+# to import a policy module to know them.
+#: The decision that ends the current stage (the paper's Stop Model signal; UltraBot key "x").
+STOP = "stop"
+#: The routine action of each stage (Forward in stage 1, +Yaw in stage 2); every other motion
+#: is corrective (``label.gate`` = 1).
+ROUTINE: dict[int, str] = {1: "forward", 2: "yaw+"}
+
 
 def _valid() -> str:
     return ", ".join(f"{a.index}={a.name}({a.key!r})" for a in ACTIONS)

@@ -1,0 +1,215 @@
+"""Package layout: no import cycles in ``ultrahit/`` and ``server/``, lower layers never import
+higher ones.
+
+The import graph is read from the source with :mod:`ast` (nothing is imported), and counts
+*every* import statement: module level, inside functions (lazy imports) and under
+``if TYPE_CHECKING:``. A lazy import still ties two modules together; deferring it only hides a
+cycle until the day someone hoists it.
+
+An edge goes to the module an import names (``from .x import y`` -> ``x``, or ``x.y`` when
+``y`` is a submodule). Importing a submodule is not counted as importing its package's
+``__init__``: every package would otherwise be "a cycle" with its own ``__init__``.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("ultrahit", "server")
+
+# Cycles being broken on other branches (issue 10): the coordinator removes an entry once the
+# branch that fixes it is merged. Each is matched by the exact set of modules in the cycle.
+KNOWN_CYCLES: dict[frozenset[str], str] = {
+    frozenset({"ultrahit.ultrasound.beam", "ultrahit.ultrasound.speckle"}): "ultrasound branch",
+    frozenset({"server.console", "server.trial_jobs"}): "console branch",
+    frozenset({"server.sim_loop", "server.telemetry"}): "console branch",
+}
+
+# Layers from the bottom: a module may import its own layer and the ones below, never above.
+# Names are module prefixes; the most specific prefix of a module decides its layer.
+# - the action vocabulary (12 motions, STOP, the routine action of each stage) is the bottom:
+#   datasets, policies, environment and backends all speak it;
+# - the policy interface (Decision, Policy) sits below the environment, which records
+#   decisions; the policies themselves (which read the environment's scoring) sit above it;
+# - a robot backend wraps the simulated environment, so it sits above the environment.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("ultrahit.robot.actions",),
+    ("ultrahit.data", "ultrahit.anatomy"),
+    ("ultrahit.ultrasound",),
+    ("ultrahit.policies.base",),
+    ("ultrahit.robot",),
+    ("ultrahit.env",),
+    ("ultrahit.robot.backend",),
+    ("ultrahit.policies",),
+    ("ultrahit.evaluation", "ultrahit.generation"),
+    ("server",),
+    ("ultrahit.cli", "ultrahit.__main__"),
+)
+
+
+def module_files() -> dict[str, Path]:
+    """Dotted module name -> source file, for every module of the checked packages."""
+    out: dict[str, Path] = {}
+    for pkg in PACKAGES:
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            parts = list(path.relative_to(REPO).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def _resolve(module: str, is_package: bool, level: int, name: str | None) -> str:
+    """Absolute name of a (possibly relative) ``from`` / ``import`` target."""
+    if level == 0:
+        return name or ""
+    base = module.split(".")
+    # a package's __init__ resolves "." to itself; a plain module to its parent
+    base = base if is_package else base[:-1]
+    base = base[: len(base) - (level - 1)]
+    return ".".join(base + ([name] if name else []))
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the checked modules it imports (statically, every import statement)."""
+    files = module_files()
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for mod, path in files.items():
+        is_pkg = path.name == "__init__.py"
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = _resolve(mod, is_pkg, node.level, node.module)
+                for a in node.names:
+                    sub = f"{base}.{a.name}" if base else a.name
+                    targets.append(sub if sub in files else base)
+            for t in targets:
+                # "import a.b.c" names a.b.c; keep the longest prefix that is one of ours
+                while t and t not in files:
+                    t = t.rpartition(".")[0]
+                if t and t != mod:
+                    graph[mod].add(t)
+    return graph
+
+
+def strongly_connected(graph: dict[str, set[str]]) -> list[frozenset[str]]:
+    """Tarjan's strongly connected components with more than one module (the cycles)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[frozenset[str]] = []
+    counter = [0]
+
+    def visit(v: str) -> None:
+        # recursion depth is bounded by the number of modules (~100)
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(frozenset(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _layer(module: str) -> int | None:
+    best: tuple[int, int] | None = None  # (prefix length, layer): the most specific prefix wins
+    for i, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if module == p or module.startswith(p + "."):
+                if best is None or len(p) > best[0]:
+                    best = (len(p), i)
+    return None if best is None else best[1]
+
+
+def test_the_graph_sees_relative_lazy_and_type_checking_imports(tmp_path, monkeypatch):
+    """The detector itself: a cycle through a lazy import and one through TYPE_CHECKING count."""
+    pkg = tmp_path / "ultrahit"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("from .a import A\n")
+    (pkg / "sub" / "a.py").write_text("def f():\n    from . import b\n")
+    (pkg / "sub" / "b.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .a import A\n")
+    (pkg / "c.py").write_text("from .sub import a\nimport ultrahit.sub.b\n")
+    monkeypatch.setitem(globals(), "REPO", tmp_path)
+    monkeypatch.setitem(globals(), "PACKAGES", ("ultrahit",))
+    g = import_graph()
+    assert g["ultrahit.sub.a"] == {"ultrahit.sub.b"}
+    assert g["ultrahit.sub.b"] == {"ultrahit.sub.a"}
+    assert g["ultrahit.c"] == {"ultrahit.sub.a", "ultrahit.sub.b"}
+    assert g["ultrahit.sub"] == {"ultrahit.sub.a"}
+    assert strongly_connected(g) == [frozenset({"ultrahit.sub.a", "ultrahit.sub.b"})]
+
+
+def _cycle_params():
+    found = strongly_connected(import_graph())
+    params = []
+    for known, owner in KNOWN_CYCLES.items():
+        # xfail(strict) fails loudly once the other branch's fix lands: then delete the entry
+        params.append(pytest.param(known, id=" <-> ".join(sorted(known)),
+                                   marks=pytest.mark.xfail(reason=f"known cycle, fixed on the {owner}",
+                                                           strict=True)))
+    return found, params
+
+
+_FOUND, _KNOWN_PARAMS = _cycle_params()
+
+
+def test_no_import_cycles_besides_the_known_ones():
+    unexpected = [sorted(c) for c in _FOUND if c not in KNOWN_CYCLES]
+    assert not unexpected, f"import cycles (module sets): {unexpected}"
+
+
+@pytest.mark.parametrize("cycle", _KNOWN_PARAMS)
+def test_known_cycle_is_gone(cycle):
+    """Each known cycle, by name; expected to fail until its branch is merged."""
+    assert cycle not in _FOUND, f"still a cycle: {sorted(cycle)}"
+
+
+def test_lower_layers_never_import_higher_ones():
+    graph = import_graph()
+    bad = []
+    for mod, targets in sorted(graph.items()):
+        lm = _layer(mod)
+        for t in sorted(targets):
+            lt = _layer(t)
+            if lm is not None and lt is not None and lt > lm:
+                bad.append(f"{mod} -> {t}")
+    assert not bad, "imports from a lower layer into a higher one:\n" + "\n".join(bad)
+
+
+def test_the_expert_is_a_policy_and_the_action_vocabulary_lives_with_the_actions():
+    files = module_files()
+    assert "ultrahit.policies.expert" in files and "ultrahit.expert" not in files
+    graph = import_graph()
+    # the interface imports no policy; the registry imports its members, they never import it
+    assert not graph["ultrahit.policies.base"] & {"ultrahit.policies.rule_based", "ultrahit.policies.expert"}
+    for member in ("ultrahit.policies.rule_based", "ultrahit.policies.expert"):
+        assert "ultrahit.policies.registry" not in graph[member]
+    from ultrahit.policies import STOP
+    from ultrahit.robot.actions import STOP as ACTION_STOP
+    assert STOP is ACTION_STOP == "stop"

@@ -1,0 +1,56 @@
+"""The registry the console, the CLI and the trial runners look policies up in.
+
+The built-in policies are listed here (imported lazily, so that importing the registry never
+pulls in heavy modules); the policies themselves never import the registry, so the registry
+and its members form no import cycle. Policies defined elsewhere (e.g. a learned policy) are
+added with :func:`register_policy` by the module that defines them.
+
+A policy class carries ``name`` and a one-line ``description``.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from .base import Policy
+
+Factory = Callable[..., Policy]
+
+# Policies added at run time by register_policy (name -> description, factory).
+_EXTRA: dict[str, tuple[str, Factory]] = {}
+
+
+def _builtin() -> dict[str, tuple[str, Factory]]:
+    """The built-in policies: name -> (description, factory)."""
+    from .expert import Expert
+    from .rule_based import RuleBasedExplore, StandardizedPathExecutor
+    return {cls.name: (cls.description, cls) for cls in (StandardizedPathExecutor, RuleBasedExplore, Expert)}
+
+
+def _all() -> dict[str, tuple[str, Factory]]:
+    return {**_builtin(), **_EXTRA}
+
+
+def register_policy(name: str, description: str) -> Callable[[Factory], Factory]:
+    """Class decorator / factory registration: ``make_policy(name, **kwargs)`` builds it.
+
+    A name already taken by a built-in policy is refused (ValueError) rather than shadowed.
+    """
+    def deco(factory: Factory) -> Factory:
+        if name in _builtin():
+            raise ValueError(f"policy name {name!r} is taken by a built-in policy")
+        _EXTRA[name] = (description, factory)
+        return factory
+    return deco
+
+
+def available_policies() -> dict[str, str]:
+    """Registered policy names and one-line descriptions."""
+    return {k: v[0] for k, v in sorted(_all().items())}
+
+
+def make_policy(name: str, **kwargs: Any) -> Policy:
+    """Build a registered policy by name; unknown names list the valid ones."""
+    table = _all()
+    if name not in table:
+        raise ValueError(f"unknown policy {name!r}; available: {sorted(table)}")
+    return table[name][1](**kwargs)
