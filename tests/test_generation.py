@@ -54,3 +54,103 @@ def test_cli_dataset_info_rejects_a_non_dataset(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ultrahit.cli", "dataset", "info", str(tmp_path)],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "not a dataset" in out.stderr
+
+
+# --- a kill at every step of a save, then a resumed run ----------------------------------
+# The expert scan is replaced by a fast fake (generation's job -> frames step); everything
+# from the writer down is the real code. The child arms a counter while the second job's
+# episode is being saved and SIGKILLs itself right before step KILL_AT: each write of a
+# journal part, the commit plan, the data file, the episodes file, tasks, stats, info, the
+# journal's removal and the trash deletion.
+FAKE_JOB = '''
+import numpy as np
+def fake_run_job(job, population_seed, population_size):
+    rng = np.random.default_rng(job.seed % 1000)
+    frames = []
+    for i in range(5):
+        frames.append({
+            "observation.images.ultrasound": rng.integers(0, 256, (256, 256, 1), dtype=np.uint8),
+            "observation.state": rng.normal(size=13).astype(np.float32),
+            "action": np.array([-1 if i == 4 else i], dtype=np.int64),
+            "label.stage": np.array([1], dtype=np.int64), "label.gate": np.array([0], dtype=np.int64),
+            "label.stop": np.array([int(i == 4)], dtype=np.int64),
+            "label.distances": np.zeros(6, np.float32), "label.view_scores": np.zeros(2, np.float32)})
+    return {"job": job, "frames": frames, "success": True, "result": {"failure": None},
+            "subject_json": "{}", "motion_json": "{}", "rss_mib": 0.0}
+'''
+
+KILL_CHILD = FAKE_JOB + '''
+import os, signal, sys, types
+from pathlib import Path
+import ultrahit.generation as gen
+from ultrahit.data import commit as C, journal as J, writer as W
+
+root, kill_at = Path(sys.argv[1]), int(sys.argv[2])
+gen.run_job = fake_run_job
+state = {"armed": False, "step": 0}
+
+def step(name, fn):
+    def wrapped(*a, **k):
+        if state["armed"]:
+            if state["step"] == kill_at:
+                print("KILL", name, flush=True)
+                os.kill(os.getpid(), signal.SIGKILL)
+            state["step"] += 1
+        return fn(*a, **k)
+    return wrapped
+
+C.atomic_write_parquet = step("commit.parquet", C.atomic_write_parquet)
+W.atomic_write_parquet = step("writer.parquet", W.atomic_write_parquet)
+W.atomic_write_json = step("writer.json", W.atomic_write_json)
+J.atomic_write_parquet = step("journal.part", J.atomic_write_parquet)
+J.atomic_write_json = step("journal.json", J.atomic_write_json)
+J.EpisodeJournal.remove = step("journal.remove", J.EpisodeJournal.remove)
+J.shutil = types.SimpleNamespace(rmtree=step("trash.rmtree", J.shutil.rmtree))
+save = W.DatasetWriter.save_episode
+def save_episode(self, *a, **k):
+    state["armed"] = self.num_episodes == 1  # the second job's save
+    try:
+        return save(self, *a, **k)
+    finally:
+        state["armed"] = False
+W.DatasetWriter.save_episode = save_episode
+cfg = gen.GenerateConfig.preset("tiny", subjects={"train": 3, "val": 0})
+gen.generate(root, cfg, progress=False)
+print("STEPS", state["step"], flush=True)
+'''
+
+
+def _kill_run(tmp_path, kill_at: int) -> tuple[subprocess.CompletedProcess, object]:
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    script = tmp_path / "child.py"
+    script.write_text(KILL_CHILD)
+    root = tmp_path / "ds"
+    out = subprocess.run([sys.executable, str(script), str(root), str(kill_at)], capture_output=True,
+                         text=True, timeout=120)
+    return out, root
+
+
+def test_resume_after_a_kill_at_every_step_of_a_save_records_each_job_once(tmp_path, monkeypatch):
+    import ultrahit.generation as gen
+    ns: dict = {}
+    exec(FAKE_JOB, ns)
+    monkeypatch.setattr(gen, "run_job", ns["fake_run_job"])
+    cfg = GenerateConfig.preset("tiny", subjects={"train": 3, "val": 0})
+    jobs = sorted(j.job_id for j in make_jobs(cfg))
+    full, _ = _kill_run(tmp_path / "count", 10**6)
+    assert full.returncode == 0, full.stderr
+    n_steps = int(full.stdout.split("STEPS")[1])
+    assert n_steps >= 9  # part, plan, data, episodes, tasks, stats, info, remove, rmtree
+    killed_in = []
+    for k in range(n_steps):
+        out, root = _kill_run(tmp_path / f"k{k}", k)
+        assert out.returncode == -9, f"step {k}: {out.stdout} {out.stderr}"
+        killed_in.append(out.stdout.split("KILL")[1].strip())
+        s = generate(root, cfg, progress=False)
+        r = DatasetReader(root)
+        notes = [e["notes"].split()[0] for e in r.episodes]
+        assert sorted(notes) == [f"job:{j}" for j in jobs], f"kill before {killed_in[-1]} (step {k}): {notes}"
+        assert s["skipped"] + s["new"] == len(jobs)
+        assert r.num_frames == 5 * len(jobs) and r.info["total_episodes"] == len(jobs)
+        assert done_jobs(root) == set(jobs)
+    assert {"commit.parquet", "writer.json", "journal.remove", "trash.rmtree"} <= set(killed_in)

@@ -111,17 +111,25 @@ def make_jobs(cfg: GenerateConfig) -> list[Job]:
     return jobs
 
 
-def done_jobs(root: Path) -> set[str]:
-    """Job ids already saved in a dataset (empty if it does not exist yet)."""
-    if not (root / "meta" / "info.json").exists():
-        return set()
-    reader = DatasetReader(root)
+def jobs_in(episodes: list[dict[str, Any]]) -> set[str]:
+    """Job ids named in the notes of episode rows."""
     out = set()
-    for ep in reader.episodes:
+    for ep in episodes:
         for token in str(ep.get("notes", "")).split():
             if token.startswith(JOB_TAG):
                 out.add(token[len(JOB_TAG):])
     return out
+
+
+def done_jobs(root: Path) -> set[str]:
+    """Job ids already saved in a dataset (empty if it does not exist yet).
+
+    Read-only: a save interrupted by a kill is not counted until a writer has finished it
+    (:func:`generate` therefore asks its open writer, after the roll-forward, instead).
+    """
+    if not (Path(root) / "meta" / "info.json").exists():
+        return set()
+    return jobs_in(DatasetReader(root).episodes)
 
 
 def _rss_mib() -> float:
@@ -181,13 +189,19 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
     import time
     root = Path(root)
     jobs = make_jobs(cfg)
-    finished = done_jobs(root)
-    todo = [j for j in jobs if j.job_id not in finished]
     fps = 1.0 / 0.667
     if (root / "meta" / "info.json").exists():
+        # Opening finishes a save that a kill interrupted (roll forward) and drops an episode
+        # killed while recording; only then are the episodes the finished jobs.
         writer = DatasetWriter.open(root, DEFAULT_SCHEMA, fps, on_incomplete="discard")
     else:
         writer = DatasetWriter(root, DEFAULT_SCHEMA, fps, robot_type="panda-sim-probe")
+    try:
+        finished = jobs_in(writer.rows)
+    except BaseException:
+        writer.close()
+        raise
+    todo = [j for j in jobs if j.job_id not in finished]
     t0 = time.time()
     n_frames, n_ok, peak_rss = 0, 0, 0.0
     errors: list[str] = []
