@@ -115,7 +115,118 @@ def check(root: Path) -> int:
     print(f"  parquet files: {', '.join(files)}")
     print(f"  all {len(ds)} frames compared with ultrahit.data.DatasetReader:",
           "OK" if not failures else f"{failures} mismatches")
+    failures += check_tools(root, ours)
     return 1 if failures else 0
+
+
+def _same_frames(a, b, pos_a: int, pos_b: int, keys) -> bool:
+    """Frame ``pos_a`` of ultrahit reader ``a`` equals frame ``pos_b`` of reader ``b``."""
+    import numpy as np
+    fa, fb = a.frame(pos_a), b.frame(pos_b)
+    return all(np.array_equal(np.asarray(fa[k]), np.asarray(fb[k])) for k in keys)
+
+
+def check_tools(root: Path, ours) -> int:
+    """LeRobot's editing tools on the dataset: each result is checked with LeRobot and with
+    ultrahit's reader (frames compared value for value, images pixel for pixel). Returns the
+    number of failed tools."""
+    import shutil
+    import traceback
+
+    import numpy as np
+    from lerobot.datasets import dataset_tools as tools
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, MultiLeRobotDataset
+    from PIL import Image
+
+    from ultrahit.data import DatasetReader
+
+    work = Path(tempfile.mkdtemp(prefix="uh-lerobot-tools-"))
+    ds = LeRobotDataset("local/ultrahit-compat", root=root)
+    n_ep, n_fr = ours.num_episodes, ours.num_frames
+    keys = [k for k in ours.schema.all_features() if k not in ("episode_index", "index")]
+    cam = ours.schema.image_keys[0]
+
+    def multi() -> str:
+        for name in ("a", "b"):
+            shutil.copytree(root, work / "multi" / "local" / name)
+        m = MultiLeRobotDataset(["local/a", "local/b"], root=work / "multi")
+        assert len(m) == 2 * n_fr, len(m)
+        assert tuple(np.shape(m.stats[cam]["mean"])) == (3, 1, 1)
+        img = (m[n_fr][cam].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0)
+        assert np.array_equal(img, ours.frame(0)[cam])
+        return f"{len(m)} frames from 2 datasets"
+
+    def delete() -> str:
+        out = tools.delete_episodes(ds, [0], output_dir=work / "deleted", repo_id="local/deleted")
+        r = DatasetReader(work / "deleted")
+        assert out.num_episodes == r.num_episodes == n_ep - 1
+        first_kept = ours.episodes[1]["dataset_from_index"]
+        assert all(_same_frames(r, ours, i, first_kept + i, keys) for i in range(r.num_frames))
+        return f"{r.num_episodes} episodes left, all frames equal"
+
+    def split() -> str:
+        k = max(1, n_ep // 2)
+        parts = tools.split_dataset(ds, {"a": list(range(k)), "b": list(range(k, n_ep))}, output_dir=work / "split")
+        readers = {k: DatasetReader(work / "split" / k) for k in parts}
+        assert sum(r.num_episodes for r in readers.values()) == n_ep
+        assert sum(r.num_frames for r in readers.values()) == n_fr
+        b = readers["b"]
+        start = n_fr - b.num_frames
+        assert all(_same_frames(b, ours, i, start + i, keys) for i in range(b.num_frames))
+        return ", ".join(f"{k}: {r.num_episodes} episodes" for k, r in readers.items())
+
+    def merge() -> str:
+        shutil.copytree(root, work / "copy")
+        other = LeRobotDataset("local/copy", root=work / "copy")
+        out = tools.merge_datasets([ds, other], output_repo_id="local/merged", output_dir=work / "merged")
+        r = DatasetReader(work / "merged")
+        assert out.num_episodes == r.num_episodes == 2 * n_ep and r.num_frames == 2 * n_fr
+        assert all(_same_frames(r, ours, n_fr + i, i, keys) for i in range(0, n_fr, 7))
+        return f"{r.num_episodes} episodes"
+
+    def add_frame() -> str:
+        # LeRobot's recording path: reopen the dataset, add_frame x3, save_episode, finalize.
+        # LeRobot 0.4.4's image writer takes a one-channel frame as a PIL image (mode "L");
+        # a numpy array must have 3 channels there. Either way the PNG it writes is lossless.
+        shutil.copytree(root, work / "added")
+        d = LeRobotDataset("local/added", root=work / "added")
+        rng = np.random.default_rng(5)
+        images = []
+        for i in range(3):
+            frame = {}
+            for k, ft in d.features.items():
+                if k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+                    continue
+                if ft["dtype"] == "image":
+                    images.append(rng.integers(0, 256, tuple(ft["shape"][:2]), dtype=np.uint8))
+                    frame[k] = Image.fromarray(images[-1], mode="L")
+                else:
+                    frame[k] = np.full(tuple(ft["shape"]), i % 2, dtype=ft["dtype"])
+            frame["task"] = ours.frame(0)["task"]
+            d.add_frame(frame)
+        d.save_episode()
+        d.finalize()
+        again = LeRobotDataset("local/added", root=work / "added")
+        r = DatasetReader(work / "added")
+        assert again.num_episodes == r.num_episodes == n_ep + 1 and r.num_frames == n_fr + 3
+        for i in range(3):
+            assert np.array_equal(r.frame(n_fr + i)[cam][:, :, 0], images[i])
+            theirs = (again[n_fr + i][cam].numpy() * 255).round().astype(np.uint8)[0]
+            assert np.array_equal(theirs, images[i])
+        assert all(_same_frames(r, ours, i, i, keys) for i in range(n_fr))
+        return f"episode {n_ep} added (3 frames), read back losslessly by both"
+
+    failures = 0
+    for name, fn in (("MultiLeRobotDataset", multi), ("delete_episodes", delete), ("split_dataset", split),
+                     ("merge_datasets", merge), ("add_frame/save_episode", add_frame)):
+        try:
+            print(f"  tool {name}: OK ({fn()})")
+        except Exception as e:  # report every tool, then fail
+            failures += 1
+            print(f"  tool {name}: FAILED {type(e).__name__}: {e}")
+            traceback.print_exc()
+    shutil.rmtree(work, ignore_errors=True)
+    return failures
 
 
 def main() -> int:

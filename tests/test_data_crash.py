@@ -16,6 +16,11 @@ import pytest
 from ultrahit.data import DatasetReader, DatasetWriter, IncompleteEpisodeError
 from ultrahit.data.layout import STAGING_DIR
 
+REPO = Path(__file__).resolve().parents[1]
+# The child scripts live in a temp folder: put this checkout first on their path, so that they
+# run the code under test (not whichever checkout an editable install points at).
+CHILD_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
+
 # The child writes 2 episodes of 10 frames, then records episode 2 and, in mode "save", saves
 # it. An os.fsync wrapper announces and blocks when a temp file whose path contains HOLD is
 # about to be made durable (after SKIP earlier such files), i.e. in the middle of writing
@@ -75,7 +80,7 @@ def run_and_kill(tmp_path: Path, mode: str, hold: str = "-", skip: int = 0) -> P
     script = tmp_path / "child.py"
     script.write_text(CHILD)
     proc = subprocess.Popen([sys.executable, str(script), str(root), mode, hold, str(skip)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
     try:
         line = proc.stdout.readline()
         assert line.startswith(("RECORDING", "HOLDING")), f"child said {line!r}: {proc.stderr.read()}"
@@ -197,7 +202,7 @@ def test_random_kills_never_lose_saved_episodes(tmp_path):
     seen: dict[int, np.ndarray] = {}
     for _ in range(4):
         proc = subprocess.Popen([sys.executable, str(script), str(root)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+                                stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
         if not proc.stdout.readline():  # wait until at least one episode is saved in this run
             proc.wait()
             pytest.fail(f"writer child failed: {proc.stderr.read()}")

@@ -67,7 +67,7 @@ def test_episodes_table_has_lerobot_columns(ds):
         assert col in t.column_names
     row = t.slice(1, 1).to_pylist()[0]
     assert (row["dataset_from_index"], row["dataset_to_index"], row["length"]) == (3, 6, 3)
-    assert np.asarray(row["stats/observation.images.ultrasound/mean"]).shape == (1, 1, 1)
+    assert np.asarray(row["stats/observation.images.ultrasound/mean"]).shape == (3, 1, 1)  # LeRobot's shape
 
 
 def test_tasks_table_carries_pandas_index_metadata(ds):
@@ -92,3 +92,43 @@ def test_lerobot_loads_the_dataset(ds):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "num_frames=6 num_episodes=2" in out.stdout and "OK" in out.stdout
+    # LeRobot's own editing tools work on the dataset, results checked frame by frame
+    for tool in ("MultiLeRobotDataset", "delete_episodes", "split_dataset", "merge_datasets",
+                 "add_frame/save_episode"):
+        assert f"tool {tool}: OK" in out.stdout, out.stdout
+
+
+def test_grey_image_stats_have_lerobots_rgb_shape_everywhere(ds):
+    """LeRobot's tools require image statistics of shape (3, 1, 1): in each episode row and in
+    stats.json, a grey image's statistics are repeated over the three channels."""
+    t = pq.read_table(ds / "meta/episodes/chunk-000/file-000.parquet")
+    for stat in ("min", "max", "mean", "std", "q01", "q50", "q99"):
+        v = np.asarray(t.column(f"stats/observation.images.ultrasound/{stat}").to_pylist()[0])
+        assert v.shape == (3, 1, 1) and v[0] == v[1] == v[2]
+    stats = json.loads((ds / "meta/stats.json").read_text())
+    assert np.asarray(stats["observation.images.ultrasound"]["mean"]).shape == (3, 1, 1)
+
+
+def test_opening_a_dataset_with_one_channel_image_stats_upgrades_it(ds, tmp_path, caplog):
+    """A dataset written before the stats were per RGB channel gets them on the next open."""
+    import logging
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(ds, old)
+    path = old / "meta/episodes/chunk-000/file-000.parquet"
+    t = pq.read_table(path)
+    for i, name in enumerate(t.column_names):
+        if name.startswith("stats/observation.images.ultrasound/") and not name.endswith("/count"):
+            col = pa.array([v[:1] for v in t.column(name).to_pylist()], type=t.schema.field(name).type)
+            t = t.set_column(i, name, col)
+    pq.write_table(t, path)
+    with caplog.at_level(logging.WARNING):
+        DatasetWriter.open(old).close()
+    assert "per RGB channel" in caplog.text
+    v = np.asarray(pq.read_table(path).column("stats/observation.images.ultrasound/mean").to_pylist()[1])
+    assert v.shape == (3, 1, 1)
+    assert json.loads((old / "meta/stats.json").read_text()) == json.loads((ds / "meta/stats.json").read_text())
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        DatasetWriter.open(old).close()  # nothing left to upgrade
+    assert "per RGB channel" not in caplog.text

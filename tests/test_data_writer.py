@@ -103,9 +103,11 @@ def test_info_tasks_and_stats_follow_lerobot_v3(tmp_path):
     assert np.allclose(stats["observation.state"]["min"], state.min(0))
     pixels = np.stack([f["observation.images.ultrasound"] for f in flat]).astype(np.float64) / 255.0
     img = stats["observation.images.ultrasound"]
-    assert img["mean"].shape == (1, 1, 1) and img["count"].tolist() == [10]
-    assert np.isclose(img["mean"][0, 0, 0], pixels.mean()) and np.isclose(img["std"][0, 0, 0], pixels.std())
-    assert np.isclose(img["max"][0, 0, 0], pixels.max())
+    # a grey image's statistics per RGB channel, as LeRobot computes (and requires) them
+    assert img["mean"].shape == (3, 1, 1) and img["count"].tolist() == [10]
+    for c in range(3):
+        assert np.isclose(img["mean"][c, 0, 0], pixels.mean()) and np.isclose(img["std"][c, 0, 0], pixels.std())
+        assert np.isclose(img["max"][c, 0, 0], pixels.max())
     assert stats["index"]["max"][0] == 9
     for key in ("q01", "q50", "q99"):
         assert key in stats["action"]

@@ -1,6 +1,8 @@
 """`ultrahit generate`: deterministic jobs, resumable runs, dataset content."""
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +10,10 @@ import pytest
 from ultrahit.data import DatasetReader
 from ultrahit.data.info import dataset_summary, summary_png
 from ultrahit.generation import GenerateConfig, done_jobs, generate, make_jobs
+
+REPO = Path(__file__).resolve().parents[1]
+# child scripts run this checkout's code, whatever checkout an editable install points at
+CHILD_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
 
 
 def test_job_list_is_deterministic_and_follows_the_paper_preset():
@@ -126,7 +132,7 @@ def _kill_run(tmp_path, kill_at: int) -> tuple[subprocess.CompletedProcess, obje
     script.write_text(KILL_CHILD)
     root = tmp_path / "ds"
     out = subprocess.run([sys.executable, str(script), str(root), str(kill_at)], capture_output=True,
-                         text=True, timeout=120)
+                         text=True, timeout=120, env=CHILD_ENV)
     return out, root
 
 

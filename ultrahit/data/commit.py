@@ -73,7 +73,8 @@ def _episode_stats(writer: CommitTarget, frames: pa.Table, episode_index: int, f
     for key, ft in writer.schema.features.items():
         if ft.is_image:
             hist = np.asarray(frames.column(f"__hist__/{key}").combine_chunks().flatten().to_numpy())
-            out[key] = _stats.image_stats_from_histograms(hist.reshape(n, ft.shape[2], 256))
+            # [3, 1, 1] even for a one-channel image: LeRobot's tools need it (see stats.py)
+            out[key] = _stats.as_rgb_stats(_stats.image_stats_from_histograms(hist.reshape(n, ft.shape[2], 256)))
         else:
             out[key] = _stats.numeric_stats(_column_values(frames, key, ft.shape[0]))
     out["timestamp"] = _stats.numeric_stats(frames.column("timestamp").to_numpy().reshape(n, 1))
@@ -196,7 +197,10 @@ def apply_commit(writer: CommitTarget, journal: EpisodeJournal, plan: dict[str, 
     """Perform (or finish) the planned save, then delete the journal."""
     if plan.get("version") != PLAN_VERSION:
         raise DatasetFormatError(f"{journal.path}: unknown commit plan version {plan.get('version')!r}")
-    row = {**plan["row"], "stats": _stats.from_jsonable(plan["stats"])}
+    stats = _stats.from_jsonable(plan["stats"])
+    # a plan left by an older writer may hold grey-image statistics of shape [1, 1, 1]
+    stats = {k: (_stats.as_rgb_stats(v) if k in writer.schema.image_keys else v) for k, v in stats.items()}
+    row = {**plan["row"], "stats": stats}
     ep = row["episode_index"]
     if ep > writer.num_episodes:
         raise DatasetFormatError(f"{journal.path}: plan for episode {ep} but the dataset has {writer.num_episodes}")

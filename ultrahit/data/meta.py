@@ -184,7 +184,13 @@ def read_episode_rows(root: Path) -> list[dict[str, Any]]:
                 if name.startswith("stats/"):
                     _, key, stat = name.split("/")
                     dtype = np.int64 if stat == "count" else np.float64
-                    row["stats"].setdefault(key, {})[stat] = np.asarray(value, dtype=dtype)
+                    arr = np.asarray(value, dtype=dtype)
+                    if arr.ndim == 3 and arr.shape[0] == 1:
+                        # a grey image's statistics from before they were given per RGB channel
+                        # (LeRobot's convention, see stats.py): repeat them, so that episodes old
+                        # and new aggregate together
+                        arr = np.repeat(arr, 3, axis=0)
+                    row["stats"].setdefault(key, {})[stat] = arr
                 elif name in EXTRA_DEFAULTS and value is None:
                     continue  # keep the default (null written by another tool)
                 else:

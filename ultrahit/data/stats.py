@@ -2,10 +2,16 @@
 
 Every feature gets ``min``, ``max``, ``mean``, ``std``, ``count`` and the quantiles
 ``q01 q10 q50 q90 q99`` (LeRobot 0.4 keys). Numeric features: one value per vector element,
-computed exactly over the episode's frames, ignoring NaN. Images: one value per channel in
-``[0, 1]`` with shape ``[C, 1, 1]``, computed exactly over *all* pixels from per-frame
+computed exactly over the episode's frames, ignoring NaN. Images: one value per RGB channel in
+``[0, 1]`` with shape ``[3, 1, 1]``, computed exactly over *all* pixels from per-frame
 256-bin histograms (LeRobot samples and downsizes frames instead). ``count`` is the number of
 frames, shape ``[1]``.
+
+A grayscale image (one channel, stored as a one-channel lossless PNG) gets its statistics
+repeated over three channels (:func:`as_rgb_stats`): LeRobot opens every image as RGB to
+compute statistics and requires image statistics of shape ``[3, 1, 1]`` when it aggregates
+them (``merge_datasets``, ``delete_episodes``, ``split_dataset``, ``MultiLeRobotDataset``,
+``save_episode``), so that is what a grey image's statistics are in LeRobot's own datasets.
 
 Dataset statistics aggregate the per-episode ones the way LeRobot does: exact min/max,
 count-weighted mean, pooled variance, and count-weighted averages of the quantiles (an
@@ -54,6 +60,13 @@ def image_stats_from_histograms(histograms: np.ndarray) -> FeatureStats:
         # smallest grey level whose cumulative share reaches q
         out[key] = np.array([levels[int(np.searchsorted(row, q - 1e-12))] for row in cdf])
     return {k: (v if k == "count" else v.reshape(-1, 1, 1)) for k, v in out.items()}
+
+
+def as_rgb_stats(stats: FeatureStats) -> FeatureStats:
+    """Image statistics of shape ``[1, 1, 1]`` (grayscale) repeated to ``[3, 1, 1]``, as LeRobot
+    computes them for a grey image (it converts to RGB first); other shapes are returned as is."""
+    return {k: (v if k == "count" or np.shape(v)[:1] != (1,) else np.repeat(np.asarray(v), 3, axis=0))
+            for k, v in stats.items()}
 
 
 def numeric_stats(values: np.ndarray) -> FeatureStats:

@@ -48,17 +48,18 @@ from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from . import stats as _stats
 from .atomic import atomic_write_json, atomic_write_parquet, remove_stale_temp_files
-from .commit import apply_commit, plan_commit
+from .commit import apply_commit, meta_ref, plan_commit
 from .images import encode_png
 from .journal import EpisodeJournal, empty_trash, list_journals
 from .layout import (
     DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, INFO_PATH, LOCK_PATH, PRIVATE_DIR, STAGING_DIR,
     STATS_PATH, TASKS_PATH, DatasetFormatError, build_info, read_info, splits_block,
 )
-from .meta import EpisodeMeta, read_episode_rows, read_tasks, tasks_table
+from .meta import EpisodeMeta, episodes_table, read_episode_rows, read_tasks, tasks_table
 from .schema import DatasetSchema, SchemaError
 
 log = logging.getLogger(__name__)
@@ -188,6 +189,7 @@ class DatasetWriter:
             self.rows = read_episode_rows(root)
             self.tasks = read_tasks(root)
             self._recover(on_incomplete)
+            self._upgrade_grey_image_stats()
             info = read_info(root)  # recovery may have rewritten it
             if info.get("total_episodes") != len(self.rows) or info.get("total_frames") != self.total_frames:
                 log.warning("%s: info.json totals disagreed with the episodes table; rewriting them", root)
@@ -410,6 +412,31 @@ class DatasetWriter:
             extra={"format_version": 1, "writer": "ultrahit.data.DatasetWriter"},
         )
         atomic_write_json(self.root / INFO_PATH, info)
+
+    def _upgrade_grey_image_stats(self) -> None:
+        """Rewrite episodes files whose grey-image statistics have shape ``[1, 1, 1]`` (written
+        before they were given per RGB channel, which LeRobot's tools require; see
+        :mod:`ultrahit.data.stats`). The rows were read repeated to 3 channels already; each
+        file is replaced atomically, so a kill midway leaves old or new files, both readable."""
+        keys = [f"stats/{k}/mean" for k in self.schema.image_keys]
+        upgraded = False
+        by_file: dict[Any, list[dict[str, Any]]] = {}
+        for row in self.rows:
+            by_file.setdefault(meta_ref(row), []).append(row)
+        for ref, rows in by_file.items():
+            path = ref.episodes_path(self.root)
+            names = set(pq.read_schema(path).names)
+            cols = [k for k in keys if k in names]
+            if not cols:
+                continue
+            first = pq.read_table(path, columns=cols).slice(0, 1).to_pylist()[0]
+            if any(v is not None and len(v) == 1 for v in first.values()):
+                log.warning("%s: giving grey-image statistics per RGB channel (LeRobot's shape) in %s",
+                            self.root, path)
+                atomic_write_parquet(path, episodes_table(rows, self.schema), compression="snappy")
+                upgraded = True
+        if upgraded:
+            self.write_dataset_meta()  # stats.json from the upgraded rows
 
     def _recover(self, on_incomplete: OnIncomplete) -> None:
         for journal in list_journals(self.root, clean=True):
