@@ -120,3 +120,15 @@ def test_images_of_other_sizes_are_resized_or_kept(tmp_path):
     import_ultrabot_csv(tmp_path / "m.csv", tmp_path / "native", image_size=None)
     img = DatasetReader(tmp_path / "native").frame(0)["observation.images.ultrasound"]
     assert img.shape == (100, 120, 1) and (img == 77).all()
+
+
+def test_importing_the_same_csv_twice_is_refused(tmp_path):
+    path, _ = write_csv(tmp_path, ROWS)
+    assert import_ultrabot_csv(path, tmp_path / "ds") == [0, 1, 2]
+    with pytest.raises(ValueError, match=r"already imported .* \(episodes 0..2"):
+        import_ultrabot_csv(path, tmp_path / "ds")
+    assert DatasetReader(tmp_path / "ds").num_episodes == 3
+    # an edited CSV is new data: it is appended
+    text = path.read_text().splitlines()
+    (tmp_path / "edited.csv").write_text("\n".join(text[:5]) + "\n")
+    assert import_ultrabot_csv(tmp_path / "edited.csv", tmp_path / "ds") == [3]

@@ -24,8 +24,31 @@ def command(name: str, help: str):
     return deco
 
 
+def load_subject_file(path: Path) -> Subject:
+    """A subject from its JSON file; every way the file can be wrong is a ValueError."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"subject file {path} cannot be read: {e}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"subject file {path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"subject file {path} must hold a JSON object (schema, subject_id, seed, params), "
+                         f"got a JSON {type(data).__name__}; write one with `ultrahit subject ID --save FILE`")
+    try:
+        return Subject.from_dict(data)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise ValueError(f"subject file {path}: {e}") from None
+
+
 def resolve_subject(spec: str, population: Population | None = None) -> Subject:
-    """A subject from 'standard', 'standard-F', an id like 'S0007', 'seed:123' or a JSON path."""
+    """A subject from 'standard', 'standard-F', an id like 'S0007', 'seed:123' or a JSON path.
+
+    A path (anything ending in ``.json``, or an existing file) is always read as a subject file,
+    whatever the id inside it looks like.
+    """
     population = population or Population()
     if spec in ("standard", "standard-X"):
         return Subject.standard()
@@ -36,15 +59,40 @@ def resolve_subject(spec: str, population: Population | None = None) -> Subject:
             return Subject.sample(int(spec[5:]))
         except ValueError as e:
             raise ValueError(f"bad subject {spec!r}: {e}") from None
-    if spec.endswith(".json"):
-        path = Path(spec)
+    path = Path(spec)
+    if spec.endswith(".json") or path.is_file():
         if not path.is_file():
             raise ValueError(f"subject file {spec} does not exist")
-        return Subject.load(path)
+        return load_subject_file(path)
+    if path.is_dir():
+        raise ValueError(f"{spec} is a folder; one subject is needed here (folders of subject files are "
+                         "accepted by `ultrahit trials --subject` and `ultrahit executor --subject`)")
     if spec.startswith("S"):
         return population.subject(spec)
     raise ValueError(f"unknown subject {spec!r}: use 'standard', 'standard-F', 'standard-M', an id "
                      f"S0000..S{population.size - 1:04d}, 'seed:N' or a subject .json file")
+
+
+def resolve_subjects(spec: str, population: Population | None = None) -> list[Subject]:
+    """Like :func:`resolve_subject`, and a folder gives every ``*.json`` subject file in it
+    (sorted by file name)."""
+    path = Path(spec)
+    if path.is_dir():
+        files = sorted(p for p in path.glob("*.json") if p.is_file())
+        if not files:
+            raise ValueError(f"folder {spec} holds no subject .json files")
+        return [load_subject_file(p) for p in files]
+    return [resolve_subject(spec, population)]
+
+
+def population_split(subject: Subject, population: Population) -> str | None:
+    """The split of a population subject, or None for any other subject (a subject file whose
+    id looks like a population id but whose parameters were edited belongs to no split)."""
+    try:
+        split = population.split_of(subject.subject_id)
+    except ValueError:
+        return None
+    return split if population.subject(subject.subject_id).fingerprint() == subject.fingerprint() else None
 
 
 def _add_population(p: argparse.ArgumentParser) -> None:
@@ -68,8 +116,7 @@ def _run_gallery(args: argparse.Namespace) -> int:
     from .ultrasound.gallery import render_gallery
     pop = _population(args)
     specs = args.subject or ["standard", "S0001", "S0003"]
-    for spec in specs:
-        subj = resolve_subject(spec, pop)
+    for subj in [s for spec in specs for s in resolve_subjects(spec, pop)]:
         out = Path(args.out) / subj.subject_id
         paths = render_gallery(subj, out)
         subj.save(out / "subject.json")
@@ -90,8 +137,12 @@ def _run_subject(args: argparse.Namespace) -> int:
     pop = _population(args)
     subj = resolve_subject(args.subject, pop)
     d = subj.to_dict()
-    if subj.subject_id.startswith("S"):
-        d["split"] = pop.split_of(subj.subject_id)
+    split = population_split(subj, pop)
+    if split is not None:
+        d["split"] = split
+    elif subj.subject_id in pop.ids():
+        print(f"note: {subj.subject_id} here differs from population subject {subj.subject_id} "
+              "(edited parameters); it belongs to no split", file=sys.stderr)
     print(json.dumps(d, indent=2))
     if args.save:
         print(f"saved {subj.save(args.save)}", file=sys.stderr)
@@ -147,10 +198,15 @@ def _run_scan(args: argparse.Namespace) -> int:
     return 0
 
 
+_SUBJECT_HELP = ("subject(s) to run instead of a split: any subject spec (see `ultrahit subject --help`), "
+                 "a subject .json file or a folder of them; repeat for more")
+
+
 def _build_trials(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", action="append", default=None, help="policy name(s); default rule-based")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--subjects", type=int, default=None, help="first N subjects of the split (default all)")
+    p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
     p.add_argument("--start", action="append", default=None, choices=["good", "poor"])
     p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"])
     p.add_argument("--repeats", type=int, default=1)
@@ -164,12 +220,7 @@ def _build_trials(p: argparse.ArgumentParser) -> None:
 def _run_trials(args: argparse.Namespace) -> int:
     from .evaluation.trials import format_table, run_trials, save_results, summarize
     pop = _population(args)
-    ids = pop.split(args.split)
-    if args.subjects is not None:
-        if args.subjects < 1:
-            raise ValueError(f"--subjects must be at least 1, got {args.subjects}")
-        ids = ids[:args.subjects]
-    subjects = [pop.subject(i) for i in ids]
+    subjects = _trial_subjects(args, pop)
     motions = [None if m == "still" else m for m in (args.motion or ["still"])]
     summaries, all_results = [], []
     for name in args.policy or ["rule-based"]:
@@ -177,7 +228,8 @@ def _run_trials(args: argparse.Namespace) -> int:
                          repeats=args.repeats, seed=args.seed, workers=args.workers)
         all_results += res
         summaries.append(summarize(res))
-    print(f"\n{len(subjects)} {args.split} subjects\n" + format_table(summaries))
+    cohort = "given" if getattr(args, "subject", None) else args.split
+    print(f"\n{len(subjects)} {cohort} subjects\n" + format_table(summaries))
     for s in summaries:
         fails = ", ".join(f"{k}: {v}" for k, v in s["failures"].items() if v)
         print(f"{s['policy']}: failures {fails or 'none'}")
@@ -187,9 +239,21 @@ def _run_trials(args: argparse.Namespace) -> int:
     return 0
 
 
+def _trial_subjects(args: argparse.Namespace, pop: Population) -> list[Subject]:
+    """The subjects of ``trials`` / ``executor``: the ``--subject`` specs, else the split."""
+    if args.subjects is not None and args.subjects < 1:
+        raise ValueError(f"--subjects must be at least 1, got {args.subjects}")
+    if getattr(args, "subject", None):
+        subjects = [s for spec in args.subject for s in resolve_subjects(spec, pop)]
+    else:
+        subjects = [pop.subject(i) for i in pop.split(args.split)]
+    return subjects if args.subjects is None else subjects[:args.subjects]
+
+
 def _build_executor(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
-    p.add_argument("--subjects", type=int, default=None)
+    p.add_argument("--subjects", type=int, default=None, help="first N subjects (default all)")
+    p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
     p.add_argument("--start", default="good", choices=["good", "poor"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
@@ -250,21 +314,93 @@ def _run_generate(args: argparse.Namespace) -> int:
 
 
 def _build_dataset(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", choices=["info"])
-    p.add_argument("path", help="dataset folder")
-    p.add_argument("--png", help="PNG path (default PATH/meta/summary.png... written next to the dataset)")
+    sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    info = sub.add_parser("info", help="counts, action histogram, routine/corrective, consistency check, PNG",
+                          description="Summarise a dataset and check its metadata against its data; exit 1 "
+                                      "on any inconsistency, 2 when PATH is not a readable dataset.")
+    info.add_argument("path", help="dataset folder ('.' works)")
+    info.add_argument("--png", help="summary PNG path (default: PATH_summary.png beside the dataset folder, "
+                                    "e.g. datasets/expert_summary.png; a free numbered name if that exists). "
+                                    "An existing file is never overwritten")
+    imp = sub.add_parser("import-ultrabot", help="import an UltraBot training CSV (meta.csv) into a dataset",
+                         description="Import UltraBot's CSV (path, action_key, stage, supervise_distance, "
+                                     "d1..d6) into a new dataset, or append to one made by an earlier import. "
+                                     "The same CSV is never imported twice into one dataset.")
+    imp.add_argument("csv", help="UltraBot meta.csv")
+    imp.add_argument("dest", help="dataset folder (created, or appended to)")
+    imp.add_argument("--split", default="train", choices=["train", "val", "test"])
+    imp.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), default=(256, 256),
+                     help="resize images to H W (default 256 256)")
+    imp.add_argument("--keep-size", action="store_true", help="keep the images' own size (all must match)")
+    imp.add_argument("--fps", type=float, default=1.5, help="decision steps per second (default 1.5)")
+    imp.add_argument("--image-root", help="folder the CSV's relative image paths start from (default: the CSV's)")
+    exp = sub.add_parser("export-ultrabot", help="export a dataset as UltraBot's CSV + PNG images",
+                         description="Write OUT/meta.csv and OUT/images/episode_NNNNNN/frame_NNNNNN.png "
+                                     "(lossless copies of the stored PNGs). OUT must be new or empty.")
+    exp.add_argument("path", help="dataset folder")
+    exp.add_argument("out", help="output folder (must not exist or be empty)")
+    exp.add_argument("--split", action="append", choices=["train", "val", "test"], default=None,
+                     help="only episodes of this split (repeat for more; default all)")
 
 
-@command("dataset", "inspect a demonstration dataset: `ultrahit dataset info PATH`")(_build_dataset)
+def _default_summary_png(path: Path) -> Path:
+    from .data.info import free_png_path
+    root = path.resolve()  # "." has no name; its resolved folder does
+    return free_png_path(root.with_name(root.name + "_summary.png"))
+
+
+@command("dataset", "datasets: `ultrahit dataset info PATH`, `import-ultrabot CSV DEST`, "
+                    "`export-ultrabot PATH OUT`")(_build_dataset)
 def _run_dataset(args: argparse.Namespace) -> int:
-    from .data.info import dataset_summary, format_summary, summary_png
-    if not (Path(args.path) / "meta" / "info.json").is_file():
-        raise ValueError(f"{args.path} is not a dataset (no meta/info.json)")
-    s = dataset_summary(args.path)
+    if args.action == "import-ultrabot":
+        from .data import import_ultrabot_csv
+        size = None if args.keep_size else tuple(args.image_size)
+        if size is not None and min(size) < 1:
+            raise ValueError(f"--image-size must be positive, got {size}")
+        from .data import DatasetLockedError, IncompleteEpisodeError
+        try:
+            saved = import_ultrabot_csv(args.csv, args.dest, split=args.split, image_size=size, fps=args.fps,
+                                        image_root=Path(args.image_root) if args.image_root else None)
+        except (DatasetLockedError, IncompleteEpisodeError, FileExistsError) as e:
+            raise ValueError(str(e)) from None
+        print(f"{args.dest}: imported {len(saved)} episodes ({saved[0]}..{saved[-1]}) from {args.csv}"
+              if saved else f"{args.csv} has no rows; nothing imported")
+        return 0
+    if args.action == "export-ultrabot":
+        from .data import export_ultrabot_csv
+        from .data.layout import read_info
+        read_info(Path(args.path))  # a clear error for a folder that is not a dataset
+        try:
+            out = export_ultrabot_csv(args.path, args.out, splits=tuple(args.split) if args.split else None)
+        except (FileExistsError, KeyError) as e:
+            raise ValueError(str(e).strip("'\"")) from None
+        print(f"exported to {out}")
+        return 0
+    from .data.info import check_dataset, dataset_summary, format_summary, summary_png
+    from .data.layout import DatasetFormatError
+    path = Path(args.path)
+    if not path.is_dir():
+        raise ValueError(f"{args.path} is not a folder (a dataset is a folder with meta/info.json)")
+    if args.png is not None and Path(args.png).exists():
+        raise ValueError(f"{args.png} exists; a summary never overwrites a file: pass another --png or remove it")
+    problems, notes = check_dataset(path)
+    try:
+        s = dataset_summary(path)
+    except DatasetFormatError as e:
+        if not problems:
+            raise
+        for p in problems:
+            print(f"ultrahit dataset info: inconsistent: {p}", file=sys.stderr)
+        print(f"ultrahit dataset info: no summary: {e}", file=sys.stderr)
+        return 1
     print(format_summary(s))
-    png = summary_png(s, args.png or Path(args.path).with_name(Path(args.path).name + "_summary.png"))
+    for n in notes:
+        print(f"note: {n}")
+    png = summary_png(s, Path(args.png) if args.png is not None else _default_summary_png(path))
     print(f"png: {png}")
-    return 0
+    for p in problems:
+        print(f"ultrahit dataset info: inconsistent: {p}", file=sys.stderr)
+    return 1 if problems else 0
 
 
 def _build_serve(p: argparse.ArgumentParser) -> None:
@@ -308,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command][2](args)
-    except ValueError as e:
+    except (ValueError, FileExistsError) as e:  # bad input: a message, not a traceback
         print(f"ultrahit {args.command}: error: {e}", file=sys.stderr)
         return 2
 

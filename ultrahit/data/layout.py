@@ -134,11 +134,26 @@ def read_info(root: Path) -> dict[str, Any]:
         info = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise DatasetFormatError(f"{path} is not valid JSON: {e}") from e
+    except UnicodeDecodeError as e:
+        raise DatasetFormatError(f"{path} is not UTF-8 text: {e}") from e
+    if not isinstance(info, dict):
+        raise DatasetFormatError(f"{path} must hold a JSON object (LeRobot's info: codebase_version, fps, "
+                                 f"features, ...), got a JSON {type(info).__name__}")
     version = info.get("codebase_version")
     if version != CODEBASE_VERSION:
         raise DatasetFormatError(
             f"{root} has codebase_version {version!r}; only {CODEBASE_VERSION!r} is supported "
             "(convert older LeRobot datasets with LeRobot's own converter)")
-    if any(ft.get("dtype") == "video" for ft in info.get("features", {}).values()):
+    features = info.get("features")
+    if not isinstance(features, dict) or not features:
+        raise DatasetFormatError(f"{path} has no 'features' object (feature name -> dtype, shape, names); "
+                                 f"got {type(features).__name__ if features is not None else 'nothing'}")
+    bad = [k for k, ft in features.items() if not isinstance(ft, dict) or "dtype" not in ft or "shape" not in ft]
+    if bad:
+        raise DatasetFormatError(f"{path}: features {bad} lack 'dtype' and 'shape'")
+    fps = info.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+        raise DatasetFormatError(f"{path}: 'fps' must be a positive number, got {fps!r}")
+    if any(ft.get("dtype") == "video" for ft in features.values()):
         raise DatasetFormatError(f"{root} stores video features; this package reads lossless image features only")
     return info

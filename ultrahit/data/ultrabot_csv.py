@@ -28,6 +28,7 @@ a two-stage trajectory in one folder stays one episode.
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import math
 import os
@@ -47,6 +48,7 @@ from .schema import (
 from .writer import DatasetWriter, WriterConfig
 
 STOP_KEY = "x"
+CSV_TAG = "csv-sha256:"  # episode-notes token naming the imported CSV's bytes
 CSV_COLUMNS = ("path", "action_key", "stage", "supervise_distance", *DISTANCE_NAMES)
 ROUTINE_ACTION = {1: 0, 2: 10}  # stage -> routine action index (forward, yaw+)
 
@@ -164,8 +166,13 @@ def import_ultrabot_csv(csv_path: str | os.PathLike[str], dest: str | os.PathLik
     earlier import with the same image size); returns the new episode indices.
 
     Every row is checked before anything is written. ``image_size=None`` keeps the images'
-    own size (all must match). Episode notes record the CSV and its line range.
+    own size (all must match). Episode notes record the CSV, its line range and the SHA-256
+    of its bytes; importing a CSV whose bytes were imported into ``dest`` before is refused
+    (ValueError naming the episodes), so the same demonstrations are never in a dataset twice.
     """
+    if not Path(csv_path).is_file():
+        raise ValueError(f"UltraBot CSV {csv_path} does not exist or is not a file")
+    digest = hashlib.sha256(Path(csv_path).read_bytes()).hexdigest()
     rows = read_ultrabot_csv(csv_path, image_root)
     bad = sorted({r.stage for r in rows} - {1, 2})
     if bad:
@@ -182,9 +189,15 @@ def import_ultrabot_csv(csv_path: str | os.PathLike[str], dest: str | os.PathLik
               else DatasetWriter(dest, schema, fps, robot_type="ultrabot", config=writer_config))
     saved: list[int] = []
     with writer:
+        tag = f"{CSV_TAG}{digest}"
+        before = [r["episode_index"] for r in writer.rows if tag in str(r.get("notes", "")).split()]
+        if before:
+            raise ValueError(f"{csv_path} was already imported into {dest} (episodes {before[0]}..{before[-1]}, "
+                             "same CSV bytes); refusing to add it twice. Import an edited CSV, or into "
+                             "another dataset")
         for ep_rows in split_episodes(rows, group_by_folder):
             notes = f"imported from {Path(csv_path).name} lines {ep_rows[0].line}-{ep_rows[-1].line}; " \
-                    f"folder {ep_rows[0].image_path.parent}"
+                    f"folder {ep_rows[0].image_path.parent} {tag}"
             writer.start_episode(EpisodeMeta(operator=operator, split=split, notes=notes,
                                              subject_id=ep_rows[0].image_path.parent.name))
             try:
