@@ -213,3 +213,31 @@ def test_the_expert_is_a_policy_and_the_action_vocabulary_lives_with_the_actions
     from ultrahit.policies import STOP
     from ultrahit.robot.actions import STOP as ACTION_STOP
     assert STOP is ACTION_STOP == "stop"
+
+
+def test_the_registry_lists_the_built_in_policies_and_takes_new_ones():
+    from ultrahit.policies import Decision, available_policies, make_policy, register_policy
+    from ultrahit.policies import registry
+    names = available_policies()
+    assert {"rule-based", "rule-based-explore", "expert"} <= set(names)
+    assert make_policy("rule-based").name == "rule-based"
+    with pytest.raises(ValueError, match="unknown policy 'nope'; available: .*expert"):
+        make_policy("nope")
+    with pytest.raises(ValueError, match="taken by a built-in policy"):
+        register_policy("expert", "shadow")(object)
+
+    class Still:
+        name, privileged = "test-still", False
+
+        def reset(self, context=None):
+            pass
+
+        def act(self, obs, info=None):
+            return Decision("stop")
+
+    try:
+        register_policy("test-still", "stops at once")(Still)
+        assert available_policies()["test-still"] == "stops at once"
+        assert make_policy("test-still").act({}).action == "stop"
+    finally:
+        registry._EXTRA.pop("test-still", None)
