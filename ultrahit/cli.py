@@ -60,7 +60,10 @@ def resolve_subject(spec: str, population: Population | None = None) -> Subject:
         except ValueError as e:
             raise ValueError(f"bad subject {spec!r}: {e}") from None
     path = Path(spec)
-    if spec.endswith(".json") or path.is_file():
+    # a bare population id ("S0007") means the population subject even if a file of that name
+    # happens to lie in the working folder; "./S0007" or "S0007.json" mean the file
+    is_id = len(spec) == 5 and spec[0] == "S" and spec[1:].isdigit()
+    if spec.endswith(".json") or (path.is_file() and not is_id):
         if not path.is_file():
             raise ValueError(f"subject file {spec} does not exist")
         return load_subject_file(path)
