@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ultrahit.policies import Decision
-from ultrahit.policies.base import STOP
+from ultrahit.robot.actions import STOP
 from ultrahit.robot.backend import DecisionResult, EpisodeSpec, SimBackend
 
 from .config import ConsoleConfig

@@ -18,7 +18,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from ultrahit.env.scan_env import pose_to_vec
-from ultrahit.policies.rule_based import ROUTINE
+from ultrahit.robot.actions import ROUTINE
 
 from .subjects import public_subject_id
 
