@@ -24,8 +24,6 @@ PACKAGES = ("ultrahit", "server")
 # branch that fixes it is merged. Each is matched by the exact set of modules in the cycle.
 KNOWN_CYCLES: dict[frozenset[str], str] = {
     frozenset({"ultrahit.ultrasound.beam", "ultrahit.ultrasound.speckle"}): "ultrasound branch",
-    frozenset({"server.console", "server.trial_jobs"}): "console branch",
-    frozenset({"server.sim_loop", "server.telemetry"}): "console branch",
 }
 
 # Layers from the bottom: a module may import its own layer and the ones below, never above.
