@@ -10,7 +10,8 @@ rotation of 90 degrees at the bifurcation (1 degree steps), with the force wande
 3 N so the jugular vein's compression changes. Poses are computed before timing. The first
 pass is "cold" (it fills the renderer's jugular-vein cache for the levels and slabs it
 visits); later passes are the steady state a closed-loop scan sees. Prints a table: frames/s
-and ms/frame, split by pipeline stage.
+and ms/frame, split by pipeline stage, and an uncontended estimate (each frame's fastest time
+over the warm passes) for machines shared with other work.
 """
 
 from __future__ import annotations
@@ -102,10 +103,16 @@ def main() -> None:
             f"{name:<6}{len(path) / total:>10.1f}{per.mean():>10.2f}{np.percentile(per, 50):>8.2f}"
             f"{np.percentile(per, 95):>8.2f}{per.max():>8.2f}  " + "".join(f"{st[s]:>12.3f}" for s in stages)
         )
-    best = max(results[1:] or results, key=lambda r: len(path) / r[0])
+    warm = results[1:] or results
+    best = max(warm, key=lambda r: len(path) / r[0])
+    # On a shared machine other processes steal time from single frames; each frame's fastest
+    # time over the warm passes estimates what one uncontended core does.
+    floor_ms = np.min(np.stack([r[1] for r in warm]), axis=0)
     print()
     print(f"steady state (best warm pass): {len(path) / best[0]:.1f} frames/s, {best[1].mean():.2f} ms/frame "
-          f"(target >= 150 frames/s at 256x256 on one core)")
+          f"(target >= 300 frames/s at 256x256 on one core)")
+    print(f"uncontended estimate (each frame's fastest warm time): {1e3 / floor_ms.mean():.1f} frames/s, "
+          f"{floor_ms.mean():.2f} ms/frame")
 
 
 if __name__ == "__main__":

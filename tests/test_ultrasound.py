@@ -13,6 +13,7 @@ from ultrahit.anatomy import Subject, Tissue
 from ultrahit.ultrasound import Frame, ProbeSpec, ScattererTexture, SpeckleConfig, UltrasoundRenderer
 from ultrahit.ultrasound.beam import BeamGrid
 from ultrahit.ultrasound.gallery import GALLERY_VIEWS, bifurcation_two_lumens_pose, label_overlay, render_gallery
+from ultrahit.ultrasound.phantom import UniformPhantom, off_centre_autocorrelation, phantom_pose
 
 RAYLEIGH_MEAN_OVER_STD = float(np.sqrt(np.pi / (4.0 - np.pi)))  # 1.913
 
@@ -127,6 +128,61 @@ def test_speckle_moves_with_the_tissue_and_decorrelates_in_elevation(renderer, v
     f2 = renderer.render(moved(T0, [3 * slice_m, 0, 0]), force_n=3.0)
     m = m0 & homogeneous_region(renderer, f2)
     assert abs(region_corr(f0.envelope, f2.envelope, m)) < 0.3
+
+
+def _phantom_peaks(speckle: SpeckleConfig, n_poses: int = 4) -> list[float]:
+    """Largest off-centre envelope autocorrelation of phantom frames at random poses."""
+    probe = ProbeSpec()
+    pitch = (probe.depth_m / probe.axial_samples, probe.footprint_m / probe.n_lines)
+    r = UltrasoundRenderer(UniformPhantom(), probe, seed=1, speckle=speckle)
+    rng = np.random.default_rng(4)
+    peaks = []
+    for _ in range(n_poses):
+        T = phantom_pose(rng.uniform(0, 2 * np.pi), rng.uniform(-0.3, 0.3), tuple(rng.uniform(-0.01, 0.01, 2)))
+        f = r.render(T, force_n=3.0)
+        assert f.contact_fraction == 1.0
+        env = f.envelope[16:]  # below the skin echo: uniform tissue only
+        assert abs(env.mean() / env.std() - RAYLEIGH_MEAN_OVER_STD) < 0.1
+        peaks.append(off_centre_autocorrelation(env, pitch)[0])
+    return peaks
+
+
+def test_speckle_never_repeats_inside_an_image():
+    """In uniform tissue the envelope correlates with itself nowhere but at zero lag (issue 9):
+    the hashed cells hide the 6.4 mm tile; the plain periodic tile shows it."""
+    assert max(_phantom_peaks(SpeckleConfig())) < 0.1
+    assert max(_phantom_peaks(SpeckleConfig(hashed_cells=False))) > 0.3
+
+
+def test_autocorrelation_peak_finds_a_repeat_and_ignores_noise():
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal((128, 128))
+    assert off_centre_autocorrelation(noise, (1e-4, 1e-4))[0] < 0.1
+    tiled = np.tile(rng.standard_normal((128, 32)), (1, 4))  # repeats every 32 columns = 3.2 mm
+    peak, lag = off_centre_autocorrelation(tiled, (1e-4, 1e-4))
+    assert peak > 0.9 and lag[0] == 0.0
+    periods = abs(lag[1]) / 3.2e-3  # any multiple of the period is a repeat
+    assert periods >= 0.99 and abs(periods - round(periods)) < 1e-6
+    with pytest.raises(ValueError, match="2-D"):
+        off_centre_autocorrelation(np.zeros(10), (1e-4, 1e-4))
+
+
+def test_fused_scatter_sum_matches_lookup_and_weighting(renderer, views):
+    """The compiled gather + elevation sum equals the lookup followed by numpy weighting."""
+    T = views["bifurcation_transverse"]
+    renderer.render(T, force_n=3.0)  # fills the labels of this pose
+    beam, tex = renderer.beam, renderer.texture
+    q = np.empty(beam.shape, dtype=np.uint16)
+    tex.lookup(beam, T[:3, :3], T[:3, 3], None, q)
+    pairs = q.view(np.int8).reshape(beam.shape + (2,)).astype(np.float32)
+    w = renderer._luts[np.arange(beam.shape[0])[:, None, None], renderer._labels]
+    ref = ((pairs[..., 0] + 1j * pairs[..., 1]) * w).sum(axis=0)
+    iq = np.empty(beam.shape[1:], np.complex64)
+    raw = np.empty(beam.shape[1:], np.complex64)
+    tex.scatter(beam, T[:3, :3], T[:3, 3], None, renderer._labels, renderer._luts, iq, raw)
+    assert np.allclose(iq, ref, rtol=1e-5, atol=1e-6)
+    c = pairs[beam.centre]
+    assert np.array_equal(raw, ((c[..., 0] + 1j * c[..., 1]) * np.float32(tex.scale)).astype(np.complex64))
 
 
 def test_fast_texture_lookup_matches_reference_sampling(views):
@@ -255,6 +311,46 @@ def test_rendering_is_deterministic_for_a_seed(anat, views):
     assert not np.array_equal(a.image, c.image)
     assert np.array_equal(a.labels, c.labels)  # the anatomy does not depend on the seed
     assert a.image.shape == ProbeSpec.fast().image_size
+
+
+_FRAME_DIGEST = """
+import hashlib
+from ultrahit.anatomy import Subject, standard_views
+from ultrahit.ultrasound import ProbeSpec, UltrasoundRenderer
+anat = Subject.standard().anatomy()
+frame = UltrasoundRenderer(anat, ProbeSpec(), seed=2).render(standard_views(anat)["ica_longitudinal"], force_n=3.0)
+print(hashlib.sha256(frame.envelope.tobytes()).hexdigest(), hashlib.sha256(frame.image.tobytes()).hexdigest())
+"""
+
+
+def test_envelope_and_image_are_bit_identical_between_processes():
+    """Two processes whose heaps place numpy's buffers differently (glibc's mmap threshold) give
+    the same envelope and image bytes (cv2.magnitude used to differ in the last bit)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    digests = []
+    for threshold in (None, "4000000000"):
+        env = dict(os.environ, PYTHONPATH=root)
+        env.pop("MALLOC_MMAP_THRESHOLD_", None)
+        if threshold:
+            env["MALLOC_MMAP_THRESHOLD_"] = threshold  # big arrays on the brk heap: other alignment
+        out = subprocess.run([sys.executable, "-c", _FRAME_DIGEST], cwd=root, env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        digests.append(out.stdout.split())
+    assert digests[0] == digests[1]
+
+
+def test_aligned_buffers_start_on_64_bytes():
+    from ultrahit.ultrasound.acoustics import aligned_empty
+
+    for shape, dtype in (((7,), np.uint8), ((256, 128), np.float32), ((3, 5, 2), np.complex64)):
+        a = aligned_empty(shape, dtype)
+        assert a.shape == shape and a.dtype == dtype and a.flags.c_contiguous and a.ctypes.data % 64 == 0
 
 
 def test_every_standard_view_is_in_contact_and_shows_its_vessel(renderer, views):

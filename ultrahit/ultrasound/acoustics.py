@@ -18,7 +18,7 @@ import numpy as np
 
 from .probe import ProbeSpec
 
-__all__ = ["AcousticTables", "EchoModel", "GEL_LABEL", "DYNAMIC_BIT", "N_ACOUSTIC_LABELS"]
+__all__ = ["AcousticTables", "EchoModel", "GEL_LABEL", "DYNAMIC_BIT", "N_ACOUSTIC_LABELS", "aligned_empty"]
 
 # Extra label (beyond the anatomy's ids) for coupling gel between the probe face and the skin.
 GEL_LABEL = 13
@@ -34,6 +34,25 @@ _MAX_R2 = 0.999999
 # Round-trip loss (dB) per sample is capped: deeper than ~200 dB everything is black anyway,
 # and the cap bounds the float32 running sum of the integral image.
 _MAX_LOSS_DB_PER_SAMPLE = 8.0
+
+
+# Alignment (bytes) of every per-frame buffer handed to OpenCV.
+_ALIGN = 64
+
+
+def aligned_empty(shape: int | tuple[int, ...], dtype: np.dtype | type = np.float32) -> np.ndarray:
+    """Uninitialised C-contiguous array whose data starts on a 64-byte boundary.
+
+    OpenCV's SIMD kernels process an unaligned head or tail with scalar code whose rounding can
+    differ in the last bit (``cv2.magnitude``, ``cv2.exp``); numpy's own allocations are
+    aligned differently from one process to the next. With every buffer on the same boundary
+    the same code paths run everywhere, so frames are bit-identical between processes.
+    """
+    dt = np.dtype(dtype)
+    n = int(np.prod(shape))
+    raw = np.empty(n * dt.itemsize + _ALIGN, dtype=np.uint8)
+    start = (-raw.ctypes.data) % _ALIGN
+    return raw[start : start + n * dt.itemsize].view(dt).reshape(shape)
 
 
 class AcousticTables:
@@ -99,18 +118,18 @@ class EchoModel:
         s, l = probe.axial_samples, probe.n_lines
         self.dz = probe.depth_m / s
         self.dy = probe.footprint_m / l
-        self._acoustic = np.empty((s, l), dtype=np.uint8)
-        self._pair = np.empty((s, l), dtype=np.uint8)
+        self._acoustic = aligned_empty((s, l), np.uint8)
+        self._pair = aligned_empty((s, l), np.uint8)
         gap_m = (probe.coupling_gap_mm + probe.max_conform_mm) * 1e-3
         self._gel_rows = min(s, int(math.ceil(2.0 * gap_m / self.dz)) + 2)
         self._imp_lut = np.full(256, _GEL_IMPEDANCE_MRAYL, dtype=np.float32)
         self._imp_lut[:N_ACOUSTIC_LABELS] = tables.impedance
-        self._inc = np.empty((s, l), dtype=np.float32)
-        self._half = np.empty((s, l), dtype=np.float32)
-        self._r = np.empty((s, l), dtype=np.float32)
-        self._z = np.empty((s, l), dtype=np.float32)
-        self.gain = np.empty((s, l), dtype=np.float32)
-        self.specular = np.empty((s, l), dtype=np.float32)
+        self._inc = aligned_empty((s, l), np.float32)
+        self._half = aligned_empty((s, l), np.float32)
+        self._r = aligned_empty((s, l), np.float32)
+        self._z = aligned_empty((s, l), np.float32)
+        self.gain = aligned_empty((s, l), np.float32)
+        self.specular = aligned_empty((s, l), np.float32)
         # Sobel derivatives are per pixel; scale the lateral one so both are per metre.
         self._lateral_scale = np.float32(self.dz / self.dy)
         self._spec_gain = np.float32(probe.specular_gain)

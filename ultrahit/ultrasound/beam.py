@@ -15,9 +15,12 @@ from __future__ import annotations
 import numpy as np
 
 from .probe import ProbeSpec
-from .speckle import FIXED_POINT_BITS
 
-__all__ = ["BeamGrid"]
+__all__ = ["BeamGrid", "FIXED_POINT_BITS"]
+
+# Fraction bits of the per-frame fixed-point voxel coordinates. 16 bits resolve 1/65536 of a
+# voxel and leave 15 integer bits (+-16k voxels: 1.6 m at the 0.1 mm speckle voxel) in int32.
+FIXED_POINT_BITS = 16
 
 _SCALE = float(1 << FIXED_POINT_BITS)
 # Fixed-point voxel coordinates must stay inside int32 after scaling.
@@ -75,6 +78,8 @@ class BeamGrid:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fixed-point voxel coordinates of every sample for one volume and pose.
 
+        ``coords[:, k, s, l] = base[:, s, l] + plane[:, k]`` of :meth:`fixed_point_terms`.
+
         Args:
             voxel_per_m: ``(3, 3)`` matrix mapping a probe-frame vector (m) to a voxel-coordinate
                 vector (the volume's voxel map composed with the probe rotation).
@@ -89,6 +94,25 @@ class BeamGrid:
             ``2**FIXED_POINT_BITS``; consumers floor them with a right shift, in place.
             ``lo``/``hi`` ``(3,)`` bound the continuous voxel coordinates over all samples, so a
             caller can skip clipping when the whole frame lies inside its volume.
+        """
+        base, plane, lo, hi = self.fixed_point_terms(voxel_per_m, origin_vox, displacement_m)
+        np.add(base[:, None], plane[:, :, None, None], out=self._axis)
+        return self._axis, lo, hi
+
+    def fixed_point_terms(
+        self,
+        voxel_per_m: np.ndarray,
+        origin_vox: np.ndarray,
+        displacement_m: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The two parts of :meth:`fixed_point_coords` before their sum (arguments the same).
+
+        Returns:
+            ``(base, plane, lo, hi)``: ``base`` ``(3, S, L)`` int32 (a view of an internal
+            buffer) holds the fixed-point voxel coordinates of the samples of the plane
+            ``x = 0`` (displacement included), ``plane`` ``(3, K)`` int32 the offset of each
+            elevation plane and the origin; ``lo``/``hi`` as in :meth:`fixed_point_coords`.
+            A compiled consumer adds them per sample instead of reading a ``(3, K, S, L)`` array.
         """
         m = np.asarray(voxel_per_m, dtype=float)
         o = np.asarray(origin_vox, dtype=float)
@@ -118,5 +142,4 @@ class BeamGrid:
             np.multiply(displacement_m[None], (zt * _SCALE).astype(np.float32)[:, None, None], out=self._disp_tmp)
             np.copyto(self._disp_int, self._disp_tmp, casting="unsafe")
             self._base -= self._disp_int
-        np.add(self._base[:, None], q[:, self._n_zy :, None, None], out=self._axis)
-        return self._axis, lo, hi
+        return self._base, np.ascontiguousarray(q[:, self._n_zy :]), lo, hi

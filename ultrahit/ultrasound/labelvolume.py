@@ -19,8 +19,7 @@ from typing import Any
 import numpy as np
 
 from .acoustics import DYNAMIC_BIT
-from .beam import BeamGrid
-from .speckle import FIXED_POINT_BITS
+from .beam import FIXED_POINT_BITS, BeamGrid
 
 __all__ = ["LabelVolume", "IJV_LEVELS"]
 

@@ -30,7 +30,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
-from .acoustics import AcousticTables, EchoModel
+from .acoustics import AcousticTables, EchoModel, aligned_empty
 from .beam import BeamGrid
 from .labelvolume import LabelVolume
 from .probe import ProbeSpec
@@ -153,30 +153,28 @@ class UltrasoundRenderer:
         # Echogenicity tables per elevation plane, with the beam-profile weight and the
         # texture's int8 step folded in.
         w = self.beam.weights * self.texture.scale
-        self._echo_luts = [(self.tables.echo * np.float32(wk)).astype(np.float32) for wk in w]
+        self._luts = (w[:, None] * self.tables.echo[None, :]).astype(np.float32)
 
         # Per-frame buffers.
-        self._labels = np.empty((k, s, l), dtype=np.uint8)
-        self._labels_dec = np.empty(self.label_beam.shape, dtype=np.uint8)
-        self._disp_lab = np.empty(self.label_beam.shape[1:], dtype=np.float32)
-        self._tex_q = np.empty((k, s, l), dtype=np.uint16)
-        self._tex_f = np.empty((k, s, l, 2), dtype=np.float32)
-        self._tex = self._tex_f.view(np.complex64)[..., 0]  # (K, S, L) complex view
-        self._echo = np.empty((k, s, l), dtype=np.float32)
-        self._iq = np.empty((s, l), dtype=np.complex64)
-        self._tex_c = np.empty((s, l), dtype=np.complex64)
-        self._iq_f = np.empty((s, l, 2), dtype=np.float32)
-        self._amp = np.empty((s, l), dtype=np.float32)
-        self._disp = np.empty((s, l), dtype=np.float32)
-        self._env = np.empty((s, l), dtype=np.float32)
-        self._logv = np.empty((s, l), dtype=np.float32)
+        self._labels = aligned_empty((k, s, l), np.uint8)
+        self._labels_dec = aligned_empty(self.label_beam.shape, np.uint8)
+        self._disp_lab = aligned_empty(self.label_beam.shape[1:], np.float32)
+        self._iq = aligned_empty((s, l), np.complex64)
+        self._tex_c = aligned_empty((s, l), np.complex64)
+        self._iq_f = aligned_empty((s, l, 2), np.float32)
+        self._amp = aligned_empty((s, l), np.float32)
+        self._disp = aligned_empty((s, l), np.float32)
+        self._env = aligned_empty((s, l), np.float32)
+        self._logv = aligned_empty((s, l), np.float32)
+        self._sq = aligned_empty((s, l), np.float32)
         self._frame_count = 0
         #: Wall-clock milliseconds of each pipeline stage in the last render (for bench/).
         self.stage_ms: dict[str, float] = {}
 
         self._ref = self._calibrate()
         rng = np.random.default_rng([self.seed, 1])
-        noise = rng.standard_normal((_NOISE_BANK, s, l, 2), dtype=np.float32)
+        noise = aligned_empty((_NOISE_BANK, s, l, 2), np.float32)
+        noise[...] = rng.standard_normal((_NOISE_BANK, s, l, 2), dtype=np.float32)
         for i in range(_NOISE_BANK):
             noise[i] = cv2.sepFilter2D(noise[i], -1, self._kx, self._ky, borderType=cv2.BORDER_REFLECT_101)
         rms = float(np.sqrt(np.mean(np.sum(noise**2, axis=-1))))
@@ -194,38 +192,20 @@ class UltrasoundRenderer:
         self._floor = np.float32(math.exp(-self._log_b / self._log_a))
 
     # ------------------------------------------------------------ calibration
-    def _scatter_sum(self, labels: np.ndarray | None) -> np.ndarray:
-        """Coherent elevation sum of echogenicity-weighted scatterers into ``self._iq``.
-
-        ``labels`` None means unit echogenicity everywhere (calibration).
-        """
-        np.copyto(self._tex_f, self._tex_q.view(np.int8).reshape(self._tex_f.shape), casting="unsafe")
-        # Unit-power scatterers of the centre plane, kept for the specular-echo texture.
-        np.multiply(self._tex[self.beam.centre], np.float32(self.texture.scale), out=self._tex_c)
-        if labels is None:
-            for k in range(self._echo.shape[0]):
-                self._echo[k].fill(self.beam.weights[k] * self.texture.scale)
-        else:
-            for k, lut in enumerate(self._echo_luts):
-                cv2.LUT(labels[k], lut, dst=self._echo[k])
-        np.multiply(self._tex, self._echo, out=self._tex)
-        np.copyto(self._iq, self._tex[0])
-        for k in range(1, self._tex.shape[0]):
-            self._iq += self._tex[k]
-        return self._iq
-
     def _calibrate(self) -> float:
         """Mean speckle envelope of unit echogenicity after the PSF (the display reference)."""
         rng = np.random.default_rng([self.seed, 2])
+        # Unit echogenicity everywhere: every label weighs the plane's beam-profile weight.
+        unit = np.repeat((self.beam.weights * self.texture.scale).astype(np.float32)[:, None], 256, axis=1)
+        zeros = np.zeros(self.beam.shape, dtype=np.uint8)
         means = []
         for _ in range(4):
             q, r = np.linalg.qr(rng.standard_normal((3, 3)))
             rot = q * np.sign(np.diag(r))
             if np.linalg.det(rot) < 0:
                 rot[:, 0] = -rot[:, 0]
-            self.texture.lookup(self.beam, rot, rng.uniform(-0.05, 0.05, 3), None, self._tex_q)
-            iq = self._scatter_sum(None)
-            filt = cv2.sepFilter2D(iq.view(np.float32).reshape(self._iq_f.shape), -1, self._kx, self._ky)
+            self.texture.scatter(self.beam, rot, rng.uniform(-0.05, 0.05, 3), None, zeros, unit, self._iq, self._tex_c)
+            filt = cv2.sepFilter2D(self._iq.view(np.float32).reshape(self._iq_f.shape), -1, self._kx, self._ky)
             means.append(float(np.mean(np.sqrt(np.sum(filt.astype(np.float64) ** 2, axis=-1)))))
         return float(np.mean(means))
 
@@ -361,12 +341,11 @@ class UltrasoundRenderer:
         t1 = time.perf_counter()
         labels = self._lookup_labels(rot, t, disp_lab, compression)
         t2 = time.perf_counter()
-        self.texture.lookup(self.beam, rot, t, disp, self._tex_q)
-        t3 = time.perf_counter()
-
-        # Coherent sum over elevation planes of echogenicity-weighted scatterers (partial
-        # volume); the centre plane's raw scatterers also modulate the specular echoes.
-        iq = self._scatter_sum(labels)
+        # Tissue-fixed scatterers, weighted by echogenicity and summed coherently over the
+        # elevation planes (partial volume) in one compiled pass; the centre plane's raw
+        # scatterers also modulate the specular echoes.
+        self.texture.scatter(self.beam, rot, t, disp, labels, self._luts, self._iq, self._tex_c)
+        iq = self._iq
         centre = labels[self.beam.centre]
         t4 = time.perf_counter()
         gain, spec = self.echo_model.compute(centre)
@@ -388,8 +367,12 @@ class UltrasoundRenderer:
         self._frame_count += 1
         t6 = time.perf_counter()
 
-        re, im = cv2.split(self._iq_f)
-        env = cv2.magnitude(re, im, self._env)
+        # |IQ| with numpy's correctly rounded float32 ops (cv2.magnitude's last bit depends
+        # on buffer alignment); the envelope is then bit-identical between processes.
+        re, im = self._iq_f[..., 0], self._iq_f[..., 1]
+        env = np.multiply(re, re, out=self._env)
+        env += np.multiply(im, im, out=self._sq)
+        np.sqrt(env, out=env)
         np.maximum(env, self._floor, out=self._logv)
         cv2.log(self._logv, dst=self._logv)
         small = cv2.convertScaleAbs(self._logv, alpha=self._log_a, beta=self._log_b)
@@ -400,8 +383,7 @@ class UltrasoundRenderer:
         st = self.stage_ms
         st["contact"] = (t1 - t0) * 1e3
         st["labels"] = (t2 - t1) * 1e3
-        st["speckle"] = (t3 - t2) * 1e3
-        st["scatter_sum"] = (t4 - t3) * 1e3
+        st["speckle"] = (t4 - t2) * 1e3
         st["acoustics"] = (t5 - t4) * 1e3
         st["psf_noise"] = (t6 - t5) * 1e3
         st["display"] = (t7 - t6) * 1e3
