@@ -85,3 +85,46 @@ def test_motion_schedule_round_trip_and_one_shift_per_stage():
     assert MotionSchedule.from_json(m.to_json()).to_json() == m.to_json()
     with pytest.raises(ValueError):
         MotionSchedule.from_json("[{\"stage\": 1}]")
+
+
+# ------------------------------------------------- one definition of "the view is reached"
+def test_reached_has_one_definition_per_stage():
+    from ultrahit.env.scoring import stage_reached
+
+    cfg = ViewScoring()
+    assert cfg.bifurcation_reached(cfg.stage1_threshold) and not cfg.bifurcation_reached(cfg.stage1_threshold - 1e-6)
+    # A good score over too short a visible ICA is not the ICA view (issue 9: the ground-truth
+    # stop used to fire here while the success test said no).
+    assert not cfg.ica_view_reached(0.9, cfg.ica_reached_length_mm - 0.1)
+    assert not cfg.ica_view_reached(cfg.stage2_threshold - 1e-6, 30.0)
+    assert cfg.ica_view_reached(cfg.stage2_threshold, cfg.ica_reached_length_mm)
+    from ultrahit.env.scoring import ViewScores
+
+    v = ViewScores(stage1=0.7, stage2=0.65, bifurcation_visible=True, ica_longitudinal=False,
+                   mistargeted=None, lost=False, ica_visible_length_mm=10.0)
+    assert stage_reached({"view": v}, 1) and not stage_reached({"view": v}, 2)
+    with pytest.raises(ValueError, match="stage"):
+        stage_reached({"view": v}, 3)
+    with pytest.raises(ValueError, match="view"):
+        stage_reached({"scores": {"stage2": 0.9}}, 2)
+
+
+def test_score_view_verdicts_are_the_scoring_definitions(anat, views):
+    """Around the ICA target and along a +Yaw sweep, ``ica_longitudinal`` and
+    ``bifurcation_visible`` are exactly ViewScoring's predicates of the reported numbers."""
+    cfg = ViewScoring()
+    rng = np.random.default_rng(1)
+    poses = [perturb_in_probe_frame(views["ica_longitudinal"], rng.normal(0, 0.002, 3) * [1, 3, 0.3],
+                                    np.radians(rng.normal(0, 6, 3))) for _ in range(40)]
+    poses += [perturb_in_probe_frame(views["bifurcation_transverse"], np.zeros(3), np.radians([0, 0, a]))
+              for a in range(0, 100, 5)]
+    reached = 0
+    for T in poses:
+        s = score_view(anat, T, cfg)
+        assert s.ica_longitudinal == cfg.ica_view_reached(s.stage2, s.ica_visible_length_mm)
+        assert s.bifurcation_visible == cfg.bifurcation_reached(s.stage1)
+        reached += s.ica_longitudinal
+    assert 0 < reached < len(poses)
+    # A stricter length makes fewer views count, through the same single definition.
+    strict = ViewScoring(ica_reached_length_mm=30.0)
+    assert not any(score_view(anat, T, strict).ica_longitudinal for T in poses)

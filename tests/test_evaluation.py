@@ -46,3 +46,29 @@ def test_result_carries_metrics_and_names_interruptions() -> None:
 def test_summarize_refuses_an_empty_list() -> None:
     with pytest.raises(ValueError, match="no scan results"):
         summarize([])
+
+
+def _info(stage2: float, length_mm: float, stage1: float = 0.0) -> dict:
+    from ultrahit.env.scoring import ViewScores, ViewScoring
+
+    cfg = ViewScoring()
+    view = ViewScores(stage1=stage1, stage2=stage2, bifurcation_visible=cfg.bifurcation_reached(stage1),
+                      ica_longitudinal=cfg.ica_view_reached(stage2, length_mm), mistargeted=None, lost=False,
+                      ica_visible_length_mm=length_mm)
+    return {"scores": {"stage1": stage1, "stage2": stage2}, "view": view}
+
+
+def test_ground_truth_stop_fires_exactly_when_the_view_counts_as_reached() -> None:
+    """The executor's oracle stop and the success test share one definition (issue 9): a stage-2
+    score of 0.65 over 10 mm of ICA is no success, so it is no ground-truth stop either."""
+    from ultrahit.policies import make_policy
+
+    ex = make_policy("rule-based")
+    ex.reset({})
+    assert ex.act({"stage": 2}, _info(0.65, 10.0)).action == "yaw+"
+    assert ex.act({"stage": 2}, _info(0.65, 13.0)).action == "stop"
+    ex.reset({})
+    assert ex.act({"stage": 1}, _info(0.0, 0.0, stage1=0.45)).action == "forward"
+    assert ex.act({"stage": 1}, _info(0.0, 0.0, stage1=0.55)).action == "stop"
+    with pytest.raises(ValueError, match="info"):
+        ex.act({"stage": 2}, None)

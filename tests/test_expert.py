@@ -61,7 +61,8 @@ def test_expert_eases_the_pressure_on_a_shallow_ica_pressed_out_of_focus():
 
     def decide(T, score, force):
         ex._stage, ex._stage_steps, ex._pending = 2, 10, []
-        info = {"T_patient_probe": T, "contact_force_n": force, "scores": {"stage2": score}}
+        info = {"T_patient_probe": T, "contact_force_n": force, "scores": {"stage2": score},
+                "view": score_view(anat, T)}
         return ex.act({"stage": 2}, info)
 
     d = decide(pressed, s, force=5.8)

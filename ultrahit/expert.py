@@ -28,6 +28,7 @@ import numpy as np
 
 from .anatomy import Anatomy, transverse_view
 from .env.scan_env import pose_error
+from .env.scoring import stage_reached
 from .policies.base import STOP, Decision, register_policy
 from .policies.rule_based import OPPOSITE, ROUTINE
 
@@ -47,8 +48,7 @@ class ExpertConfig:
     s2_tilt_tol_deg: float = 4.0
     s2_yaw_tol_deg: float = 3.0
     s2_rotate_first_deg: float = 25.0  # while further than this from the target yaw, just rotate
-    stage1_stop: float = 0.5  # bifurcation score that ends stage 1 (== ViewScoring threshold)
-    stage2_stop: float = 0.7  # ICA-longitudinal score that ends stage 2 (margin over 0.6)
+    stage2_stop: float = 0.7  # ICA-longitudinal score that ends a reached stage 2 (margin over 0.6)
     noise: float = 0.10  # relative noise on error estimates
     p_hesitate: float = 0.03  # chance per step of a needless small correction
     p_overshoot: float = 0.15  # chance that a correction is repeated once too often
@@ -165,7 +165,7 @@ class Expert:
 
     def _act_stage1(self, T: np.ndarray, info: dict[str, Any]) -> Decision:
         c = self.config
-        if info["scores"]["stage1"] >= c.stage1_stop:
+        if stage_reached(info, 1):
             return Decision(STOP, gate=0, note="bifurcation on screen")
         e = self._stage1_errors(T)
         if e["past_bif_mm"] > 5.0:  # overshot the divider (scoring window ends at +6 mm)
@@ -186,7 +186,7 @@ class Expert:
     def _act_stage2(self, T: np.ndarray, info: dict[str, Any]) -> Decision:
         c = self.config
         score = info["scores"]["stage2"]
-        if score >= self._stop2 or (self._stage_steps > c.max_stage2_steps and score >= 0.6):
+        if stage_reached(info, 2) and (score >= self._stop2 or self._stage_steps > c.max_stage2_steps):
             return Decision(STOP, gate=0, note="ICA longitudinal view")
         e = pose_error(T, self._t2)
         yaw = self._noisy(e[5])
@@ -208,7 +208,7 @@ class Expert:
             # largest remaining error (fine adjustment).
             k, v = _argmax_abs({n: x for n, x in norm.items()})
             if abs(v) < 0.25:
-                return Decision(STOP, gate=0, note="aligned") if score >= 0.6 else self._maybe_vary("yaw+" if yaw > 0 else "yaw-", 2)
+                return Decision(STOP, gate=0, note="aligned") if stage_reached(info, 2) else self._maybe_vary("yaw+" if yaw > 0 else "yaw-", 2)
         action = {"x": ("forward", "back"), "y": ("right", "left"), "roll": ("roll+", "roll-"),
                   "pitch": ("pitch+", "pitch-"), "yaw": ("yaw+", "yaw-")}[k][0 if v > 0 else 1]
         return self._maybe_vary(action, 2)

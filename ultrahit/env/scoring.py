@@ -8,12 +8,19 @@ Thresholds (``ViewScoring`` defaults, all documented in the dataclass):
 - Stage 1, *bifurcation visible in a transverse view*: the image plane is transverse
   (its normal within ``transverse_max_deg`` of the CCA direction) and cuts the carotid tree
   within ``bif_window_mm`` of where the ICA and ECA lumens separate (the flow divider: two
-  lumens in the bulb), with the bifurcation inside the field of view. Score in [0, 1]; success at ``>= stage1_threshold``.
+  lumens in the bulb), with the bifurcation inside the field of view. Score in [0, 1].
 - Stage 2, *ICA longitudinal view*: the ICA centreline lies in the image plane
   (out-of-plane distance ``<= ica_max_offplane_mm`` RMS, angle ``<= ica_max_angle_deg``) over a
   visible length ``>= ica_min_length_mm``, centred (``<= ica_max_lateral_mm`` from the image
-  centre line) and in focus (depth within ``focus_mm``). Score in [0, 1]; success at
-  ``>= stage2_threshold``.
+  centre line) and in focus (depth within ``focus_mm``). Score in [0, 1].
+
+*Reached* has one definition per stage, :meth:`ViewScoring.bifurcation_reached` (stage-1 score
+``>= stage1_threshold``) and :meth:`ViewScoring.ica_view_reached` (stage-2 score
+``>= stage2_threshold`` and ``>= ica_reached_length_mm`` of ICA in view). ``score_view`` stores
+them as ``ViewScores.bifurcation_visible`` / ``ica_longitudinal``, and everything that asks
+"is the view reached?" reads those through :func:`stage_reached`: the environment's Final-ICA
+and Pass-ICA, the rule-based executor's ground-truth stop and the expert's stop. A ground-truth
+stop therefore never ends a scan that the success test calls a failure.
 - *Mis-targeted*: a longitudinal view in which the ECA, CCA or IJV is in plane over
   ``>= mistarget_length_mm`` while the ICA is not.
 - *Lost*: no carotid lumen (CCA, ICA, ECA) intersects the image.
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -38,16 +46,26 @@ class ViewScoring:
     depth_mm: float = 40.0  # image depth
     transverse_max_deg: float = 35.0  # plane normal vs CCA direction for a "transverse" view
     bif_window_mm: tuple[float, float] = (-2.0, 6.0)  # plane position relative to where the ICA and ECA lumens separate
-    stage1_threshold: float = 0.5
+    stage1_threshold: float = 0.5  # stage-1 score at which the bifurcation view is reached
     ica_min_length_mm: float = 15.0  # visible in-plane ICA length for a full score
     ica_max_offplane_mm: float = 1.2  # RMS out-of-plane distance of the visible ICA centreline
     ica_max_angle_deg: float = 10.0  # angle between the ICA and the image plane
     ica_max_lateral_mm: float = 12.0  # centre of the visible ICA from the image centre line
     focus_mm: tuple[float, float] = (6.0, 35.0)  # depth band in focus (9L, 40 mm display)
     ica_scored_length_mm: float = 40.0  # ICA from the bifurcation considered for stage 2
-    stage2_threshold: float = 0.6
+    stage2_threshold: float = 0.6  # stage-2 score the ICA view needs to count as reached
+    ica_reached_length_mm: float = 12.0  # ... and this much ICA visible in plane (a sonographer's "long enough")
     mistarget_length_mm: float = 10.0
     inplane_tol_mm: float = 1.25  # a centreline sample counts as in plane within this distance (plane still cuts >= 75 % of the lumen diameter)
+
+    def bifurcation_reached(self, stage1_score: float) -> bool:
+        """Stage 1's goal, the bifurcation in a transverse view, is reached (the one definition)."""
+        return bool(stage1_score >= self.stage1_threshold)
+
+    def ica_view_reached(self, stage2_score: float, ica_visible_length_mm: float) -> bool:
+        """Stage 2's goal, the ICA longitudinal view, is reached (the one definition): a good
+        enough score over a long enough visible ICA."""
+        return bool(stage2_score >= self.stage2_threshold and ica_visible_length_mm >= self.ica_reached_length_mm)
 
 
 @dataclass
@@ -174,7 +192,7 @@ def score_view(anat: Anatomy, T_patient_probe: np.ndarray, cfg: ViewScoring = Vi
             # (image +y caudal); the mirrored view (probe turned past 180 deg) does not count.
             s_orient = 1.0 if float(np.dot(T[:3, 1], chord_world(T, seg))) < 0 else 0.0
             s2 = s_len * s_off * s_ang * s_lat * s_focus * s_orient
-    ica_long = (s2 >= cfg.stage2_threshold and length_mm >= cfg.ica_min_length_mm * 0.8)
+    ica_long = cfg.ica_view_reached(s2, length_mm)
     mis = None
     if in_contact and not ica_long and length_mm < cfg.mistarget_length_mm:
         best = 0.0
@@ -182,10 +200,26 @@ def score_view(anat: Anatomy, T_patient_probe: np.ndarray, cfg: ViewScoring = Vi
             Ln, _ = inplane_length(anat, n, T, cfg)
             if Ln / MM >= cfg.mistarget_length_mm and Ln > best:
                 mis, best = n, Ln
-    return ViewScores(stage1=float(s1), stage2=float(s2), bifurcation_visible=s1 >= cfg.stage1_threshold,
+    return ViewScores(stage1=float(s1), stage2=float(s2), bifurcation_visible=cfg.bifurcation_reached(s1),
                       ica_longitudinal=bool(ica_long), mistargeted=mis, lost=lost,
                       vessels_in_view=in_view, ica_visible_length_mm=float(length_mm),
                       ica_offplane_mm=float(off_mm), ica_angle_deg=float(ang))
+
+
+def stage_reached(info: Mapping[str, Any], stage: int) -> bool:
+    """Has the goal of ``stage`` (1: bifurcation, 2: ICA longitudinal view) been reached in the
+    view an environment step reported? ``info`` is ``ScanEnv``'s privileged info; its
+    ``"view"`` (:class:`ViewScores`) carries the verdicts of :class:`ViewScoring`.
+
+    Raises:
+        ValueError: for a stage other than 1 or 2, or an ``info`` without a ``ViewScores`` view.
+    """
+    if stage not in (1, 2):
+        raise ValueError(f"stage must be 1 or 2, got {stage!r}")
+    view = info.get("view") if isinstance(info, Mapping) else None
+    if not isinstance(view, ViewScores):
+        raise ValueError("stage_reached needs the environment's info with its 'view' (ViewScores)")
+    return view.bifurcation_visible if stage == 1 else view.ica_longitudinal
 
 
 def ica_target_view(anat: Anatomy, cfg: ViewScoring = ViewScoring()) -> np.ndarray:

@@ -4,12 +4,15 @@ Stage 1 repeats ``forward`` (+x, cranially along the neck), stage 2 repeats ``ya
 (clockwise about the probe axis, which meets the posterolateral ICA first). The paper's
 rule-based baseline has no learned parts; stopping comes either from the simulator's ground
 truth (an oracle Stop Model, ``stop="oracle"``) or from step budgets (``stop="budget"``).
+The oracle stops exactly when the environment's view scoring says the stage's view is reached
+(:func:`ultrahit.env.scoring.stage_reached`), the same verdict the success test uses.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
 
+from ..env.scoring import stage_reached
 from .base import STOP, Decision, register_policy
 
 ROUTINE = {1: "forward", 2: "yaw+"}
@@ -22,8 +25,8 @@ class ExecutorConfig:
     stop: str = "oracle"  # "oracle": ground-truth stage completion; "budget": fixed step counts
     stage1_budget: int = 80  # decisions before a budget stop in stage 1 (80 mm at 1 mm steps)
     stage2_budget: int = 60  # decisions before a budget stop in stage 2 (120 deg at 2 deg steps)
-    stage1_threshold: float = 0.5  # oracle stop when the stage-1 score reaches this
-    stage2_threshold: float = 0.6
+    # (The oracle's thresholds are the environment's: ViewScoring.stage1_threshold,
+    # stage2_threshold and ica_reached_length_mm.)
 
     def __post_init__(self) -> None:
         if self.stop not in ("oracle", "budget"):
@@ -54,8 +57,7 @@ class StandardizedPathExecutor:
         if c.stop == "oracle":
             if info is None:
                 raise ValueError("oracle stopping needs the simulator's info (privileged policy)")
-            s = info["scores"]
-            return (s["stage1"] >= c.stage1_threshold) if stage == 1 else (s["stage2"] >= c.stage2_threshold)
+            return stage_reached(info, stage)
         return False
 
     def act(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> Decision:
