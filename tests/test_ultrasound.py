@@ -167,6 +167,56 @@ def test_autocorrelation_peak_finds_a_repeat_and_ignores_noise():
         off_centre_autocorrelation(np.zeros(10), (1e-4, 1e-4))
 
 
+def _lateral_corr(env: np.ndarray, rows: slice, lag: int = 2) -> float:
+    x = env[rows].astype(float)
+    x = x - x.mean(axis=1, keepdims=True)
+    a, b = x[:, :-lag], x[:, lag:]
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+def test_lateral_resolution_is_finest_at_the_focus():
+    """Speckle is laterally widest near the face and deep, narrowest at the transmit focus
+    (20 mm): its correlation 0.6 mm across the lines is highest away from the focus."""
+    probe = ProbeSpec()
+    assert probe.lateral_fwhm_at_m(np.array([0.02]))[0] == pytest.approx(probe.lateral_fwhm_mm * 1e-3)
+    env = UltrasoundRenderer(UniformPhantom(), probe, seed=0).render(phantom_pose(0.3), force_n=3.0).envelope
+    s = probe.axial_samples
+    face, focus, deep = (_lateral_corr(env, slice(int(s * a), int(s * b))) for a, b in
+                         ((0.06, 0.19), (0.44, 0.56), (0.87, 1.0)))
+    assert face > focus + 0.1 and deep > focus + 0.15, (face, focus, deep)
+    flat = UltrasoundRenderer(UniformPhantom(), probe.with_(lateral_dof_mm=None), seed=0).render(
+        phantom_pose(0.3), force_n=3.0).envelope
+    assert abs(_lateral_corr(flat, slice(int(s * 0.87), s)) - _lateral_corr(flat, slice(int(s * 0.44), int(s * 0.56)))) < 0.1
+
+
+def test_far_wall_shows_the_intima_media_double_line(renderer, views):
+    """Down the centre line of the CCA's far wall: bright (lumen-intima), dark (media),
+    bright (media-adventitia); the same wall without layers has no dark band."""
+    from ultrahit.ultrasound.walls import WallLayers
+
+    def far_wall_profile(r: UltrasoundRenderer) -> np.ndarray:
+        """Envelope (dB) below the lumen, averaged over the lines through the lumen's middle
+        third, each aligned at its last lumen sample (speckle averages out, layers stay)."""
+        f = r.render(views["cca_transverse"], force_n=3.0)
+        lab = r._labels[r.beam.centre]
+        assert f.labels.max() <= Tissue.IJV  # the media is reported as WALL
+        cols = np.flatnonzero((lab == Tissue.CCA).any(axis=0))
+        third = cols[len(cols) // 3 : 2 * len(cols) // 3]
+        rows = [int(np.flatnonzero(lab[:, j] == Tissue.CCA).max()) for j in third]
+        stack = np.stack([f.envelope[i + 1 : i + 7, j] for i, j in zip(rows, third)])
+        return 20 * np.log10(stack.mean(axis=0) + 1e-9)
+
+    def dip_db(p: np.ndarray) -> float:
+        """Depth (dB) of the darkest sample below the lower of the bright samples around it."""
+        return max(min(p[:i].max(), p[i + 1 :].max()) - p[i] for i in range(1, len(p) - 1))
+
+    layered = far_wall_profile(renderer)
+    plain = far_wall_profile(UltrasoundRenderer(renderer.anatomy, ProbeSpec(), seed=3,
+                                                wall_layers=WallLayers(enabled=False)))
+    assert dip_db(layered[:5]) > 6.0, layered
+    assert dip_db(layered[:5]) > dip_db(plain[:5]) + 3.0, (plain, layered)
+
+
 def test_fused_scatter_sum_matches_lookup_and_weighting(renderer, views):
     """The compiled gather + elevation sum equals the lookup followed by numpy weighting."""
     T = views["bifurcation_transverse"]

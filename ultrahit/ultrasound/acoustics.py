@@ -22,8 +22,9 @@ __all__ = ["AcousticTables", "EchoModel", "GEL_LABEL", "DYNAMIC_BIT", "N_ACOUSTI
 
 # Extra label (beyond the anatomy's ids) for coupling gel between the probe face and the skin.
 GEL_LABEL = 13
-# Labels 0..13 fit in 4 bits, so a neighbour pair (a << 4) | b fits one uint8 table index.
-N_ACOUSTIC_LABELS = 14
+# Labels 0..14 (13 gel, 14 the renderer's arterial media, see walls.py) fit in 4 bits, so a
+# neighbour pair (a << 4) | b fits one uint8 table index.
+N_ACOUSTIC_LABELS = 15
 # High bit of the renderer's private label volume: "ask the anatomy, this voxel can change"
 # (the compressible jugular vein). Tissue ids are < 128.
 DYNAMIC_BIT = 0x80
@@ -71,7 +72,10 @@ class AcousticTables:
             of the interface below it.
     """
 
-    def __init__(self, tissue_props: Mapping[object, object], probe: ProbeSpec) -> None:
+    def __init__(self, tissue_props: Mapping[object, object], probe: ProbeSpec,
+                 extra_labels: Mapping[int, tuple[float, float, float]] | None = None) -> None:
+        """``extra_labels``: renderer-internal labels beyond the gel, id -> (echogenicity,
+        impedance MRayl, attenuation dB/cm/MHz)."""
         self.echo = np.zeros(256, dtype=np.float32)
         z = np.full(N_ACOUSTIC_LABELS, _GEL_IMPEDANCE_MRAYL)
         att = np.zeros(N_ACOUSTIC_LABELS)
@@ -83,6 +87,10 @@ class AcousticTables:
                 self.echo[j] = float(props.echogenicity)  # type: ignore[attr-defined]
             z[i] = float(props.impedance_mrayl)  # type: ignore[attr-defined]
             att[i] = float(props.attenuation_db_cm_mhz)  # type: ignore[attr-defined]
+        for i, (echo, imp, atten) in (extra_labels or {}).items():
+            if not GEL_LABEL < int(i) < N_ACOUSTIC_LABELS:
+                raise ValueError(f"extra label id {i} must lie in ({GEL_LABEL}, {N_ACOUSTIC_LABELS})")
+            self.echo[int(i)], z[int(i)], att[int(i)] = echo, imp, atten
         if np.any(z <= 0) or np.any(att < 0) or np.any(self.echo < 0):
             raise ValueError("tissue properties need impedance > 0, attenuation >= 0 and echogenicity >= 0")
         self.echo[GEL_LABEL] = 0.0

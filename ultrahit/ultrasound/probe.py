@@ -49,6 +49,12 @@ class ProbeSpec:
             (256, 256).
         lateral_fwhm_mm: Lateral PSF full width at half maximum (mm) at the focus. Default 0.5
             (about 1.5 wavelengths x f-number 2 at 8 MHz).
+        focus_depth_mm: Transmit focus depth (mm), where the lateral PSF is narrowest. Default
+            20 (carotid presets put the focus at the artery, ~15-25 mm deep).
+        lateral_dof_mm: Distance from the focus (mm) over which the lateral FWHM grows by a
+            factor sqrt(2): ``fwhm(z) = lateral_fwhm_mm * sqrt(1 + ((z - focus) / dof)^2)``
+            (single transmit focus with dynamic receive focusing). Default 12: ~1.0 mm at the
+            face and at 40 mm. None keeps the lateral resolution the same at every depth.
         dynamic_range_db: Displayed dynamic range (dB) of the log compression. Default 55.
         gain_db: Overall receive gain (dB); 0 puts soft tissue of echogenicity 1 (with the
             TGC matching its attenuation) at grey level 120. Default 0.
@@ -97,6 +103,8 @@ class ProbeSpec:
     label_axial_decimation: int = 2
     image_size: tuple[int, int] = (256, 256)
     lateral_fwhm_mm: float = 0.5
+    focus_depth_mm: float = 20.0
+    lateral_dof_mm: float | None = 12.0
     dynamic_range_db: float = 55.0
     gain_db: float = 0.0
     tgc_db_per_cm: float | None = None
@@ -120,6 +128,7 @@ class ProbeSpec:
             "depth_mm": self.depth_mm,
             "slice_thickness_mm": self.slice_thickness_mm,
             "lateral_fwhm_mm": self.lateral_fwhm_mm,
+            "lateral_dof_mm": 1.0 if self.lateral_dof_mm is None else self.lateral_dof_mm,
             "dynamic_range_db": self.dynamic_range_db,
             "coupling_gap_mm": self.coupling_gap_mm,
             "contact_force_ref_n": self.contact_force_ref_n,
@@ -137,6 +146,7 @@ class ProbeSpec:
             "noise_db": self.noise_db,
             "specular_gain": self.specular_gain,
             "specular_exponent": self.specular_exponent,
+            "focus_depth_mm": self.focus_depth_mm,
         }
         for key, value in finite.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
@@ -219,6 +229,14 @@ class ProbeSpec:
     def axial_fwhm_m(self) -> float:
         """Axial PSF envelope FWHM (m): half the pulse length, c / (2 * bandwidth)."""
         return SPEED_OF_SOUND_M_S / (2.0 * self.fractional_bandwidth * self.center_freq_mhz * 1e6)
+
+    def lateral_fwhm_at_m(self, z_m: np.ndarray) -> np.ndarray:
+        """Lateral PSF FWHM (m) at depths ``z_m`` (m): narrowest at ``focus_depth_mm``."""
+        z = np.asarray(z_m, dtype=float)
+        w0 = self.lateral_fwhm_mm * 1e-3
+        if self.lateral_dof_mm is None:
+            return np.full_like(z, w0)
+        return w0 * np.sqrt(1.0 + ((z - self.focus_depth_mm * 1e-3) / (self.lateral_dof_mm * 1e-3)) ** 2)
 
     def line_y_m(self) -> np.ndarray:
         """Probe-frame ``y`` of each beam line (m), line 0 at the ``-y`` edge of the footprint.

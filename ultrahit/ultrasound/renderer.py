@@ -16,7 +16,8 @@ beam line) arrays with buffers allocated once:
 4. Specular echoes at impedance jumps (angle dependent), cumulative attenuation and interface
    transmission loss down each line (shadowing below bone/air, enhancement below lumens).
 5. Separable PSF (complex baseband of an axial Gabor pulse = Gaussian envelope; lateral
-   Gaussian) with ``cv2.sepFilter2D``; electronic noise; envelope ``|IQ|``; TGC; log
+   Gaussian, narrowest at the transmit focus and wider toward the face and the depth, filtered
+   in depth bands) with ``cv2.sepFilter2D``; electronic noise; envelope ``|IQ|``; TGC; log
    compression to the dynamic range; resize to ``image_size``.
 """
 
@@ -35,6 +36,7 @@ from .beam import BeamGrid
 from .labelvolume import LabelVolume
 from .probe import ProbeSpec
 from .speckle import ScattererTexture, SpeckleConfig
+from .walls import MEDIA_LABEL, WallLayers, mark_media
 
 __all__ = ["Frame", "UltrasoundRenderer"]
 
@@ -51,6 +53,10 @@ _SLOPE_STEP_M = 1e-3
 _MIN_FACING_COS = 0.2
 # Largest tissue displacement modelled (m); a pose deeper in the body is not a physical press.
 _MAX_INDENTATION_M = 0.02
+# ultrahit.anatomy.Tissue.WALL (numeric: the anatomy package is imported lazily).
+_WALL_LABEL = 8
+# Depth bands of the depth-dependent lateral PSF.
+_LATERAL_BANDS = 16
 
 
 @dataclass
@@ -112,6 +118,7 @@ class UltrasoundRenderer:
             to frame, so it flickers like a real scanner's while staying reproducible).
         speckle: Scatterer-texture settings.
         tissue_props: Label -> ``TissueProps`` table; default ``ultrahit.anatomy.TISSUE_PROPS``.
+        wall_layers: Intima-media layering of the arterial walls (:class:`WallLayers`).
     """
 
     def __init__(
@@ -121,6 +128,7 @@ class UltrasoundRenderer:
         seed: int = 0,
         speckle: SpeckleConfig = SpeckleConfig(),
         tissue_props: Mapping[Any, Any] | None = None,
+        wall_layers: WallLayers = WallLayers(),
     ) -> None:
         if not isinstance(probe, ProbeSpec):
             raise ValueError(f"probe must be a ProbeSpec, got {type(probe).__name__}")
@@ -136,15 +144,33 @@ class UltrasoundRenderer:
         self.label_beam = BeamGrid(probe, probe.label_axial_decimation)
         self.volume = LabelVolume(anatomy)
         self.texture = ScattererTexture(speckle, seed=self.seed)
-        self.tables = AcousticTables(tissue_props if tissue_props is not None else _tissue_props(), probe)
+        props = tissue_props if tissue_props is not None else _tissue_props()
+        self.wall_layers = wall_layers
+        wall_atten = next((float(p.attenuation_db_cm_mhz) for t, p in props.items() if int(t) == _WALL_LABEL), 1.0)
+        media = {MEDIA_LABEL: (wall_layers.media_echogenicity, wall_layers.media_impedance_mrayl, wall_atten)}
+        self.tables = AcousticTables(props, probe, extra_labels=media)
+        # Output label maps name the media as the wall it belongs to.
+        self._out_lut = np.arange(256, dtype=np.uint8)
+        self._out_lut[MEDIA_LABEL] = _WALL_LABEL
         self.echo_model = EchoModel(self.tables, probe)
 
         k, s, l = self.beam.shape
         dz = probe.depth_m / s
         dy = probe.footprint_m / l
         fwhm = 2.0 * math.sqrt(2.0 * math.log(2.0))
-        self._kx = _gaussian_kernel(probe.lateral_fwhm_mm * 1e-3 / fwhm / dy)  # along lines
+        self._kx = _gaussian_kernel(probe.lateral_fwhm_mm * 1e-3 / fwhm / dy)  # along lines, at the focus
         self._ky = _gaussian_kernel(probe.axial_fwhm_m / fwhm / dz)  # along depth
+        # The lateral PSF widens away from the focus. Lateral filtering acts on each row alone,
+        # so depth bands of rows with their own kernel are exact and cost one pass in all;
+        # 16 bands keep the width step between neighbours under ~10 %.
+        edges = np.linspace(0, s, min(_LATERAL_BANDS, s) + 1).round().astype(int)
+        if probe.lateral_dof_mm is None:
+            edges = np.array([0, s])
+        self._lateral_bands = []
+        for r0, r1 in zip(edges[:-1], edges[1:]):
+            width = float(probe.lateral_fwhm_at_m(self.beam.z[r0:r1].mean()))
+            self._lateral_bands.append((int(r0), int(r1), _gaussian_kernel(width / fwhm / dy)))
+        self._one_tap = np.ones(1, dtype=np.float32)
         self._element_y = self.beam.y[:, None]  # element positions along the array
         decay_m = probe.indentation_decay_mm * 1e-3
         self._decay = np.exp(-self.beam.z / decay_m).astype(np.float32)
@@ -167,6 +193,7 @@ class UltrasoundRenderer:
         self._env = aligned_empty((s, l), np.float32)
         self._logv = aligned_empty((s, l), np.float32)
         self._sq = aligned_empty((s, l), np.float32)
+        self._lat = aligned_empty((s, l, 2), np.float32)
         self._frame_count = 0
         #: Wall-clock milliseconds of each pipeline stage in the last render (for bench/).
         self.stage_ms: dict[str, float] = {}
@@ -340,6 +367,7 @@ class UltrasoundRenderer:
 
         t1 = time.perf_counter()
         labels = self._lookup_labels(rot, t, disp_lab, compression)
+        mark_media(labels, self.wall_layers, probe.depth_m / probe.axial_samples)
         t2 = time.perf_counter()
         # Tissue-fixed scatterers, weighted by echogenicity and summed coherently over the
         # elevation planes (partial volume) in one compiled pass; the centre plane's raw
@@ -362,7 +390,9 @@ class UltrasoundRenderer:
         t5 = time.perf_counter()
 
         iq_f = iq.view(np.float32).reshape(self._iq_f.shape)
-        cv2.sepFilter2D(iq_f, -1, self._kx, self._ky, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
+        for r0, r1, kx in self._lateral_bands:  # lateral PSF of each depth band
+            cv2.sepFilter2D(iq_f[r0:r1], -1, kx, self._one_tap, dst=self._lat[r0:r1], borderType=cv2.BORDER_REFLECT_101)
+        cv2.sepFilter2D(self._lat, -1, self._one_tap, self._ky, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
         cv2.add(self._iq_f, self._noise[self._frame_count % _NOISE_BANK], dst=self._iq_f)
         self._frame_count += 1
         t6 = time.perf_counter()
@@ -378,7 +408,7 @@ class UltrasoundRenderer:
         small = cv2.convertScaleAbs(self._logv, alpha=self._log_a, beta=self._log_b)
         h, w = probe.image_size
         image = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-        label_img = cv2.resize(centre, (w, h), interpolation=cv2.INTER_NEAREST)
+        label_img = cv2.resize(cv2.LUT(centre, self._out_lut), (w, h), interpolation=cv2.INTER_NEAREST)
         t7 = time.perf_counter()
         st = self.stage_ms
         st["contact"] = (t1 - t0) * 1e3
