@@ -26,7 +26,7 @@ MEDIA_LABEL = 14
 # Anatomy label ids (ultrahit.anatomy.Tissue) the layering needs; numeric to keep this module
 # free of the anatomy package.
 _WALL = 8
-_ARTERY_LUMENS = (9, 10, 11)  # CCA, ICA, ECA; the jugular vein's thin wall has no visible IMT
+_ARTERY_LO, _N_ARTERY = 9, 3  # CCA, ICA, ECA (9..11); the jugular vein's thin wall has no visible IMT
 
 
 @dataclass(frozen=True)
@@ -68,36 +68,32 @@ class WallLayers:
 
 @njit(cache=True, nogil=True)
 def _mark(labels: np.ndarray, first: int, last: int, media: int) -> None:
+    """Media = wall samples ``j`` in ``[first, last)`` samples past an arterial lumen sample
+    with only wall between (below the lumen: the far wall; above it: the near wall).
+
+    Written without state along the lines so that the loop over the lines vectorises: for each
+    sample the ``last`` samples above and below are tested directly.
+    """
     n_k, n_s, n_l = labels.shape
-    far = 1 << 30
-    since = np.empty(n_l, dtype=np.int64)
-    until = np.empty(n_l, dtype=np.int64)
+    src = labels.copy()  # decisions on the unmodified labels
     for k in range(n_k):
-        plane = labels[k]
-        since[:] = far
-        for s in range(n_s):  # down the lines: distance below the last lumen sample (far wall)
+        for s in range(n_s):
             for l in range(n_l):
-                v = plane[s, l]
-                if v == 9 or v == 10 or v == 11:
-                    since[l] = 0
-                elif since[l] < far:
-                    since[l] += 1
-                    if v == _WALL and first <= since[l] < last:
-                        plane[s, l] = media
-                    elif v != _WALL and v != media:
-                        since[l] = far  # left the wall: no lumen directly above any more
-        until[:] = far
-        for s in range(n_s - 1, -1, -1):  # up the lines: distance above the next lumen (near wall)
-            for l in range(n_l):
-                v = plane[s, l]
-                if v == 9 or v == 10 or v == 11:
-                    until[l] = 0
-                elif until[l] < far:
-                    until[l] += 1
-                    if v == _WALL and first <= until[l] < last:
-                        plane[s, l] = media
-                    elif v != _WALL and v != media:
-                        until[l] = far
+                v = src[k, s, l]
+                hit = False
+                if v == _WALL:
+                    for sign in (-1, 1):  # -1: lumen above (far wall), +1: lumen below (near wall)
+                        wall_between = True
+                        for j in range(1, last):
+                            t = s + sign * j
+                            if t < 0 or t >= n_s:
+                                break
+                            u = src[k, t, l]
+                            if j >= first and wall_between and u - _ARTERY_LO < _N_ARTERY and u >= _ARTERY_LO:
+                                hit = True
+                            wall_between = wall_between and u == _WALL
+                if hit:
+                    labels[k, s, l] = media
 
 
 def mark_media(labels: np.ndarray, layers: WallLayers, sample_m: float) -> np.ndarray:
