@@ -502,5 +502,15 @@ def test_bad_indentation_and_config_are_rejected(anat, renderer, views):
         ProbeSpec.preset("9L-turbo")
     with pytest.raises(ValueError, match="power of two"):
         SpeckleConfig(size=100)
+    with pytest.raises(ValueError, match="hashed_cells"):
+        SpeckleConfig(hashed_cells="yes")
+    with pytest.raises(ValueError, match="lateral_dof_mm"):
+        ProbeSpec(lateral_dof_mm=0.0)
+    from ultrahit.ultrasound import UniformPhantom, WallLayers
+
+    with pytest.raises(ValueError, match="media_mm"):
+        WallLayers(media_mm=-0.1)
+    with pytest.raises(ValueError, match="spacing_m"):
+        UniformPhantom(spacing_m=0.0)
     with pytest.raises(ValueError, match="anatomy"):
         UltrasoundRenderer(object())

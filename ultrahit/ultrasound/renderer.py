@@ -11,8 +11,11 @@ beam line) arrays with buffers allocated once:
    darker, noisier) and the jugular vein's compression.
 2. Labels of every sample from the anatomy (static voxel grid + cached compressible jugular vein,
    flattened by ``anatomy.ijv_compression(force)``), over several elevational planes.
-3. Scatterers fixed to the tissue (:class:`ScattererTexture`), weighted by each plane's
-   echogenicity and the elevation beam profile and summed coherently -> partial volume.
+   The media of the arterial walls gets its own internal label (:mod:`.walls`: the
+   intima-media double line).
+3. Scatterers fixed to the tissue (:class:`ScattererTexture`, never repeating inside an
+   image), weighted by each plane's echogenicity and the elevation beam profile and summed
+   coherently -> partial volume (one compiled pass).
 4. Specular echoes at impedance jumps (angle dependent), cumulative attenuation and interface
    transmission loss down each line (shadowing below bone/air, enhancement below lumens).
 5. Separable PSF (complex baseband of an axial Gabor pulse = Gaussian envelope; lateral
