@@ -113,7 +113,7 @@ def phantom_pose(yaw_rad: float = 0.0, tilt_rad: float = 0.0, xy_m: tuple[float,
 
 
 def off_centre_autocorrelation(envelope: np.ndarray, pitch_m: tuple[float, float], exclude_m: float = 1.5e-3,
-                               max_lag_fraction: float = 0.5) -> tuple[float, tuple[float, float]]:
+                               max_lag_fraction: float = 0.4) -> tuple[float, tuple[float, float]]:
     """Largest normalised autocorrelation of an envelope image away from zero lag.
 
     Repeating speckle (a periodic scatterer texture) shows as off-centre peaks; fully random
@@ -125,7 +125,7 @@ def off_centre_autocorrelation(envelope: np.ndarray, pitch_m: tuple[float, float
         exclude_m: Lags closer than this (m, elliptic distance) to zero are the speckle spot
             and are ignored. Default 1.5 mm, several PSF widths.
         max_lag_fraction: Largest lag considered, as a fraction of the image size along each
-            axis (larger lags rest on too few overlapping samples). Default 0.5.
+            axis (larger lags rest on too few overlapping samples). Default 0.4.
 
     Returns:
         ``(peak, (row_lag_m, col_lag_m))``: the largest correlation and where it lies.
