@@ -13,9 +13,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..env.scoring import stage_reached
-from .base import STOP, Decision, register_policy
+from ..robot.actions import ROUTINE, STOP
+from .base import Decision
 
-ROUTINE = {1: "forward", 2: "yaw+"}
+__all__ = ["ROUTINE", "EXPLORE_DIRECTIONS", "OPPOSITE", "ExecutorConfig", "RuleBasedExplore",
+           "StandardizedPathExecutor"]
 
 
 @dataclass
@@ -33,11 +35,11 @@ class ExecutorConfig:
             raise ValueError(f"stop must be 'oracle' or 'budget', got {self.stop!r}")
 
 
-@register_policy("rule-based", "Standardized Path Executor: Forward in stage 1, +Yaw in stage 2")
 class StandardizedPathExecutor:
     """Routine actions only; the paper's 'Rule-based' baseline."""
 
     name = "rule-based"
+    description = "Standardized Path Executor: Forward in stage 1, +Yaw in stage 2"
 
     def __init__(self, config: ExecutorConfig | None = None, **kwargs: Any):
         self.config = config or ExecutorConfig(**kwargs)
@@ -80,9 +82,11 @@ OPPOSITE = {"right": "left", "left": "right", "forward": "back", "back": "forwar
             "pitch+": "pitch-", "pitch-": "pitch+", "down": "up", "up": "down"}
 
 
-@register_policy("rule-based-explore", "Rule-based + Explore: routine path, then 12 directional searches")
 class RuleBasedExplore(StandardizedPathExecutor):
+    """The paper's 'Rule-based + Explore' baseline."""
+
     name = "rule-based-explore"
+    description = "Rule-based + Explore: routine path, then 12 directional searches"
 
     def __init__(self, routine_steps: int = 45, steps_per_direction: int = 2, **kwargs: Any):
         super().__init__(**kwargs)
