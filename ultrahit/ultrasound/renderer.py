@@ -324,11 +324,15 @@ class UltrasoundRenderer:
     def _lookup_labels(
         self, rot: np.ndarray, t: np.ndarray, disp_lab: np.ndarray | None, compression: float
     ) -> np.ndarray:
-        """Labels ``(K, S, L)``: looked up on the decimated label grid, repeated along depth."""
+        """Labels ``(K, S, L)``: looked up on the decimated label grid (where the arterial
+        media is marked too), repeated along depth."""
         dec = self.label_beam.axial_decimation
+        sample_m = self.probe.depth_m / self.probe.axial_samples * dec
         if dec == 1:
-            return self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels)
+            out = self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels)
+            return mark_media(out, self.wall_layers, sample_m)
         small = self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels_dec)
+        mark_media(small, self.wall_layers, sample_m)
         k, s, l = self._labels.shape
         np.copyto(self._labels.reshape(k, s // dec, dec, l), small[:, :, None, :])
         return self._labels
@@ -370,7 +374,6 @@ class UltrasoundRenderer:
 
         t1 = time.perf_counter()
         labels = self._lookup_labels(rot, t, disp_lab, compression)
-        mark_media(labels, self.wall_layers, probe.depth_m / probe.axial_samples)
         t2 = time.perf_counter()
         # Tissue-fixed scatterers, weighted by echogenicity and summed coherently over the
         # elevation planes (partial volume) in one compiled pass; the centre plane's raw
