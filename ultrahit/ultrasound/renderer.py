@@ -172,8 +172,9 @@ class UltrasoundRenderer:
         self._lateral_bands = []
         for r0, r1 in zip(edges[:-1], edges[1:]):
             width = float(probe.lateral_fwhm_at_m(self.beam.z[r0:r1].mean()))
-            self._lateral_bands.append((int(r0), int(r1), _gaussian_kernel(width / fwhm / dy)))
-        self._one_tap = np.ones(1, dtype=np.float32)
+            # (1, N) row kernels for cv2.filter2D: cheaper than a separable pass with a 1-tap column.
+            self._lateral_bands.append((int(r0), int(r1), _gaussian_kernel(width / fwhm / dy).reshape(1, -1)))
+        self._ky_col = self._ky.reshape(-1, 1)
         self._element_y = self.beam.y[:, None]  # element positions along the array
         decay_m = probe.indentation_decay_mm * 1e-3
         self._decay = np.exp(-self.beam.z / decay_m).astype(np.float32)
@@ -396,9 +397,9 @@ class UltrasoundRenderer:
         t5 = time.perf_counter()
 
         iq_f = iq.view(np.float32).reshape(self._iq_f.shape)
-        for r0, r1, kx in self._lateral_bands:  # lateral PSF of each depth band
-            cv2.sepFilter2D(iq_f[r0:r1], -1, kx, self._one_tap, dst=self._lat[r0:r1], borderType=cv2.BORDER_REFLECT_101)
-        cv2.sepFilter2D(self._lat, -1, self._one_tap, self._ky, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
+        for r0, r1, kx in self._lateral_bands:  # lateral PSF of each depth band (symmetric taps)
+            cv2.filter2D(iq_f[r0:r1], -1, kx, dst=self._lat[r0:r1], borderType=cv2.BORDER_REFLECT_101)
+        cv2.filter2D(self._lat, -1, self._ky_col, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
         cv2.add(self._iq_f, self._noise[self._frame_count % _NOISE_BANK], dst=self._iq_f)
         self._frame_count += 1
         t6 = time.perf_counter()

@@ -8,7 +8,9 @@ frame, the wall samples of each beam line that lie between ``intima_mm`` and
 ``intima_mm + media_mm`` from an arterial lumen (above it: the far wall; below it: the near
 wall) become the renderer-internal label ``MEDIA_LABEL``, darker and with its own impedance,
 so the speckle and the specular echoes draw the double line. Distances run along the beam,
-which is what the image shows. One compiled pass over the labels.
+which is what the image shows, and are rounded to the label samples the renderer marks (every
+``label_axial_decimation``-th axial sample: 0.31 mm with the default probe, so the default
+media covers 0.31-0.62 mm from the lumen). One compiled pass over the labels.
 """
 
 from __future__ import annotations
