@@ -23,7 +23,6 @@ PACKAGES = ("ultrahit", "server")
 # Cycles being broken on other branches (issue 10): the coordinator removes an entry once the
 # branch that fixes it is merged. Each is matched by the exact set of modules in the cycle.
 KNOWN_CYCLES: dict[frozenset[str], str] = {
-    frozenset({"ultrahit.ultrasound.beam", "ultrahit.ultrasound.speckle"}): "ultrasound branch",
 }
 
 # Layers from the bottom: a module may import its own layer and the ones below, never above.

@@ -11,12 +11,16 @@ beam line) arrays with buffers allocated once:
    darker, noisier) and the jugular vein's compression.
 2. Labels of every sample from the anatomy (static voxel grid + cached compressible jugular vein,
    flattened by ``anatomy.ijv_compression(force)``), over several elevational planes.
-3. Scatterers fixed to the tissue (:class:`ScattererTexture`), weighted by each plane's
-   echogenicity and the elevation beam profile and summed coherently -> partial volume.
+   The media of the arterial walls gets its own internal label (:mod:`.walls`: the
+   intima-media double line).
+3. Scatterers fixed to the tissue (:class:`ScattererTexture`, never repeating inside an
+   image), weighted by each plane's echogenicity and the elevation beam profile and summed
+   coherently -> partial volume (one compiled pass).
 4. Specular echoes at impedance jumps (angle dependent), cumulative attenuation and interface
    transmission loss down each line (shadowing below bone/air, enhancement below lumens).
 5. Separable PSF (complex baseband of an axial Gabor pulse = Gaussian envelope; lateral
-   Gaussian) with ``cv2.sepFilter2D``; electronic noise; envelope ``|IQ|``; TGC; log
+   Gaussian, narrowest at the transmit focus and wider toward the face and the depth, filtered
+   in depth bands) with ``cv2.sepFilter2D``; electronic noise; envelope ``|IQ|``; TGC; log
    compression to the dynamic range; resize to ``image_size``.
 """
 
@@ -30,11 +34,12 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
-from .acoustics import AcousticTables, EchoModel
+from .acoustics import AcousticTables, EchoModel, aligned_empty
 from .beam import BeamGrid
 from .labelvolume import LabelVolume
 from .probe import ProbeSpec
 from .speckle import ScattererTexture, SpeckleConfig
+from .walls import MEDIA_LABEL, WallLayers, mark_media
 
 __all__ = ["Frame", "UltrasoundRenderer"]
 
@@ -51,6 +56,10 @@ _SLOPE_STEP_M = 1e-3
 _MIN_FACING_COS = 0.2
 # Largest tissue displacement modelled (m); a pose deeper in the body is not a physical press.
 _MAX_INDENTATION_M = 0.02
+# ultrahit.anatomy.Tissue.WALL (numeric: the anatomy package is imported lazily).
+_WALL_LABEL = 8
+# Depth bands of the depth-dependent lateral PSF.
+_LATERAL_BANDS = 16
 
 
 @dataclass
@@ -112,6 +121,7 @@ class UltrasoundRenderer:
             to frame, so it flickers like a real scanner's while staying reproducible).
         speckle: Scatterer-texture settings.
         tissue_props: Label -> ``TissueProps`` table; default ``ultrahit.anatomy.TISSUE_PROPS``.
+        wall_layers: Intima-media layering of the arterial walls (:class:`WallLayers`).
     """
 
     def __init__(
@@ -121,6 +131,7 @@ class UltrasoundRenderer:
         seed: int = 0,
         speckle: SpeckleConfig = SpeckleConfig(),
         tissue_props: Mapping[Any, Any] | None = None,
+        wall_layers: WallLayers = WallLayers(),
     ) -> None:
         if not isinstance(probe, ProbeSpec):
             raise ValueError(f"probe must be a ProbeSpec, got {type(probe).__name__}")
@@ -136,15 +147,34 @@ class UltrasoundRenderer:
         self.label_beam = BeamGrid(probe, probe.label_axial_decimation)
         self.volume = LabelVolume(anatomy)
         self.texture = ScattererTexture(speckle, seed=self.seed)
-        self.tables = AcousticTables(tissue_props if tissue_props is not None else _tissue_props(), probe)
+        props = tissue_props if tissue_props is not None else _tissue_props()
+        self.wall_layers = wall_layers
+        wall_atten = next((float(p.attenuation_db_cm_mhz) for t, p in props.items() if int(t) == _WALL_LABEL), 1.0)
+        media = {MEDIA_LABEL: (wall_layers.media_echogenicity, wall_layers.media_impedance_mrayl, wall_atten)}
+        self.tables = AcousticTables(props, probe, extra_labels=media)
+        # Output label maps name the media as the wall it belongs to.
+        self._out_lut = np.arange(256, dtype=np.uint8)
+        self._out_lut[MEDIA_LABEL] = _WALL_LABEL
         self.echo_model = EchoModel(self.tables, probe)
 
         k, s, l = self.beam.shape
         dz = probe.depth_m / s
         dy = probe.footprint_m / l
         fwhm = 2.0 * math.sqrt(2.0 * math.log(2.0))
-        self._kx = _gaussian_kernel(probe.lateral_fwhm_mm * 1e-3 / fwhm / dy)  # along lines
+        self._kx = _gaussian_kernel(probe.lateral_fwhm_mm * 1e-3 / fwhm / dy)  # along lines, at the focus
         self._ky = _gaussian_kernel(probe.axial_fwhm_m / fwhm / dz)  # along depth
+        # The lateral PSF widens away from the focus. Lateral filtering acts on each row alone,
+        # so depth bands of rows with their own kernel are exact and cost one pass in all;
+        # 16 bands keep the width step between neighbours under ~10 %.
+        edges = np.linspace(0, s, min(_LATERAL_BANDS, s) + 1).round().astype(int)
+        if probe.lateral_dof_mm is None:
+            edges = np.array([0, s])
+        self._lateral_bands = []
+        for r0, r1 in zip(edges[:-1], edges[1:]):
+            width = float(probe.lateral_fwhm_at_m(self.beam.z[r0:r1].mean()))
+            # (1, N) row kernels for cv2.filter2D: cheaper than a separable pass with a 1-tap column.
+            self._lateral_bands.append((int(r0), int(r1), _gaussian_kernel(width / fwhm / dy).reshape(1, -1)))
+        self._ky_col = self._ky.reshape(-1, 1)
         self._element_y = self.beam.y[:, None]  # element positions along the array
         decay_m = probe.indentation_decay_mm * 1e-3
         self._decay = np.exp(-self.beam.z / decay_m).astype(np.float32)
@@ -153,30 +183,29 @@ class UltrasoundRenderer:
         # Echogenicity tables per elevation plane, with the beam-profile weight and the
         # texture's int8 step folded in.
         w = self.beam.weights * self.texture.scale
-        self._echo_luts = [(self.tables.echo * np.float32(wk)).astype(np.float32) for wk in w]
+        self._luts = (w[:, None] * self.tables.echo[None, :]).astype(np.float32)
 
         # Per-frame buffers.
-        self._labels = np.empty((k, s, l), dtype=np.uint8)
-        self._labels_dec = np.empty(self.label_beam.shape, dtype=np.uint8)
-        self._disp_lab = np.empty(self.label_beam.shape[1:], dtype=np.float32)
-        self._tex_q = np.empty((k, s, l), dtype=np.uint16)
-        self._tex_f = np.empty((k, s, l, 2), dtype=np.float32)
-        self._tex = self._tex_f.view(np.complex64)[..., 0]  # (K, S, L) complex view
-        self._echo = np.empty((k, s, l), dtype=np.float32)
-        self._iq = np.empty((s, l), dtype=np.complex64)
-        self._tex_c = np.empty((s, l), dtype=np.complex64)
-        self._iq_f = np.empty((s, l, 2), dtype=np.float32)
-        self._amp = np.empty((s, l), dtype=np.float32)
-        self._disp = np.empty((s, l), dtype=np.float32)
-        self._env = np.empty((s, l), dtype=np.float32)
-        self._logv = np.empty((s, l), dtype=np.float32)
+        self._labels = aligned_empty((k, s, l), np.uint8)
+        self._labels_dec = aligned_empty(self.label_beam.shape, np.uint8)
+        self._disp_lab = aligned_empty(self.label_beam.shape[1:], np.float32)
+        self._iq = aligned_empty((s, l), np.complex64)
+        self._tex_c = aligned_empty((s, l), np.complex64)
+        self._iq_f = aligned_empty((s, l, 2), np.float32)
+        self._amp = aligned_empty((s, l), np.float32)
+        self._disp = aligned_empty((s, l), np.float32)
+        self._env = aligned_empty((s, l), np.float32)
+        self._logv = aligned_empty((s, l), np.float32)
+        self._sq = aligned_empty((s, l), np.float32)
+        self._lat = aligned_empty((s, l, 2), np.float32)
         self._frame_count = 0
         #: Wall-clock milliseconds of each pipeline stage in the last render (for bench/).
         self.stage_ms: dict[str, float] = {}
 
         self._ref = self._calibrate()
         rng = np.random.default_rng([self.seed, 1])
-        noise = rng.standard_normal((_NOISE_BANK, s, l, 2), dtype=np.float32)
+        noise = aligned_empty((_NOISE_BANK, s, l, 2), np.float32)
+        noise[...] = rng.standard_normal((_NOISE_BANK, s, l, 2), dtype=np.float32)
         for i in range(_NOISE_BANK):
             noise[i] = cv2.sepFilter2D(noise[i], -1, self._kx, self._ky, borderType=cv2.BORDER_REFLECT_101)
         rms = float(np.sqrt(np.mean(np.sum(noise**2, axis=-1))))
@@ -194,38 +223,20 @@ class UltrasoundRenderer:
         self._floor = np.float32(math.exp(-self._log_b / self._log_a))
 
     # ------------------------------------------------------------ calibration
-    def _scatter_sum(self, labels: np.ndarray | None) -> np.ndarray:
-        """Coherent elevation sum of echogenicity-weighted scatterers into ``self._iq``.
-
-        ``labels`` None means unit echogenicity everywhere (calibration).
-        """
-        np.copyto(self._tex_f, self._tex_q.view(np.int8).reshape(self._tex_f.shape), casting="unsafe")
-        # Unit-power scatterers of the centre plane, kept for the specular-echo texture.
-        np.multiply(self._tex[self.beam.centre], np.float32(self.texture.scale), out=self._tex_c)
-        if labels is None:
-            for k in range(self._echo.shape[0]):
-                self._echo[k].fill(self.beam.weights[k] * self.texture.scale)
-        else:
-            for k, lut in enumerate(self._echo_luts):
-                cv2.LUT(labels[k], lut, dst=self._echo[k])
-        np.multiply(self._tex, self._echo, out=self._tex)
-        np.copyto(self._iq, self._tex[0])
-        for k in range(1, self._tex.shape[0]):
-            self._iq += self._tex[k]
-        return self._iq
-
     def _calibrate(self) -> float:
         """Mean speckle envelope of unit echogenicity after the PSF (the display reference)."""
         rng = np.random.default_rng([self.seed, 2])
+        # Unit echogenicity everywhere: every label weighs the plane's beam-profile weight.
+        unit = np.repeat((self.beam.weights * self.texture.scale).astype(np.float32)[:, None], 256, axis=1)
+        zeros = np.zeros(self.beam.shape, dtype=np.uint8)
         means = []
         for _ in range(4):
             q, r = np.linalg.qr(rng.standard_normal((3, 3)))
             rot = q * np.sign(np.diag(r))
             if np.linalg.det(rot) < 0:
                 rot[:, 0] = -rot[:, 0]
-            self.texture.lookup(self.beam, rot, rng.uniform(-0.05, 0.05, 3), None, self._tex_q)
-            iq = self._scatter_sum(None)
-            filt = cv2.sepFilter2D(iq.view(np.float32).reshape(self._iq_f.shape), -1, self._kx, self._ky)
+            self.texture.scatter(self.beam, rot, rng.uniform(-0.05, 0.05, 3), None, zeros, unit, self._iq, self._tex_c)
+            filt = cv2.sepFilter2D(self._iq.view(np.float32).reshape(self._iq_f.shape), -1, self._kx, self._ky)
             means.append(float(np.mean(np.sqrt(np.sum(filt.astype(np.float64) ** 2, axis=-1)))))
         return float(np.mean(means))
 
@@ -314,11 +325,15 @@ class UltrasoundRenderer:
     def _lookup_labels(
         self, rot: np.ndarray, t: np.ndarray, disp_lab: np.ndarray | None, compression: float
     ) -> np.ndarray:
-        """Labels ``(K, S, L)``: looked up on the decimated label grid, repeated along depth."""
+        """Labels ``(K, S, L)``: looked up on the decimated label grid (where the arterial
+        media is marked too), repeated along depth."""
         dec = self.label_beam.axial_decimation
+        sample_m = self.probe.depth_m / self.probe.axial_samples * dec
         if dec == 1:
-            return self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels)
+            out = self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels)
+            return mark_media(out, self.wall_layers, sample_m)
         small = self.volume.lookup(self.label_beam, rot, t, disp_lab, compression, self._labels_dec)
+        mark_media(small, self.wall_layers, sample_m)
         k, s, l = self._labels.shape
         np.copyto(self._labels.reshape(k, s // dec, dec, l), small[:, :, None, :])
         return self._labels
@@ -361,12 +376,11 @@ class UltrasoundRenderer:
         t1 = time.perf_counter()
         labels = self._lookup_labels(rot, t, disp_lab, compression)
         t2 = time.perf_counter()
-        self.texture.lookup(self.beam, rot, t, disp, self._tex_q)
-        t3 = time.perf_counter()
-
-        # Coherent sum over elevation planes of echogenicity-weighted scatterers (partial
-        # volume); the centre plane's raw scatterers also modulate the specular echoes.
-        iq = self._scatter_sum(labels)
+        # Tissue-fixed scatterers, weighted by echogenicity and summed coherently over the
+        # elevation planes (partial volume) in one compiled pass; the centre plane's raw
+        # scatterers also modulate the specular echoes.
+        self.texture.scatter(self.beam, rot, t, disp, labels, self._luts, self._iq, self._tex_c)
+        iq = self._iq
         centre = labels[self.beam.centre]
         t4 = time.perf_counter()
         gain, spec = self.echo_model.compute(centre)
@@ -383,25 +397,30 @@ class UltrasoundRenderer:
         t5 = time.perf_counter()
 
         iq_f = iq.view(np.float32).reshape(self._iq_f.shape)
-        cv2.sepFilter2D(iq_f, -1, self._kx, self._ky, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
+        for r0, r1, kx in self._lateral_bands:  # lateral PSF of each depth band (symmetric taps)
+            cv2.filter2D(iq_f[r0:r1], -1, kx, dst=self._lat[r0:r1], borderType=cv2.BORDER_REFLECT_101)
+        cv2.filter2D(self._lat, -1, self._ky_col, dst=self._iq_f, borderType=cv2.BORDER_REFLECT_101)
         cv2.add(self._iq_f, self._noise[self._frame_count % _NOISE_BANK], dst=self._iq_f)
         self._frame_count += 1
         t6 = time.perf_counter()
 
-        re, im = cv2.split(self._iq_f)
-        env = cv2.magnitude(re, im, self._env)
+        # |IQ| with numpy's correctly rounded float32 ops (cv2.magnitude's last bit depends
+        # on buffer alignment); the envelope is then bit-identical between processes.
+        re, im = self._iq_f[..., 0], self._iq_f[..., 1]
+        env = np.multiply(re, re, out=self._env)
+        env += np.multiply(im, im, out=self._sq)
+        np.sqrt(env, out=env)
         np.maximum(env, self._floor, out=self._logv)
         cv2.log(self._logv, dst=self._logv)
         small = cv2.convertScaleAbs(self._logv, alpha=self._log_a, beta=self._log_b)
         h, w = probe.image_size
         image = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-        label_img = cv2.resize(centre, (w, h), interpolation=cv2.INTER_NEAREST)
+        label_img = cv2.resize(cv2.LUT(centre, self._out_lut), (w, h), interpolation=cv2.INTER_NEAREST)
         t7 = time.perf_counter()
         st = self.stage_ms
         st["contact"] = (t1 - t0) * 1e3
         st["labels"] = (t2 - t1) * 1e3
-        st["speckle"] = (t3 - t2) * 1e3
-        st["scatter_sum"] = (t4 - t3) * 1e3
+        st["speckle"] = (t4 - t2) * 1e3
         st["acoustics"] = (t5 - t4) * 1e3
         st["psf_noise"] = (t6 - t5) * 1e3
         st["display"] = (t7 - t6) * 1e3
