@@ -24,7 +24,7 @@ def test_reset_presses_the_probe_on_the_neck_and_sees_the_cca(env, subject):
     assert 1.5 < info["contact_force_n"] < 8.0
     assert "CCA" in info["vessels_in_view"] and not info["lost"]
     # Observations hold only what a real robot has.
-    assert set(obs) == {"image", "force_torque", "pose", "time", "stage"}
+    assert set(obs) == {"image", "force_torque", "pose", "time", "stage", "total_force_n"}
     assert obs["pose"].shape == (7,) and obs["force_torque"].shape == (6,)
 
 

@@ -304,6 +304,7 @@ class ScanEnv:
         T_pp = self.probe_pose_patient()
         ft = robot.ft_reading()
         force = float(robot.contact_force())
+        total = robot.total_force()
         frame = None
         t0 = _time.perf_counter()
         if self.config.render:
@@ -321,6 +322,8 @@ class ScanEnv:
             "pose": pose_to_vec(robot.probe_pose()).astype(np.float32),
             "time": float(self.t),
             "stage": int(self.stage),
+            # What the F/T sensor reads of the patient: face + housing, normal + friction (N).
+            "total_force_n": total,
         }
         info = {
             "stage": int(self.stage),
@@ -335,6 +338,7 @@ class ScanEnv:
             "T_patient_probe": T_pp,
             "T_world_patient": self._T_wp.copy(),
             "contact_force_n": force,
+            "total_force_n": total,
             "contact_fraction": frame.contact_fraction if frame is not None else float(in_contact),
             "labels": frame.labels if frame is not None else None,
             "force_trace": force_trace,
@@ -344,7 +348,7 @@ class ScanEnv:
             "reason": None,
         }
         self.trace.append({"t": self.t, "stage": self.stage, "action": self.last_action,
-                           "T_patient_probe": T_pp, "force_n": force, "stage1": scores.stage1,
+                           "T_patient_probe": T_pp, "force_n": force, "total_force_n": total, "stage1": scores.stage1,
                            "stage2": scores.stage2, "force_trace": force_trace})
         return obs, info
 

@@ -69,7 +69,9 @@ class RobotBackend(Protocol):
 
     def get_observation(self) -> dict[str, Any]:
         """What a real robot has now: ``pose`` (7: m + wxyz quaternion, world), ``force_torque``
-        (6, probe frame), ``contact_force_n``, ``q`` (7 joint angles), ``time`` (s), ``stage``."""
+        (6, probe frame), ``contact_force_n`` (the face's normal force), ``total_force_n`` (all the
+        probe and its housing press on the patient, N), ``q`` (7 joint angles), ``time`` (s),
+        ``stage``."""
         ...
 
     def send_action(self, action: str | int) -> DecisionResult | None:
@@ -197,6 +199,7 @@ class SimBackend:
             "pose": pose_to_vec(robot.probe_pose()),
             "force_torque": robot.ft_reading(),
             "contact_force_n": float(robot.contact_force()),
+            "total_force_n": robot.total_force(),
             "q": robot.q,
             "time": self.scan_clock_s(),
             "stage": int(env.stage),

@@ -31,7 +31,8 @@ QN = 38  #: null-space posture (7)
 PREV = 45  #: last commanded torque without gravity (7)
 LIM = 52  #: joint torque limits (7)
 WRENCH = 59  #: last commanded Cartesian wrench, world axes at the tip (6)
-SIZE = 65
+VMAX = 65  #: most the filtered equilibrium position moves in one tick (m); inf: no limit
+SIZE = 66
 
 
 @njit(cache=True, nogil=True)
@@ -57,11 +58,21 @@ def _filter(S: np.ndarray) -> None:
         if abs(S[SCALE] - S[SCALE_T]) < 1e-9:
             S[SCALE] = S[SCALE_T]
     if S[POS_SET] == 0.0:
+        # The filter's step, shortened to VMAX: a far target (a direct equilibrium step of
+        # centimetres) is approached at a bounded speed, so the probe never meets the skin with
+        # more momentum than the force limit allows for (1 mm actions move at ~5 mm/s, unbounded).
+        dx, dy, dz = a * (S[PT] - S[PD]), a * (S[PT + 1] - S[PD + 1]), a * (S[PT + 2] - S[PD + 2])
+        n2 = dx * dx + dy * dy + dz * dz
+        vm = S[VMAX]
+        if n2 > vm * vm:
+            sc = vm / math.sqrt(n2)
+            dx, dy, dz = dx * sc, dy * sc, dz * sc
+        S[PD] += dx
+        S[PD + 1] += dy
+        S[PD + 2] += dz
         err = 0.0
         for i in range(3):
-            p = S[PD + i] + a * (S[PT + i] - S[PD + i])
-            S[PD + i] = p
-            err = max(err, abs(S[PT + i] - p))
+            err = max(err, abs(S[PT + i] - S[PD + i]))
         # Within 0.1 um: stop filtering, the rest is far below what the physics resolves.
         if err < 1e-7:
             for i in range(3):

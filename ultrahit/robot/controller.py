@@ -66,6 +66,11 @@ class ImpedanceConfig:
     #: factor and the torque rate are rescaled to the same time constant and N m/s
     filter_factor: float = 0.005
     max_torque_rate_nm: float = 1.0  #: |delta tau| per 1 ms (franka_ros delta_tau_max)
+    #: Fastest the filtered equilibrium position moves (m/s; inf: franka_ros' unbounded filter).
+    #: A probe that meets the skin at the ~0.16 m/s a capped spring reaches in free space
+    #: overshoots f_bar (11.7 N after a 40 mm step); at 0.05 m/s it stays within 0.4 N
+    #: (tests/test_robot_force_limit.py). A 1 mm action moves it at ~5 mm/s, far below.
+    max_equilibrium_speed_m_s: float = 0.05
     add_gravity: bool = True  #: True in simulation; the real robot compensates gravity itself
 
     def __post_init__(self) -> None:
@@ -74,7 +79,7 @@ class ImpedanceConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"ImpedanceConfig.{name} must be a finite number >= 0, got {v!r}")
-        for name in ("safe_force_n", "safe_torque_nm", "max_torque_rate_nm"):
+        for name in ("safe_force_n", "safe_torque_nm", "max_torque_rate_nm", "max_equilibrium_speed_m_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0 and not math.isnan(v)):
                 raise ValueError(f"ImpedanceConfig.{name} must be > 0 (inf disables the limit), got {v!r}")
@@ -161,6 +166,7 @@ class CartesianImpedanceController:
         ticks = self.period_s / 0.001
         S[law.ALPHA] = 1.0 - (1.0 - cfg.filter_factor) ** ticks
         S[law.RATE] = cfg.max_torque_rate_nm * ticks
+        S[law.VMAX] = cfg.max_equilibrium_speed_m_s * self.period_s
         S[law.ADD_G] = 1.0 if cfg.add_gravity else 0.0
         S[law.LIM:law.LIM + 7] = PANDA_TORQUE_LIMITS
         S[law.SCALE] = S[law.SCALE_T] = 1.0

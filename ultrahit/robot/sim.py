@@ -25,7 +25,7 @@ import numpy as np
 
 from ultrahit.robot.arm import PANDA_READY_Q
 from ultrahit.robot.actions import Action, ActionConfig, apply_action, get_action
-from ultrahit.robot.controller import CartesianImpedanceController, ImpedanceConfig
+from ultrahit.robot.controller import CartesianImpedanceController, ImpedanceConfig, quat_from_matrix
 from ultrahit.robot.kinematics import IKConfig, PandaModel
 from ultrahit.robot.scene import Capsule, SceneConfig, SkinPairs, build_scene, validate_pose
 
@@ -86,10 +86,17 @@ class SimConfig:
     #: Before an action, pull a wound-up equilibrium back to within f_bar / K of the probe
     #: so that "up" after pressing past the force cap acts at once (see ``execute_action``).
     anti_windup: bool = True
+    #: Force reflex: checked every 10 ms, a total force on the patient above
+    #: ``safe_force_n + reflex_margin_n`` moves the target back to the last orientation at
+    #: which it was within ``safe_force_n`` and retreats it by twice the excess (see
+    #: :meth:`SimRobot.step`); ``inf`` disables it.
+    reflex_margin_n: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
             raise ValueError(f"SimConfig.settle_s must be >= 0, got {self.settle_s!r}")
+        if not self.reflex_margin_n >= 0:
+            raise ValueError(f"SimConfig.reflex_margin_n must be >= 0 (inf: off), got {self.reflex_margin_n!r}")
         if self.log_every_ticks < 1:
             raise ValueError(f"SimConfig.log_every_ticks must be >= 1, got {self.log_every_ticks!r}")
 
@@ -100,7 +107,7 @@ class CommandReport:
 
     pose: np.ndarray
     requested: np.ndarray
-    clipped: bool
+    clipped: bool  #: the position was clipped to the workspace box
 
 
 @dataclass
@@ -113,11 +120,35 @@ class ActionLog:
     force_n: np.ndarray  #: probe-face normal contact force at those times, N
     pose: np.ndarray  #: probe pose at the end of the period (4x4 world)
     windup_removed_m: float  #: how far the anti-windup pulled the equilibrium back first
+    windup_removed_deg: float = 0.0  #: how far it turned the target's orientation back first
 
     @property
     def max_force_n(self) -> float:
         """Peak contact force during the period."""
         return float(self.force_n.max()) if self.force_n.size else 0.0
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """Axis times angle (rad, in [0, pi]) of a rotation matrix, accurate near 0 and pi."""
+    q = quat_from_matrix(R)  # w >= 0
+    v = q[1:]
+    s = float(np.linalg.norm(v))
+    if s < 1e-15:
+        return np.zeros(3)
+    return v / s * (2.0 * math.atan2(s, q[0]))
+
+
+def bound_rotation(R_ref: np.ndarray, R: np.ndarray, max_angle: float) -> tuple[np.ndarray, float]:
+    """``R`` turned back toward ``R_ref`` (along the shortest arc) until at most ``max_angle``
+    (rad) from it; returns the rotation and the angle removed (0 when already within)."""
+    rv = rotation_vector(R_ref.T @ R)  # in R_ref's own axes
+    th = float(np.linalg.norm(rv))
+    if th <= max_angle:
+        return R, 0.0
+    a = rv / th
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    D = np.eye(3) + math.sin(max_angle) * K + (1.0 - math.cos(max_angle)) * K @ K
+    return R_ref @ D, th - max_angle
 
 
 class SimRobot:
@@ -143,12 +174,16 @@ class SimRobot:
         self._is_face[sorted(sc.face_geoms)] = True
         self._is_patient = np.zeros(self.model.ngeom, dtype=bool)
         self._is_patient[sorted(sc.patient_geoms)] = True
+        self._is_probe = self.model.geom_bodyid == sc.probe_body
+        self._c6 = np.zeros(6)
         self._T_wp = validate_pose(self._mocap_pose(), "T_world_patient")
         self._q_home = PANDA_READY_Q.copy()
         # The F/T sensor is read a few times a second, not every tick; its acceleration-stage
         # pass (mj_rnePostConstraint) costs ~3 us a step, so ``ft_reading`` runs it on demand.
         self.model.opt.disableflags |= _SENSOR_OFF
         self._skin = SkinPairs(sc, self.data, self._T_wp)
+        self._safe_R = np.eye(3)  #: probe orientation when the force was last within f_bar
+        self.reflexes = 0  #: force-reflex interventions since construction (see ``step``)
         self._since_pairs = PAIR_UPDATE_TICKS  # re-assign before the first step
 
     # ---- state access -------------------------------------------------------------------
@@ -204,6 +239,38 @@ class SimRobot:
         adr = adr[adr >= 0]
         # With elliptic cones a contact's first constraint row is its normal force.
         return float(d.efc_force[adr].sum()) if adr.size else 0.0
+
+    def patient_force(self) -> np.ndarray:
+        """Net force (3, world, N) the probe -- face and housing -- exerts on the patient.
+
+        The sum over every contact between a probe geom and a patient geom, normal and friction
+        parts (what a force plate under the neck would read; the bed is not the patient). At rest
+        it is the F/T sensor's force, less the probe's weight; see :meth:`total_force`.
+        """
+        d, m = self.data, self.model
+        n = d.ncon
+        total = np.zeros(3)
+        if n == 0:
+            return total
+        g = d.contact.geom[:n]
+        probe1 = self._is_probe[g[:, 0]] & self._is_patient[g[:, 1]]
+        probe2 = self._is_probe[g[:, 1]] & self._is_patient[g[:, 0]]
+        c6 = self._c6
+        for i in np.flatnonzero(probe1 | probe2):
+            mujoco.mj_contactForce(m, d, int(i), c6)
+            # Contact frame rows: normal (geom1 -> geom2), two tangents; the force acts on geom2.
+            f = d.contact.frame[i].reshape(3, 3).T @ c6[:3]
+            total += f if probe1[i] else -f
+        return total
+
+    def total_force(self) -> float:
+        """Magnitude (N) of everything the probe and its housing press on the patient.
+
+        :meth:`contact_force` is the face's normal force alone; with the probe tilted the
+        housing and friction carry part of the load, and this is the force the patient feels
+        (and the safety limit ``safe_force_n`` is meant for).
+        """
+        return float(np.linalg.norm(self.patient_force()))
 
     def ft_reading(self) -> np.ndarray:
         """Simulated F/T sensor wrench (fx, fy, fz, tx, ty, tz), N and N m, in the probe frame.
@@ -309,8 +376,19 @@ class SimRobot:
             # Start just clear of the skin; the controller then presses to the commanded pose.
             T_start[:3, 3] -= T_start[:3, 2] * (depth + 0.001)
             q, _, _ = self.kin.solve_ik(T_start, q, self.config.ik)
-        self.controller.reset(q, rep.pose)
-        self.controller.set_nullspace_posture(q)
+        ctl, cfg = self.controller, self.config.impedance
+        T_placed = self.kin.tip_pose(q)
+        if np.linalg.norm(rep.pose[:3, 3] - T_placed[:3, 3]) * cfg.translational_stiffness > cfg.safe_force_n:
+            # Far from where the arm was placed (a pose deep in the neck): a snapped equilibrium
+            # would fling the probe at the skin with the capped spring force and overshoot
+            # f_bar; approach through the speed-limited filter instead. Near poses (ScanEnv's
+            # press of a few mm) snap as before: the spring's own force stays under f_bar there.
+            ctl.reset(q, T_placed)
+            ctl.set_target(rep.pose)
+        else:
+            ctl.reset(q, rep.pose)
+        ctl.set_nullspace_posture(q)
+        self._safe_R[:] = T_placed[:3, :3]
         self.step(int(round(self.config.settle_s / self.dt)))
         self.data.time = 0.0
         return rep
@@ -339,38 +417,85 @@ class SimRobot:
         m, d, ctrl = self.model, self.data, self._ctrl
         compute, qpos, qvel, mj_step = self.controller.compute, self._qpos, self._qvel, mujoco.mj_step
         # A single-capsule neck needs no re-assignment: its pairs never change.
-        every = PAIR_UPDATE_TICKS if self._skin.needed else 1 << 62
-        since, update_pairs = self._since_pairs, self._skin.update
+        pairs = self._skin.needed
+        since, update_pairs, check = self._since_pairs, self._skin.update, self._force_reflex
         for _ in range(int(n_ticks)):
-            if since >= every:
-                update_pairs()
+            if since >= PAIR_UPDATE_TICKS:
+                if pairs:
+                    update_pairs()
+                if d.ncon:
+                    check()
                 since = 0
             compute(qpos, qvel, ctrl)
             mj_step(m, d)
             since += 1
         self._since_pairs = since
 
+    def _force_reflex(self) -> None:
+        """Every 10 ms: keep the total force on the patient within ``safe_force_n``.
+
+        The spring cap bounds the *commanded* force; what the patient feels can exceed it where
+        the arm's structure carries load -- the probe rolled 50 deg on the neck drove the arm to
+        full reach and was pinned there at 15 N -- or a joint limit or patient motion pinches
+        the probe. Above ``safe_force_n + reflex_margin_n`` the target turns back to the last
+        orientation at which the force was within ``safe_force_n`` and retreats by twice the
+        excess along the force (both at once, no filter ramp): what a force-torque-sensor
+        guarded robot does. ``reflexes`` counts the interventions.
+        """
+        cfg = self.config.impedance
+        f = self.patient_force()
+        n = float(np.linalg.norm(f))
+        if n <= cfg.safe_force_n:
+            self._safe_R[:] = self.data.site_xmat[self.scene.probe_tip_site].reshape(3, 3)
+            return
+        if n <= cfg.safe_force_n + self.config.reflex_margin_n:
+            return
+        k = cfg.translational_stiffness * self.controller.stiffness_scale
+        if k <= 0:
+            return
+        P = self.probe_pose()
+        T = self.controller.target
+        lead = T[:3, 3] - P[:3, 3]
+        ln, lim = float(np.linalg.norm(lead)), cfg.safe_force_n / k
+        if ln > lim:
+            lead *= lim / ln
+        T[:3, 3] = P[:3, 3] + lead - (2.0 * (n - cfg.safe_force_n) / (k * n)) * f
+        T[:3, :3] = self._safe_R
+        self.controller.set_target(T)
+        self.controller.snap_to_target()
+        self.reflexes += 1
+
     def begin_action(self, action: "Action | str | int") -> CommandReport:
         """Shift the equilibrium by one ``action`` (as ``execute_action``) without stepping.
 
         For real-time drivers that run the decision period themselves with ``step``.
         """
-        rep, _ = self._begin(get_action(action))
+        rep, _, _ = self._begin(get_action(action))
         return rep
 
-    def _begin(self, act: Action) -> tuple[CommandReport, float]:
+    def _begin(self, act: Action) -> tuple[CommandReport, float, float]:
         base = self.controller.target
-        removed = 0.0
+        removed = removed_deg = 0.0
         cfg = self.config.impedance
-        k = cfg.translational_stiffness * self.controller.stiffness_scale
+        scale = self.controller.stiffness_scale
+        k, kr = cfg.translational_stiffness * scale, cfg.rotational_stiffness * scale
+        P = self.probe_pose()
         if self.config.anti_windup and k > 0:
-            p = self.probe_pose()[:3, 3]
+            p = P[:3, 3]
             lead = base[:3, 3] - p
             n, lim = float(np.linalg.norm(lead)), cfg.safe_force_n / k
             if n > lim:
                 base[:3, 3] = p + lead * (lim / n)
                 removed = n - lim
-        return self.set_equilibrium(apply_action(base, act, self.config.actions)), removed
+        if self.config.anti_windup and kr > 0:
+            # The orientation likewise: no more lead than the capped spring torque hides
+            # (K_r sin(th/2) = tau_bar: ~4.6 deg), so a blocked probe (a joint limit, the
+            # housing on the skin) does not let the target run away -- it drifted up to 130 deg
+            # -- and swing the arm toward it once it frees.
+            lim = 2.0 * math.asin(min(1.0, cfg.safe_torque_nm / kr))
+            base[:3, :3], turned = bound_rotation(P[:3, :3], base[:3, :3], lim)
+            removed_deg = math.degrees(turned)
+        return self.set_equilibrium(apply_action(base, act, self.config.actions)), removed, removed_deg
 
     def execute_action(self, action: "Action | str | int", period_s: float = 0.667) -> ActionLog:
         """Shift the equilibrium target by one ``action`` in the probe frame and run one period.
@@ -383,7 +508,7 @@ class SimRobot:
         act = get_action(action)
         if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be a positive finite number of seconds, got {period_s!r}")
-        rep, removed = self._begin(act)
+        rep, removed, removed_deg = self._begin(act)
         n_ticks = max(1, int(round(period_s / self.dt)))
         every = self.config.log_every_ticks
         ts, fs = [], []
@@ -394,4 +519,4 @@ class SimRobot:
             done += chunk
             ts.append(self.time)
             fs.append(self.contact_force())
-        return ActionLog(act, rep, np.array(ts), np.array(fs), self.probe_pose(), removed)
+        return ActionLog(act, rep, np.array(ts), np.array(fs), self.probe_pose(), removed, removed_deg)
