@@ -117,3 +117,29 @@ def test_failure_classes():
     assert classify_failure({"reason": "timeout", "view": None}, ["forward"] * 3, False, False) == "timeout"
     assert classify_failure({}, [], True, False) == "complete deviation"
     assert classify_failure({}, [], False, True) is None
+
+
+def test_the_bed_stays_clear_of_the_moving_neck():
+    # The bed is furniture fixed to the world (and the robot base); patient motion moves the
+    # neck on it (README: "Patient motion and the bed"). Honest only while no motion the
+    # trials sample brings the neck down onto it or lifts it clear of its own support by more
+    # than the motion's few millimetres (the neck's cranial end lies ~23 mm above it at rest).
+    from ultrahit.anatomy import Population
+    from ultrahit.robot import SceneConfig
+
+    cfg = SceneConfig()
+    bed_top_z = -cfg.bed_gap_m  # in the patient frame at rest
+    rng = np.random.default_rng(0)
+    pop = Population()
+    for subject in [Subject.standard()] + [pop.subject(s) for s in pop.split("test")[:4]]:
+        caps = subject.anatomy().skin_capsules()
+        rest = min(min(a[2], b[2]) - r for a, b, r in caps) - bed_top_z
+        gaps = []
+        for _ in range(100):
+            D = np.eye(4)
+            for ev in MotionSchedule.moderate(rng).events:
+                D = D @ ev.transform(1.0)
+            low = min(min((D[:3, :3] @ a + D[:3, 3])[2], (D[:3, :3] @ b + D[:3, 3])[2]) - r for a, b, r in caps)
+            gaps.append(low - bed_top_z)
+        assert min(gaps) > 0.005, subject.subject_id  # never onto (or into) the bed
+        assert max(abs(g - rest) for g in gaps) < 0.02  # a shift on the bed (~15 mm at the neck ends)

@@ -158,15 +158,18 @@ def test_teleop_through_the_console_backend_keeps_the_force() -> None:
     assert backend.last_info["total_force_n"] == pytest.approx(backend.last_obs["total_force_n"])
 
 
-def test_patient_moving_into_a_pressed_probe_keeps_the_force(scan_env: ScanEnv) -> None:
-    # The neck moves 8 mm toward the probe (along the skin normal at 45 deg) in 1 s while the
-    # probe presses at the cap, and turns 6 deg.
-    ev = MotionEvent(stage=1, after_steps=14, shift_mm=(0.0, 5.66, 5.66), rotate_deg=(6.0, 0.0, 0.0),
-                     duration_s=1.0)
+@pytest.mark.parametrize("press, duration_s", [(("down",) * 14, 0.5), (("roll-",) * 15 + ("down",) * 10, 1.0)])
+def test_patient_moving_into_a_pressed_probe_keeps_the_force(scan_env: ScanEnv, press: tuple[str, ...],
+                                                             duration_s: float) -> None:
+    # The neck moves 8 mm toward the probe (along the skin normal at 45 deg) and turns 6 deg
+    # while the probe presses at the cap, upright or rolled 30 deg: 11.5 N and 11.2 N before
+    # the force reflex.
+    ev = MotionEvent(stage=1, after_steps=len(press), shift_mm=(0.0, 5.66, 5.66), rotate_deg=(6.0, 0.0, 0.0),
+                     duration_s=duration_s)
     scan_env.reset(Subject.standard(), "good", motion=MotionSchedule([ev]), seed=1)
     peak = PeakForce(scan_env.robot)
-    for _ in range(14):
-        _, info = scan_env.step("down")
+    for a in press:
+        _, info = scan_env.step(a)
     assert info["total_force_n"] > F_BAR - 1.0
     for _ in range(4):
         _, info = scan_env.step("forward")
