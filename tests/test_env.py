@@ -119,27 +119,21 @@ def test_failure_classes():
     assert classify_failure({}, [], False, True) is None
 
 
-def test_the_bed_stays_clear_of_the_moving_neck():
-    # The bed is furniture fixed to the world (and the robot base); patient motion moves the
-    # neck on it (README: "Patient motion and the bed"). Honest only while no motion the
-    # trials sample brings the neck down onto it or lifts it clear of its own support by more
-    # than the motion's few millimetres (the neck's cranial end lies ~23 mm above it at rest).
-    from ultrahit.anatomy import Population
-    from ultrahit.robot import SceneConfig
 
-    cfg = SceneConfig()
-    bed_top_z = -cfg.bed_gap_m  # in the patient frame at rest
-    rng = np.random.default_rng(0)
-    pop = Population()
-    for subject in [Subject.standard()] + [pop.subject(s) for s in pop.split("test")[:4]]:
-        caps = subject.anatomy().skin_capsules()
-        rest = min(min(a[2], b[2]) - r for a, b, r in caps) - bed_top_z
-        gaps = []
-        for _ in range(100):
-            D = np.eye(4)
-            for ev in MotionSchedule.moderate(rng).events:
-                D = D @ ev.transform(1.0)
-            low = min(min((D[:3, :3] @ a + D[:3, 3])[2], (D[:3, :3] @ b + D[:3, 3])[2]) - r for a, b, r in caps)
-            gaps.append(low - bed_top_z)
-        assert min(gaps) > 0.005, subject.subject_id  # never onto (or into) the bed
-        assert max(abs(g - rest) for g in gaps) < 0.02  # a shift on the bed (~15 mm at the neck ends)
+def test_the_bed_moves_with_the_patient(env, subject):
+    # Patient motion moves the neck by up to ~15 mm at its ends; a bed fixed in the world let
+    # large necks sink 22 mm into it. It rides on the patient frame, so the gap stays.
+    import mujoco
+
+    from ultrahit.robot.scene import bed_centre
+
+    ev = MotionEvent(stage=1, after_steps=0, shift_mm=(2.0, -3.0, -6.0), rotate_deg=(6.0, 2.0, -4.0), duration_s=0.5)
+    env.reset(subject, "good", motion=MotionSchedule([ev]), seed=1)
+    _, info = env.step("forward")
+    r = env.robot
+    bed = mujoco.mj_name2id(r.model, mujoco.mjtObj.mjOBJ_GEOM, "bed")
+    T = info["T_world_patient"]
+    assert not np.allclose(T, env._T_wp0)
+    np.testing.assert_allclose(r.data.geom_xpos[bed], T[:3, :3] @ bed_centre(r.scene.config) + T[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(r.data.geom_xmat[bed].reshape(3, 3), T[:3, :3], atol=1e-9)
+    assert bed not in r.scene.patient_geoms  # the bed is not the patient: no force on it counts

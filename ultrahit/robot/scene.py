@@ -101,7 +101,7 @@ class SceneConfig:
     joint_damping: float = 0.5
     face_spheres: int = 9  #: spheres along the array that form the transducer face
     bed_size_m: tuple[float, float, float] = (2.0, 0.60, 0.05)  #: bed box extents along P x, y, z
-    bed_gap_m: float = 0.10  #: bed top lies this far below the patient origin
+    bed_gap_m: float = 0.10  #: bed top lies this far below the patient origin (moves with it)
     include_meshes: bool = True  #: load the Panda STL meshes as visual geoms
 
     def __post_init__(self) -> None:
@@ -246,6 +246,13 @@ def _add_tool(spec: mujoco.MjSpec, bodies: dict[str, mujoco.MjsBody], cfg: Scene
                        condim=3, friction=fr, group=1, rgba=[0.3, 0.4, 0.9, 1])
 
 
+def bed_centre(cfg: "SceneConfig") -> np.ndarray:
+    """Centre of the bed box in the patient frame (m): its top ``bed_gap_m`` below P, its head
+    end 0.35 m cranial of P."""
+    bx, _, bz = cfg.bed_size_m
+    return np.array([0.35 - bx / 2, 0.0, -cfg.bed_gap_m - bz / 2])
+
+
 def _add_patient(spec: mujoco.MjSpec, capsules: list[tuple[np.ndarray, np.ndarray, float]],
                  T_world_patient: np.ndarray, cfg: SceneConfig) -> None:
     c = cfg.contact
@@ -259,15 +266,14 @@ def _add_patient(spec: mujoco.MjSpec, capsules: list[tuple[np.ndarray, np.ndarra
         else:
             patient.add_geom(name=f"neck_{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
                              fromto=np.concatenate([a, b]), **kw)
-    # The bed is static in the world (the patient can shift on it), placed under the default pose.
+    # The bed moves with the patient (a geom of the mocap body): patient motion shifts and turns
+    # the neck by millimetres and degrees, and a bed fixed in the world would let the neck sink
+    # into it or lift off it by as much (the console draws it under the patient frame too).
     bx, by, bz = cfg.bed_size_m
     # The body lies caudal to the neck: the bed runs from 0.35 m cranial of P to the feet.
-    centre_P = np.array([0.35 - bx / 2, 0.0, -cfg.bed_gap_m - bz / 2])
-    R = T_world_patient[:3, :3]
-    spec.worldbody.add_geom(name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[bx / 2, by / 2, bz / 2],
-                            pos=R @ centre_P + T_world_patient[:3, 3], quat=_quat(R),
-                            contype=_BED_BITS[0], conaffinity=_BED_BITS[1], friction=[0.5, 0.005, 0.0001],
-                            rgba=[0.55, 0.65, 0.75, 1], group=1)
+    patient.add_geom(name="bed", type=mujoco.mjtGeom.mjGEOM_BOX, size=[bx / 2, by / 2, bz / 2],
+                     pos=bed_centre(cfg), contype=_BED_BITS[0], conaffinity=_BED_BITS[1],
+                     friction=[0.5, 0.005, 0.0001], rgba=[0.55, 0.65, 0.75, 1], group=1)
 
 
 class SkinPairs:
@@ -423,7 +429,9 @@ def build_scene(neck_capsules: Sequence[Capsule], T_world_patient: np.ndarray | 
         ft_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ft_site"),
         force_adr=int(model.sensor_adr[sens_f]), torque_adr=int(model.sensor_adr[sens_t]),
         probe_body=probe_body, face_geoms=face,
-        patient_geoms=frozenset(g for g in env_geoms if model.geom_bodyid[g] == patient_body),
+        # The bed rides on the patient's mocap body but is not the patient.
+        patient_geoms=frozenset(g for g in env_geoms if model.geom_bodyid[g] == patient_body
+                                and g != mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "bed")),
         face_pairs=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_PAIR, f"{n}_skin") for n in face_names]),
         face_pair_geoms=np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in face_names]),
         neck_geoms=np.array(neck),
