@@ -14,7 +14,10 @@ damping on the joint rate, as in franka_ros -- the other reading is not a spring
 Safety: the paper's error-dependent stiffness ``k = f_bar / |x~|`` above the safe force
 (``safe_force_n``, default 10 N) is applied as reference limiting -- the translational spring
 force ``|K x~|`` is capped at ``f_bar`` along the error direction, likewise the rotational
-spring torque at ``safe_torque_nm``. Damping stays that of the nominal stiffness.
+spring torque at ``safe_torque_nm``. Damping stays that of the nominal stiffness. The filtered
+equilibrium moves at most ``max_equilibrium_speed_m_s``, so the capped spring never throws the
+probe at the skin (the limit on the force the patient feels is completed by
+:class:`~ultrahit.robot.sim.SimRobot`'s target bounds and force reflex).
 
 As on the real robot (franka_ros ``cartesian_impedance_example_controller``): the commanded
 torque (without gravity) changes by at most ``max_torque_rate_nm`` per tick, and the

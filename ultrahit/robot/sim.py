@@ -5,13 +5,17 @@ Each tick reads the joint state, computes torques, writes them as actuator contr
 ``mj_step`` -- the order a 1 kHz libfranka loop has. Everything is deterministic: the same calls
 give the same trajectory bit for bit.
 
-Observations (``probe_pose``, ``contact_force``, ``ft_reading``) all describe the same instant:
+Observations (``probe_pose``, ``contact_force``, ``total_force``, ``ft_reading``) all describe the same instant:
 the start of the last physics step (MuJoCo computes kinematics and forces, then integrates), at
 most one tick behind ``q``.
 
 Commands (``reset``, ``set_equilibrium``, actions) are probe-tip poses in the world frame.
 Their positions are clipped to a :class:`WorkspaceBox` (reported in :class:`CommandReport`);
 non-finite or malformed poses raise ValueError.
+
+Safety: actions first bind the target to the measured pose (position within f_bar / K_t,
+orientation within 2 asin(tau_bar / K_r): no wind-up), and every 10 ms a force reflex keeps the
+total force on the patient within ``safe_force_n`` + ``reflex_margin_n`` (:meth:`SimRobot.step`).
 """
 
 from __future__ import annotations
