@@ -5,9 +5,9 @@ Each tick reads the joint state, computes torques, writes them as actuator contr
 ``mj_step`` -- the order a 1 kHz libfranka loop has. Everything is deterministic: the same calls
 give the same trajectory bit for bit.
 
-Observations (``probe_pose``, ``contact_force``, ``total_force``, ``ft_reading``) all describe the same instant:
-the start of the last physics step (MuJoCo computes kinematics and forces, then integrates), at
-most one tick behind ``q``.
+Observations (``probe_pose``, ``contact_force``, ``total_force``, ``ft_reading``) all describe
+the same instant: the start of the last physics step (MuJoCo computes kinematics and forces,
+then integrates), at most one tick behind ``q``.
 
 Commands (``reset``, ``set_equilibrium``, actions) are probe-tip poses in the world frame.
 Their positions are clipped to a :class:`WorkspaceBox` (reported in :class:`CommandReport`);
