@@ -6,6 +6,8 @@ The probe presses ~2 N on the straight test neck (radius 60 mm) so contacts are 
 during a scan. Each figure is the best of ``--repeats`` runs (the machine may be shared).
 "alone" rows time one stage in a tight loop; "in loop" rows time the same stages interleaved
 as in ``SimRobot.step`` (each is slower there: the two libraries evict each other's caches).
+The force reflex's check (the constraint force on the probe, read every 10 ticks) is timed per
+call; ``SimRobot.step`` includes it.
 Rows are given for the default 1 ms period and for ``SceneConfig(timestep_s=0.002)``.
 """
 
@@ -94,6 +96,11 @@ def measure(timestep_s: float, ticks: int, repeats: int, n_actions: int) -> list
         for k in range(n_actions):
             robot.execute_action(names[k % len(names)])
 
+    def force_check() -> None:  # what the 100 Hz force reflex reads every 10 ticks
+        for _ in range(n // 10):
+            robot._force_reflex()  # pressing ~2 N: reads the force, acts on nothing
+
+    t_force = best_of(force_check, repeats) / (n // 10) * 1e6
     t_act = best_of(actions, repeats)
     sim_s = n_actions * 0.667
     act_ticks = sim_s / timestep_s
@@ -103,6 +110,7 @@ def measure(timestep_s: float, ticks: int, repeats: int, n_actions: int) -> list
         (f"{tag} control alone (impedance + Pinocchio)", t_ctrl, dt_ms * 1e3 / t_ctrl),
         (f"{tag} in loop: control", split[0] / n * 1e6, float("nan")),
         (f"{tag} in loop: physics", split[1] / n * 1e6, float("nan")),
+        (f"{tag} force reflex's check (per check, 100 Hz)", t_force, float("nan")),
         (f"{tag} total SimRobot.step", t_tot, dt_ms * 1e3 / t_tot),
         (f"{tag} execute_action x{n_actions}", t_act / act_ticks * 1e6, sim_s / t_act),
     ]
@@ -119,7 +127,7 @@ def main() -> None:
     print(f"{'stage':48s} {'us/tick':>9s} {'x real time':>12s}")
     for name, us, rtf in rows:
         print(f"{name:48s} {us:9.1f} {'' if rtf != rtf else f'{rtf:12.1f}':>12s}")
-    t_scan = rows[5][1] * 80_000 * 1e-6
+    t_scan = rows[6][1] * 80_000 * 1e-6
     print(f"full scan at 1 kHz (~120 decisions, 80k ticks): {t_scan:.1f} s wall for 80 s simulated")
 
 

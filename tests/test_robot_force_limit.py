@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -91,6 +92,19 @@ def test_total_force_counts_the_housing_and_matches_the_ft_sensor(scan_env: Scan
         obs, info = scan_env.step("down")
     assert info["total_force_n"] > info["contact_force_n"] + 3.0
     assert info["total_force_n"] <= LIMIT
+    # The vectorised sum is MuJoCo's own contact forces of probe geoms on patient geoms.
+    r = scan_env.robot
+    m, d = r.model, r.data
+    ref, c6 = np.zeros(3), np.zeros(6)
+    for i in range(d.ncon):
+        g1, g2 = d.contact.geom[i]
+        on_probe = [m.geom_bodyid[g] == r.scene.probe_body for g in (g1, g2)]
+        if on_probe[0] == on_probe[1] or not ({g1, g2} & r.scene.patient_geoms):
+            continue
+        mujoco.mj_contactForce(m, d, i, c6)
+        f = d.contact.frame[i].reshape(3, 3).T @ c6[:3]  # on geom2
+        ref += f if on_probe[0] else -f
+    np.testing.assert_allclose(r.patient_force(), ref, atol=1e-9)
     # At rest the F/T sensor (tared for the probe's weight) reads the same force.
     scan_env.hold(1000)
     o = scan_env._observe(force_trace=None)[0]

@@ -179,7 +179,7 @@ class SimRobot:
         self._is_patient = np.zeros(self.model.ngeom, dtype=bool)
         self._is_patient[sorted(sc.patient_geoms)] = True
         self._is_probe = self.model.geom_bodyid == sc.probe_body
-        self._c6 = np.zeros(6)
+        self._probe_cfrc = self.data.cfrc_ext[sc.probe_body]  # (torque, force) on the probe, world
         self._T_wp = validate_pose(self._mocap_pose(), "T_world_patient")
         self._q_home = PANDA_READY_Q.copy()
         # The F/T sensor is read a few times a second, not every tick; its acceleration-stage
@@ -251,21 +251,27 @@ class SimRobot:
         parts (what a force plate under the neck would read; the bed is not the patient). At rest
         it is the F/T sensor's force, less the probe's weight; see :meth:`total_force`.
         """
-        d, m = self.data, self.model
+        d = self.data
         n = d.ncon
-        total = np.zeros(3)
         if n == 0:
-            return total
-        g = d.contact.geom[:n]
+            return np.zeros(3)
+        con = d.contact
+        g = con.geom[:n]
         probe1 = self._is_probe[g[:, 0]] & self._is_patient[g[:, 1]]
-        probe2 = self._is_probe[g[:, 1]] & self._is_patient[g[:, 0]]
-        c6 = self._c6
-        for i in np.flatnonzero(probe1 | probe2):
-            mujoco.mj_contactForce(m, d, int(i), c6)
-            # Contact frame rows: normal (geom1 -> geom2), two tangents; the force acts on geom2.
-            f = d.contact.frame[i].reshape(3, 3).T @ c6[:3]
-            total += f if probe1[i] else -f
-        return total
+        sel = (probe1 | (self._is_probe[g[:, 1]] & self._is_patient[g[:, 0]])) & (con.efc_address[:n] >= 0)
+        if not sel.any():
+            return np.zeros(3)
+        # Elliptic cones: a contact's rows are its normal force, then its friction forces, in
+        # the contact frame (rows: normal geom1 -> geom2, two tangents); the force acts on geom2.
+        # Vectorised: the reflex reads this every 10 ms (a loop of mj_contactForce cost ~5x).
+        adr = con.efc_address[:n][sel]
+        fric = con.dim[:n][sel] >= 3
+        f = np.zeros((adr.size, 3))
+        f[:, 0] = d.efc_force[adr]
+        f[fric, 1] = d.efc_force[adr[fric] + 1]
+        f[fric, 2] = d.efc_force[adr[fric] + 2]
+        world = np.einsum("kij,ki->kj", con.frame[:n][sel].reshape(-1, 3, 3), f)
+        return np.where(probe1[sel], 1.0, -1.0) @ world
 
     def total_force(self) -> float:
         """Magnitude (N) of everything the probe and its housing press on the patient.
@@ -447,7 +453,11 @@ class SimRobot:
         guarded robot does. ``reflexes`` counts the interventions.
         """
         cfg = self.config.impedance
-        f = self.patient_force()
+        # The constraint force on the probe body (contacts with patient and bed: what the F/T
+        # sensor reads, less inertia) in world axes, ~1 us in C; patient_force() (the patient
+        # alone) costs ~10x more through the Python contact views, too much at 100 Hz.
+        mujoco.mj_rnePostConstraint(self.model, self.data)
+        f = -self._probe_cfrc[3:6]
         n = float(np.linalg.norm(f))
         if n <= cfg.safe_force_n:
             self._safe_R[:] = self.data.site_xmat[self.scene.probe_tip_site].reshape(3, 3)
