@@ -24,7 +24,7 @@ def test_reset_presses_the_probe_on_the_neck_and_sees_the_cca(env, subject):
     assert 1.5 < info["contact_force_n"] < 8.0
     assert "CCA" in info["vessels_in_view"] and not info["lost"]
     # Observations hold only what a real robot has.
-    assert set(obs) == {"image", "force_torque", "pose", "time", "stage"}
+    assert set(obs) == {"image", "force_torque", "pose", "time", "stage", "total_force_n"}
     assert obs["pose"].shape == (7,) and obs["force_torque"].shape == (6,)
 
 
@@ -117,3 +117,23 @@ def test_failure_classes():
     assert classify_failure({"reason": "timeout", "view": None}, ["forward"] * 3, False, False) == "timeout"
     assert classify_failure({}, [], True, False) == "complete deviation"
     assert classify_failure({}, [], False, True) is None
+
+
+
+def test_the_bed_moves_with_the_patient(env, subject):
+    # Patient motion moves the neck by up to ~15 mm at its ends; a bed fixed in the world let
+    # large necks sink 22 mm into it. It rides on the patient frame, so the gap stays.
+    import mujoco
+
+    from ultrahit.robot.scene import bed_centre
+
+    ev = MotionEvent(stage=1, after_steps=0, shift_mm=(2.0, -3.0, -6.0), rotate_deg=(6.0, 2.0, -4.0), duration_s=0.5)
+    env.reset(subject, "good", motion=MotionSchedule([ev]), seed=1)
+    _, info = env.step("forward")
+    r = env.robot
+    bed = mujoco.mj_name2id(r.model, mujoco.mjtObj.mjOBJ_GEOM, "bed")
+    T = info["T_world_patient"]
+    assert not np.allclose(T, env._T_wp0)
+    np.testing.assert_allclose(r.data.geom_xpos[bed], T[:3, :3] @ bed_centre(r.scene.config) + T[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(r.data.geom_xmat[bed].reshape(3, 3), T[:3, :3], atol=1e-9)
+    assert bed not in r.scene.patient_geoms  # the bed is not the patient: no force on it counts
