@@ -253,6 +253,51 @@ def _trial_subjects(args: argparse.Namespace, pop: Population) -> list[Subject]:
     return subjects if args.subjects is None else subjects[:args.subjects]
 
 
+def _build_table1(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="report folder (created, or continued with the same settings)")
+    p.add_argument("--method", action="append", default=None, metavar="POLICY[=RUN]",
+                   help="registered policy, optionally with its training run folder (ultrahit=runs/cpu); "
+                        "repeat for more (default: every registered method of the paper's Table I + expert)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--subjects", type=int, default=None, help="first N subjects of the split (default all)")
+    p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
+    p.add_argument("--start", action="append", default=None, choices=["good", "poor"], help="default good")
+    p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"], help="default still")
+    p.add_argument("--repeats", type=int, default=1, help="scans per subject x start x motion")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--encoder", default=None, metavar="RUN",
+                   help="run folder whose Stop Model encodes frames for the cosine similarity "
+                        "(default: the first --method run folder; none: the column is n/a)")
+    p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
+    p.add_argument("--no-examples", action="store_true", help="skip the example scan PNG per method")
+    _add_population(p)
+
+
+@command("table1", "the paper's Table I and robustness study: every method x subject x start x motion, "
+                   "closed loop, resumable; writes table1.md, PNGs and per-scan JSON")(_build_table1)
+def _run_table1(args: argparse.Namespace) -> int:
+    from .evaluation.table1 import Table1Config, default_methods, parse_methods, run_table1
+    from .evaluation.table1_report import write_report
+    pop = _population(args)
+    if args.method:
+        methods = parse_methods(args.method)
+    else:
+        methods, missing = default_methods()
+        if missing:
+            print(f"note: not registered, left out: {', '.join(missing)}", file=sys.stderr)
+    cfg = Table1Config(methods=methods, subjects=_trial_subjects(args, pop),
+                       cohort="given" if args.subject else args.split, starts=tuple(args.start or ["good"]),
+                       motions=tuple(args.motion or ["still"]), repeats=args.repeats, seed=args.seed,
+                       encoder_run=args.encoder, workers=args.workers, examples=not args.no_examples,
+                       population={"seed": pop.seed, "size": pop.size})
+    records = run_table1(cfg, args.out)  # loads the encoder of cfg.encoder_run (in each worker too)
+    rep = write_report(cfg, records, args.out, json.loads((Path(args.out) / "settings.json").read_text()))
+    print(rep["markdown"])
+    for name, path in rep["paths"].items():
+        print(f"{name}: {path}")
+    return 0
+
+
 def _build_executor(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--subjects", type=int, default=None, help="first N subjects (default all)")
