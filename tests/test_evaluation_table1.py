@@ -1,0 +1,170 @@
+"""``ultrahit table1``: Wilson intervals, the report end to end on two subjects with the rule-based
+policies, resume after a partial run, settings that changed, and methods that are not registered."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ultrahit.anatomy import Population
+from ultrahit.cli import main
+from ultrahit.evaluation import table1 as t1
+from ultrahit.evaluation.stats import cosine_max, pooled_force_figures, scan_force_figures, wilson_interval
+from ultrahit.evaluation.table1 import MethodSpec, Table1Config, parse_methods, run_table1
+from ultrahit.evaluation.table1_report import NO_ENCODER, write_report
+from ultrahit.policies import registry
+
+METHODS = ["rule-based", "rule-based-explore"]
+
+
+class BlockMeanEncoder:
+    """A tiny stand-in for the Stop Model's encoder: 8x8 block means of the frame."""
+
+    name = "block-mean-8x8 (test)"
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        f = np.asarray(frames, dtype=np.float64)
+        n, h, w = f.shape
+        return f.reshape(n, 8, h // 8, 8, w // 8).mean(axis=(2, 4)).reshape(n, 64)
+
+
+def _subjects(n: int):
+    pop = Population()
+    return [pop.subject(i) for i in pop.split("test")[:n]]
+
+
+def test_wilson_interval_matches_published_values() -> None:
+    # Newcombe (1998), Stat Med 17:857, example: 81/263 -> 0.2553-0.3662; 0/10 -> 0-0.2775.
+    w = wilson_interval(81, 263)
+    assert (round(w.lo, 4), round(w.hi, 4)) == (0.2553, 0.3662)
+    w = wilson_interval(0, 10)
+    assert w.lo == 0.0 and round(w.hi, 4) == 0.2775
+    w = wilson_interval(16, 20)  # the paper's UltraHiT Final-ICA
+    assert (round(w.lo, 4), round(w.hi, 4)) == (0.5840, 0.9193) and w.format() == "80% (16/20) [58-92]"
+    assert wilson_interval(10, 10).hi == pytest.approx(1.0)
+    assert math.isnan(wilson_interval(0, 0).lo)
+    for bad in ((3, 2), (-1, 4), (1.5, 4)):
+        with pytest.raises(ValueError, match="k"):
+            wilson_interval(*bad)
+
+
+def test_force_figures_and_cosine() -> None:
+    s = scan_force_figures([2.0, 9.0, 10.0, 4.0], period_s=0.5)
+    assert s["seconds_above"] == 1.0 and s["mean_n"] == pytest.approx(6.25) and s["max_n"] == 10.0
+    f = pooled_force_figures([[2.0, 9.0], [4.0, 4.0, 12.0]], period_s=1.0)
+    assert f.mean_n == pytest.approx(6.2) and f.seconds_above_mean == pytest.approx(1.0) and f.seconds_above_max == 1.0
+    assert pooled_force_figures([[]], 1.0) is None
+    ref = np.array([1.0, 0.0])
+    assert cosine_max(np.array([[0.0, 1.0], [1.0, 1.0], [0.0, 0.0]]), ref) == pytest.approx(2 ** -0.5)
+    with pytest.raises(ValueError, match="features"):
+        cosine_max(np.zeros((3, 3)), ref)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    """Two test subjects x the two rule-based methods, two workers, with the test encoder."""
+    out = tmp_path_factory.mktemp("t1") / "report"
+    cfg = Table1Config(methods=parse_methods(METHODS), subjects=_subjects(2), workers=2, progress=False)
+    records = run_table1(cfg, out, encoder=BlockMeanEncoder())
+    settings = json.loads((out / "settings.json").read_text())
+    return cfg, out, records, write_report(cfg, records, out, settings)
+
+
+def test_table1_end_to_end_writes_every_scan_table_and_figures(report) -> None:
+    cfg, out, records, rep = report
+    assert len(records) == 4 and {r["method"] for r in records} == set(METHODS)
+    files = sorted(out.glob("scans/*/*.json"))
+    assert len(files) == 4
+    for r in records:
+        assert r["force_source"] in ("total_force_n", "contact_force_n") and len(r["force_samples"]) > 10
+        assert -1.0 <= r["cosine"] <= 1.0 + 1e-9  # max similarity to the expert's final ICA view
+        assert r["corrections"] == (0 if r["method"] == "rule-based" else r["corrections"])
+    # paired comparison: both methods met the same start pose seed on each subject
+    seeds = {(r["subject_id"], r["method"]): r["seed"] for r in records}
+    for s in cfg.subjects:
+        assert seeds[s.subject_id, "rule-based"] == seeds[s.subject_id, "rule-based-explore"]
+    assert len(list(out.glob("reference/*.png"))) == 2
+    md = (out / "table1.md").read_text()
+    for m in records:
+        k = sum(r["final_ica"] for r in records if r["method"] == m["method"])
+        assert f"({k}/2)" in md
+    assert "| Rule-based | paper | 10 | 20% (2/10)" in md and "0.6124" in md  # the paper's rows beside ours
+    assert "block-mean-8x8" in md
+    assert not [ln for ln in md.splitlines() if "| ours |" in ln and NO_ENCODER in ln]
+    for name in ("failures.png", "robustness.png", "examples/rule-based.png", "examples/rule-based-explore.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert [m["method"] for m in summary["methods"]] == METHODS
+    assert summary["methods"][0]["final_ica"]["wilson95"][0] <= summary["methods"][0]["final_ica"]["rate"]
+
+
+def test_no_encoder_says_so_instead_of_a_number(report) -> None:
+    cfg, out, records, _ = report
+    plain = [dict(r, cosine=None) for r in records]
+    settings = dict(json.loads((out / "settings.json").read_text()), encoder=None)
+    cfg2 = Table1Config(methods=cfg.methods, subjects=cfg.subjects, examples=False)
+    md = write_report(cfg2, plain, out.parent / "plain", settings)["markdown"]
+    rows = [ln for ln in md.splitlines() if "| ours |" in ln]
+    assert len(rows) == 2 and all(NO_ENCODER in ln for ln in rows)
+
+
+def test_resume_after_a_partial_run_and_refuse_changed_settings(tmp_path, monkeypatch) -> None:
+    out = tmp_path / "report"
+    cfg = Table1Config(methods=parse_methods(METHODS), subjects=_subjects(1), progress=False, examples=False)
+    real_scan = t1.ScanWorker.scan
+    calls = []
+
+    def dies_on_second(self, job, keep_frames=False):
+        if calls:
+            raise KeyboardInterrupt  # a kill after the first scan was saved
+        calls.append(job)
+        return real_scan(self, job, keep_frames)
+
+    monkeypatch.setattr(t1.ScanWorker, "scan", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        run_table1(cfg, out)
+    done = list(out.glob("scans/*/*.json"))
+    assert len(done) == 1 and not [p for p in out.rglob(".*") if p.is_file()]
+    first = done[0].read_text()
+    monkeypatch.setattr(t1.ScanWorker, "scan", real_scan)
+    ran = []
+    monkeypatch.setattr(t1.ScanWorker, "scan", lambda self, job, keep_frames=False: ran.append(job) or
+                        real_scan(self, job, keep_frames))
+    records = run_table1(cfg, out)
+    assert len(records) == 2 and len(ran) == 1 and ran[0].method.name != calls[0].method.name
+    assert done[0].read_text() == first  # the saved scan was not run again nor rewritten
+    changed = Table1Config(methods=parse_methods(METHODS), subjects=_subjects(1), seed=1, progress=False)
+    with pytest.raises(ValueError, match="other settings.*seed"):
+        run_table1(changed, out)
+    assert main(["table1", "--out", str(out), "--subject", cfg.subjects[0].subject_id,
+                 "--method", "rule-based"]) == 2  # fewer methods: refused by the CLI too
+
+
+def test_unknown_method_is_a_clear_error_naming_the_registered(capsys, tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"'ultrahit' is not a registered policy; registered: .*rule-based"):
+        parse_methods(["ultrahit=runs/cpu"])
+    assert main(["table1", "--out", str(tmp_path / "r"), "--method", "no-such-policy", "--subjects", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "no-such-policy" in err and "expert" in err and "rule-based-explore" in err
+    assert not (tmp_path / "r").exists()  # nothing written for a bad command
+    with pytest.raises(ValueError, match="run folder .* does not exist"):
+        parse_methods([f"rule-based={tmp_path / 'missing'}"])
+
+
+def test_a_run_folder_reaches_the_policy_as_run(tmp_path, monkeypatch) -> None:
+    seen = []
+
+    def factory(run=None):
+        seen.append(run)
+        return registry.make_policy("rule-based")
+    monkeypatch.setitem(registry._EXTRA, "fake-learned", ("test policy", factory))
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    ms = parse_methods([f"fake-learned={tmp_path / 'a'}", f"fake-learned={tmp_path / 'b'}", "rule-based"])
+    assert [m.name for m in ms] == ["fake-learned[a]", "fake-learned[b]", "rule-based"]
+    ms[0].make()
+    assert seen == [tmp_path / "a"]
+    assert MethodSpec("rule-based").make().name == "rule-based"
