@@ -104,7 +104,9 @@ class Table1Config:
             (None: the first method's run folder, if any; none at all: the column is n/a).
         workers: worker processes (1: in this process).
         examples: write one example scan report PNG per method.
-        start_method: multiprocessing start method of the workers.
+        start_method: multiprocessing start method of the workers (None: ``fork``, or
+            ``spawn`` when a run folder is involved, since a process forked after torch loaded
+            a model may hang in torch's thread pool).
     """
 
     methods: list[MethodSpec]
@@ -118,7 +120,7 @@ class Table1Config:
     workers: int = 1
     progress: bool = True
     examples: bool = True
-    start_method: str = "fork"
+    start_method: str | None = None
     population: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -135,6 +137,8 @@ class Table1Config:
             raise ValueError(f"repeats and workers must be at least 1, got {self.repeats}, {self.workers}")
         if self.encoder_run is None:
             self.encoder_run = next((m.run for m in self.methods if m.run), None)
+        if self.start_method is None:
+            self.start_method = "spawn" if self.encoder_run or any(m.run for m in self.methods) else "fork"
 
 
 @dataclass(frozen=True)
