@@ -16,6 +16,8 @@ subject, start, motion and repeat, not on the method (a paired comparison).
 from __future__ import annotations
 
 import json
+import os
+import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -330,9 +332,19 @@ def _write_reference(out: Path, subject_id: str, img: np.ndarray, meta: dict[str
 _WORKER: ScanWorker | None = None
 
 
-def _init_worker(encoder: FeatureEncoder | str | None, out: Path) -> None:
+def _exit_with_parent(parent: int) -> None:
+    """A worker whose parent was killed (SIGKILL gives no chance to stop the pool) would block
+    on the task queue for ever: it exits as soon as it is re-parented."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
+def _init_worker(encoder: FeatureEncoder | str | None, out: Path, parent: int | None = None) -> None:
     global _WORKER
     _WORKER = ScanWorker(encoder, out)
+    if parent is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     try:
         import torch
         torch.set_num_threads(1)  # the worker processes already share the cores
@@ -359,7 +371,7 @@ def _execute(tasks: list[tuple], cfg: Table1Config, encoder, out: Path) -> Itera
         return
     import multiprocessing as mp
     with mp.get_context(cfg.start_method).Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
-                                               initargs=(encoder, out)) as pool:
+                                               initargs=(encoder, out, os.getpid())) as pool:
         yield from pool.imap_unordered(_do, tasks)
 
 
