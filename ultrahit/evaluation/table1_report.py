@@ -184,6 +184,8 @@ def robustness_png(conditions: dict[str, dict[tuple[str, str], dict[str, Any]]],
         ax.bar(xs, ys, w * 0.9, yerr=[lo, hi], capsize=2, color=CONDITION_COLORS[k], label=f"{k[0]} start, {k[1]}",
                error_kw={"lw": 0.8})
         ax.plot(xs, ps, "k_", ms=8, mew=1.5)
+        for x, y in zip(xs, ys):  # a 0 % bar is invisible without its number
+            ax.text(x, 1.5, f"{y:.0f}%", ha="center", va="bottom", fontsize=6, rotation=90)
     ax.plot([], [], "k_", ms=8, mew=1.5, label="Pass-ICA")
     for m, v in PAPER_MOVED_FINAL.items():
         if m in methods:
