@@ -296,6 +296,29 @@ def _run_serve(args: argparse.Namespace) -> int:
     return serve(cfg)
 
 
+def _build_train(p: argparse.ArgumentParser) -> None:
+    from .training.cli import build_train
+    build_train(p)
+
+
+@command("train", "train the UltraHiT models (stop, gate, corrector, e2e) on an expert dataset")(_build_train)
+def _run_train(args: argparse.Namespace) -> int:
+    from .training.cli import run_train
+    return run_train(args)
+
+
+def _build_evaluate_offline(p: argparse.ArgumentParser) -> None:
+    from .training.cli import build_evaluate
+    build_evaluate(p)
+
+
+@command("evaluate-offline", "offline metrics of a trained run (Table II, T ablation, confusion matrices)")(
+    _build_evaluate_offline)
+def _run_evaluate_offline(args: argparse.Namespace) -> int:
+    from .training.cli import run_evaluate
+    return run_evaluate(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ultrahit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

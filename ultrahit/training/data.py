@@ -1,0 +1,166 @@
+"""Training data: every frame of a dataset decoded and resized once, and history windows.
+
+:class:`FrameTable` holds the dataset's frames at the model's input size (``uint8 [N, S, S]``,
+global dataset index) and the per-frame labels; :func:`windows` builds the sequence samples of
+one split and stage with the project's :class:`~ultrahit.data.SequenceSampler` (windows never
+cross an episode or the stage change). Training then encodes each distinct frame of a batch
+once (:func:`unique_frames`) or uses features cached for every frame.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..data import DatasetReader, SequenceConfig, SequenceSampler
+from ..data.frame_cache import load_frames
+from ..data.schema import ACTION_KEY, ULTRASOUND_IMAGE_KEY
+
+REQUIRED_FEATURES = (ULTRASOUND_IMAGE_KEY, ACTION_KEY, "label.stage", "label.gate", "label.stop",
+                     "label.distances", "label.view_scores")
+
+
+class TrainingDataError(ValueError):
+    """The dataset cannot train or evaluate this model (missing features, wrong size, empty split)."""
+
+
+def dataset_fingerprint(root: Path) -> str:
+    """Short hash of the dataset's ``info.json`` and episode table (what was recorded, not where)."""
+    h = hashlib.sha256()
+    root = Path(root)
+    h.update((root / "meta" / "info.json").read_bytes())
+    for p in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class FrameTable:
+    """All frames of a dataset at the model input size, with their labels (global index)."""
+
+    root: Path
+    frames: np.ndarray  # uint8 [N, S, S]
+    source_size: tuple[int, int]
+    split: np.ndarray  # str per frame
+    subject: np.ndarray  # str per frame
+    stage: np.ndarray
+    gate: np.ndarray
+    stop: np.ndarray
+    action: np.ndarray
+    distances: np.ndarray  # float32 [N, 6]
+    view_scores: np.ndarray  # float32 [N, 2]
+    reader: DatasetReader
+    fingerprint: str
+
+    @classmethod
+    def load(cls, root: str | Path, img_size: int, expected_source_size: tuple[int, int] | None = None,
+             decode_threads: int = 2) -> "FrameTable":
+        """Decode every frame once and resize it (area) to ``img_size``; check what is needed."""
+        root = Path(root)
+        if not (root / "meta" / "info.json").is_file():
+            raise TrainingDataError(f"{root} is not a dataset (meta/info.json is missing)")
+        reader = DatasetReader(root)
+        feats = reader.schema.features
+        missing = [k for k in REQUIRED_FEATURES if k not in feats]
+        if missing:
+            raise TrainingDataError(f"dataset {root} lacks the feature(s) {', '.join(missing)} that training needs "
+                                    f"(needed: {', '.join(REQUIRED_FEATURES)}); record it with `ultrahit generate`")
+        h, w, c = feats[ULTRASOUND_IMAGE_KEY].shape
+        if expected_source_size is not None and (h, w) != tuple(expected_source_size):
+            raise TrainingDataError(f"dataset {root} has {h}x{w} images but the model was trained on "
+                                    f"{expected_source_size[0]}x{expected_source_size[1]} images")
+        if h != w or h < img_size or c != 1:
+            raise TrainingDataError(f"dataset {root} has {h}x{w}x{c} images; training needs square grayscale "
+                                    f"images of at least the model input size {img_size}")
+        raw = load_frames(reader, ULTRASOUND_IMAGE_KEY, "memory", None, decode_threads)
+        frames = np.empty((len(raw), img_size, img_size), dtype=np.uint8)
+        for lo in range(0, len(raw), 512):
+            x = torch.from_numpy(np.ascontiguousarray(raw[lo:lo + 512, :, :, 0])).float()[:, None]
+            if h != img_size:
+                x = F.interpolate(x, size=(img_size, img_size), mode="area")
+            frames[lo:lo + 512] = x[:, 0].round().clamp(0, 255).to(torch.uint8).numpy()
+        n = reader.total_frames_all
+        split = np.empty(n, dtype=object)
+        subject = np.empty(n, dtype=object)
+        for r in reader.all_episode_rows:
+            split[r["dataset_from_index"]:r["dataset_to_index"]] = r["split"]
+            subject[r["dataset_from_index"]:r["dataset_to_index"]] = r["subject_id"]
+        col = reader.column
+        return cls(root, frames, (h, w), split, subject, col("label.stage").astype(np.int64),
+                   col("label.gate").astype(np.int64), col("label.stop").astype(np.int64),
+                   col(ACTION_KEY).astype(np.int64), col("label.distances").astype(np.float32),
+                   col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root))
+
+    def indices(self, split: str, stage: int | None = None) -> np.ndarray:
+        """Global indices of the frames of a split (and stage); an empty split is an error."""
+        m = self.split == split
+        if stage is not None:
+            m &= self.stage == stage
+        idx = np.flatnonzero(m)
+        if idx.size == 0:
+            what = f"split {split!r}" + (f", stage {stage}" if stage is not None else "")
+            have = sorted(set(self.split.tolist()))
+            raise TrainingDataError(f"dataset {self.root} has no frames in {what} (splits present: {', '.join(have)})")
+        return idx
+
+    def subjects_by_split(self) -> dict[str, set[str]]:
+        """Subject ids of each split (used to prove no subject is in two splits)."""
+        return {s: set(self.subject[self.split == s].tolist()) for s in sorted(set(self.split.tolist()))}
+
+    def tensor(self, idx: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Frames ``idx`` as float ``[n, 1, S, S]`` in [0, 1]."""
+        return torch.from_numpy(self.frames[np.asarray(idx)]).to(device).float().div_(255.0)[:, None]
+
+
+@dataclass
+class WindowSet:
+    """Sequence samples of one split and stage: window frame indices and step targets."""
+
+    window: np.ndarray  # int64 [M, T] global frame indices (padding repeats the first frame)
+    action_history: np.ndarray  # int64 [M, T-1], pad token where padded
+    step: np.ndarray  # int64 [M] global index of the predicted step
+    prev_action: np.ndarray  # int64 [M] action taken after the previous frame (-1 if none)
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+    def subset(self, keep: np.ndarray) -> "WindowSet":
+        return WindowSet(self.window[keep], self.action_history[keep], self.step[keep], self.prev_action[keep])
+
+
+def windows(table: FrameTable, split: str, stage: int, length: int, pad_action: int = 12) -> WindowSet:
+    """History windows of length ``length`` for every frame of ``split`` in ``stage``."""
+    table.indices(split, stage)  # clear error on an empty split
+    cfg = SequenceConfig(length=length, image_keys=(), state_key=None, stages=(stage,), splits=(split,),
+                         restart_at_stage_change=True, pad_action=pad_action)
+    sampler = SequenceSampler(table.reader, cfg)
+    n = len(sampler)
+    batch = sampler.get_batch(np.arange(n))
+    win = np.stack([sampler.window(i)[0] for i in range(n)]) if n else np.zeros((0, length), np.int64)
+    step = batch["index"].astype(np.int64)
+    prev = np.full(n, -1, dtype=np.int64)
+    if length > 1:
+        h, hm = batch["action_history"][:, -1], batch["action_history_mask"][:, -1]
+        prev = np.where(hm & (h < pad_action), h, -1)
+    else:
+        before = step - 1
+        same = (before >= 0) & (table.reader.column("episode_index")[np.maximum(before, 0)] ==
+                                table.reader.column("episode_index")[step]) & (table.stage[np.maximum(before, 0)] == stage)
+        prev = np.where(same, table.action[np.maximum(before, 0)], -1)
+    return WindowSet(win.astype(np.int64), batch["action_history"].astype(np.int64), step, prev)
+
+
+def unique_frames(window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct frame indices of a batch of windows, inverse map ``[B, T]``): encode each once."""
+    u, inv = np.unique(window.reshape(-1), return_inverse=True)
+    return u, inv.reshape(window.shape)
+
+
+def fingerprint_json(obj: object) -> str:
+    """Stable short hash of a JSON-able object (configs)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]

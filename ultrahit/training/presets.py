@@ -1,0 +1,118 @@
+"""Training presets: ``paper`` (the paper's recipe, GPU), ``cpu`` (this 2-core machine, end to
+end with data generation), ``tiny`` (seconds, for tests). Every ``cpu`` deviation from the paper
+is listed in :data:`CPU_DEVIATIONS` and copied into the model card.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+STOP_IMBALANCE = ("none", "weights", "sampling", "smoothing", "dense")
+
+
+@dataclass(frozen=True)
+class TrainPreset:
+    """Everything ``ultrahit train`` needs besides the data.
+
+    Attributes:
+        name: preset name.
+        img_size: model input side (frames are area-resized from the dataset's 256 px).
+        policy_encoder: encoder kind of the gate / corrector (paper: ``deit_tiny``).
+        stop_encoder: encoder kind of the Stop Model (an ImageNet-style ResNet).
+        e2e_encoder: encoder kind of the E2E baseline (UltraBot: ResNet-50).
+        frozen_shared_encoder: gate / corrector use the Stop Model's encoder (pre-trained with
+            the privileged auxiliary head), frozen, on features cached once for every frame.
+            False: each policy trains its own encoder end to end (paper), encoding each distinct
+            frame of a batch once.
+        aux_weight: weight of the privileged-label loss while training the Stop Model
+            (0: stop labels only).
+        d_image / d_action_embed / d_action / n_layers / n_heads / mlp_ratio / dropout: the
+            transformer (paper 256 / 128 / 256 / 4 / 8 / 4; dropout 0.1 as the released code).
+        seq_len: the sequence model's ``T`` (paper 5).
+        lengths: every ``T`` trained for the offline ablation (always includes 1 and seq_len).
+        policy_epochs / cnn_epochs / e2e_epochs: epochs of the transformer heads, the Stop Model
+            and the E2E baseline.
+        batch_size / lr / cnn_lr / weight_decay / min_lr: Adam + cosine (paper: 256, 1e-4, wd 1e-3).
+        stop_imbalance: how the Stop Model's final layer handles the scarce positives; ``auto``
+            measures every method in :data:`STOP_IMBALANCE` on the frozen features and keeps
+            the best on val.
+        augment: random shifts and gain on training frames of the CNNs.
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        threads: torch CPU threads.
+    """
+
+    name: str
+    img_size: int = 224
+    policy_encoder: str = "deit_tiny"
+    stop_encoder: str = "resnet18"
+    e2e_encoder: str = "resnet18"
+    frozen_shared_encoder: bool = False
+    aux_weight: float = 0.0
+    d_image: int = 256
+    d_action_embed: int = 128
+    d_action: int = 256
+    n_layers: int = 4
+    n_heads: int = 8
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    seq_len: int = 5
+    lengths: tuple[int, ...] = (1, 3, 5, 7)
+    policy_epochs: int = 10
+    cnn_epochs: int = 10
+    e2e_epochs: int = 10
+    batch_size: int = 256
+    lr: float = 1e-4
+    cnn_lr: float = 1e-4
+    weight_decay: float = 1e-3
+    min_lr: float = 1e-6
+    stop_imbalance: str = "smoothing"
+    augment: bool = False
+    device: str = "auto"
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.stop_imbalance not in STOP_IMBALANCE + ("auto",):
+            raise ValueError(f"stop_imbalance must be one of {STOP_IMBALANCE + ('auto',)}, got {self.stop_imbalance!r}")
+        lengths = tuple(sorted(set(self.lengths) | {1, self.seq_len}))
+        object.__setattr__(self, "lengths", lengths)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+PRESETS: dict[str, TrainPreset] = {
+    "paper": TrainPreset("paper"),
+    "cpu": TrainPreset(
+        "cpu", img_size=48, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
+        frozen_shared_encoder=True, aux_weight=1.0, d_image=128, d_action_embed=64, d_action=128,
+        policy_epochs=15, cnn_epochs=8, e2e_epochs=6, batch_size=64, lr=3e-4, cnn_lr=1e-3,
+        stop_imbalance="auto", augment=True),
+    "tiny": TrainPreset(
+        "tiny", img_size=32, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
+        frozen_shared_encoder=True, aux_weight=1.0, d_image=32, d_action_embed=16, d_action=32, n_layers=2,
+        n_heads=4, mlp_ratio=2, lengths=(1, 5), policy_epochs=2, cnn_epochs=2, e2e_epochs=1, batch_size=32,
+        lr=1e-3, cnn_lr=1e-3, stop_imbalance="auto", augment=True),
+}
+
+CPU_DEVIATIONS = (
+    "images area-resized from 256 to 48 px (paper: 224 px): the shared 2-core machine trains a CNN at a few dozen frames/s",
+    "one shared encoder: the Stop Model's ResNet (a small timm ResNet, one BasicBlock per stage, widths 16-128, "
+    "128-d features) pre-trained on the stop label plus privileged auxiliary targets (view scores, d1..d6, stage, "
+    "gate); the gate and corrector use it frozen on features cached once per frame (paper: a DeiT-Tiny per policy, "
+    "trained end to end) — a from-scratch DeiT-Tiny on this data volume learned nothing (brief §8)",
+    "transformer width: image 128 + action 128 = 256-wide tokens, action embedding 64 (paper 256 + 256 = 512, "
+    "embedding 128); 4 layers, 8 heads, MLP x4, causal, pre-LN as the paper",
+    "batch 64 and lr 3e-4 for the heads (15 epochs), 1e-3 for the CNNs (8 epochs Stop Model, 6 E2E), cosine to 1e-6 "
+    "(paper: batch 256, lr 1e-4, 10 epochs): a few thousand frames give too few steps at batch 256",
+    "random shift and gain augmentation on CNN training frames (not in the paper)",
+    "models selected on val F1 (gate, stop) and macro F1 (corrector) (paper: val accuracy)",
+    "E2E baseline: the same small ResNet (UltraBot: ResNet-50), per-stage 13-way head, distances scaled "
+    "by their train std before the 0.1-weighted MSE",
+)
+
+
+def get_preset(name: str, **overrides: Any) -> TrainPreset:
+    """A preset by name, with field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)

@@ -1,0 +1,339 @@
+"""How each model of the hierarchy is trained: Stop Model (+ shared encoder), gate and corrector
+per stage and window length, and the E2E baseline. :func:`train_run` runs them in order.
+
+Labels (issue 11): gate = ``label.gate`` on every frame of the stage; corrector = the 12 actions
+on corrective frames only; stop = ``label.stop``; E2E = the action, or class 12 on stop frames.
+Only the ``train`` split trains; ``val`` selects the checkpoint; ``test`` is never loaded.
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..data.atomic import atomic_write_json
+from ..models import (E2E_STOP_CLASS, CausalTransformerPolicy, E2EConfig, E2EModel, EncoderConfig,
+                      PolicyConfig, StopConfig, StopModel, load_pretrained, save_pretrained)
+from .data import FrameTable, WindowSet, unique_frames, windows
+from .loop import FitSpec, fit
+from .metrics import binary_metrics, macro_metrics
+from .presets import STOP_IMBALANCE, TrainPreset
+
+STAGES = (1, 2)
+AUX_DIMS = 14  # view scores 2, distances 6, stage logits 2, gate logits 2 per stage
+DENSE_RAMP = 0.1  # view-score width over which the dense stop target rises from 0 to 1
+
+
+def model_dirs(preset: TrainPreset) -> dict[str, list[str]]:
+    """Folder names of every model a run trains, by ``--model`` choice."""
+    pol = lambda task: [f"{task}_s{s}_T{T}" for s in STAGES for T in preset.lengths]  # noqa: E731
+    return {"stop": ["stop"], "gate": pol("gate"), "corrector": pol("corrector"), "e2e": ["e2e"]}
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Random shifts (up to 1/16 of the side, edge-padded) and gain x U(0.8, 1.2) per frame."""
+    B, _, S, _ = x.shape
+    m = max(1, S // 16)
+    pad = F.pad(x, (m, m, m, m), mode="replicate")
+    dx = torch.randint(0, 2 * m + 1, (B,), generator=gen)
+    dy = torch.randint(0, 2 * m + 1, (B,), generator=gen)
+    out = torch.stack([pad[i, :, dy[i]:dy[i] + S, dx[i]:dx[i] + S] for i in range(B)])
+    gain = 0.8 + 0.4 * torch.rand(B, 1, 1, 1, generator=gen)
+    return (out * gain).clamp_(0, 1)
+
+
+def stop_thresholds(table: FrameTable) -> dict[int, float]:
+    """Per stage, the lowest view score at which the expert stopped on train (data-driven)."""
+    out = {}
+    for s in STAGES:
+        m = (table.split == "train") & (table.stage == s) & (table.stop == 1)
+        out[s] = float(table.view_scores[m, s - 1].min()) if m.any() else 0.5
+    return out
+
+
+def dense_stop_target(table: FrameTable, idx: np.ndarray, thr: dict[int, float]) -> np.ndarray:
+    """Soft stop target: 1 at or above the stage's stop score, ramping down over DENSE_RAMP, and
+    1 on every labelled stop frame. It marks "the target view is on screen" on every frame."""
+    st = table.stage[idx]
+    score = table.view_scores[idx, st - 1]
+    t = np.array([thr[int(s)] for s in st])
+    y = np.clip((score - (t - DENSE_RAMP)) / DENSE_RAMP, 0.0, 1.0)
+    return np.maximum(y, table.stop[idx]).astype(np.float32)
+
+
+@torch.no_grad()
+def encode_all(encoder: nn.Module, table: FrameTable, device: torch.device, batch: int = 512) -> torch.Tensor:
+    """Features of every frame of the table (encoder in eval mode), ``[N, F]`` on ``device``."""
+    encoder.eval().to(device)
+    feats = [encoder(table.tensor(np.arange(lo, min(lo + batch, len(table.frames))), device))
+             for lo in range(0, len(table.frames), batch)]
+    return torch.cat(feats).float()
+
+
+def _t(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
+def _logits_in_batches(fn: Callable[[np.ndarray], torch.Tensor], n: int, batch: int = 512) -> np.ndarray:
+    if n == 0:
+        return np.zeros((0, 2), np.float32)
+    return torch.cat([fn(np.arange(lo, min(lo + batch, n))).float() for lo in range(0, n, batch)]).cpu().numpy()
+
+
+# ----------------------------------------------------------------------------- stop model
+
+def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
+               train_config: dict[str, Any], log: Callable[[str], None] = print,
+               on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Stop Model (and, with ``aux_weight``, the run's shared encoder) in ``out/stop``; then the
+    imbalance study."""
+    out = Path(out) / "stop"
+    tr, va = table.indices("train"), table.indices("val")
+    thr = stop_thresholds(table)
+    cfg = StopConfig(EncoderConfig(preset.stop_encoder, preset.img_size), aux_dims=AUX_DIMS if preset.aux_weight else 0,
+                     dropout=preset.dropout)
+    model = StopModel(cfg)
+    dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
+    dist_mean = np.nanmean(table.distances[tr], axis=0)
+    y_dense = dense_stop_target(table, np.arange(len(table.frames)), thr)
+    gen = torch.Generator().manual_seed(0)
+    pos_w = float((table.stop[tr] == 0).sum() / max((table.stop[tr] == 1).sum(), 1))
+
+    def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
+        idx = tr[b]
+        x = table.tensor(idx)
+        if preset.augment:
+            x = augment(x, gen)
+        x, stage = x.to(device), _t(table.stage[idx], device)
+        if cfg.aux_dims:
+            logits, aux = net(x, stage, with_aux=True)
+        else:
+            logits, aux = net(x, stage), None
+        y = _t(y_dense[idx], device)
+        # Dense soft targets carry the view-score signal on every frame (brief §8); the labelled
+        # stop frames are up-weighted by the class ratio so the 2 % positives are not drowned.
+        w = 1.0 + (pos_w - 1.0) * _t(table.stop[idx], device).float() * 0.1
+        loss = (w * -(y * F.log_softmax(logits, -1)[:, 1] + (1 - y) * F.log_softmax(logits, -1)[:, 0])).mean()
+        if aux is not None:
+            aux = aux.float()
+            vs = _t(table.view_scores[idx], device)
+            dist = _t((table.distances[idx] - dist_mean) / dist_std, device)
+            dm = torch.isfinite(dist)
+            g_logits = aux[:, 10:14].reshape(-1, 2, 2)[torch.arange(len(idx)), stage - 1]
+            loss = loss + preset.aux_weight * (
+                F.mse_loss(aux[:, :2], vs) + 0.1 * F.mse_loss(aux[:, 2:8][dm], dist[dm])
+                + 0.5 * F.cross_entropy(aux[:, 8:10], stage - 1) + F.cross_entropy(g_logits, _t(table.gate[idx], device)))
+        pred = logits.argmax(-1)
+        return loss, int((pred == _t(table.stop[idx], device)).sum()), len(idx)
+
+    def validate(m: nn.Module) -> dict[str, float]:
+        logits = _logits_in_batches(lambda b: m(table.tensor(va[b], device), _t(table.stage[va[b]], device)), len(va))
+        r = binary_metrics(table.stop[va], logits.argmax(-1))
+        return {"f1": r["f1"], "accuracy": r["accuracy"], "precision": r["precision"], "recall": r["recall"]}
+
+    spec = FitSpec("stop", out, len(tr), preset.cnn_epochs, preset.batch_size, preset.cnn_lr, preset.weight_decay,
+                   preset.min_lr, select="f1", train_config={**train_config, "model": "stop",
+                                                             "stop_thresholds": thr, "dense_ramp": DENSE_RAMP})
+    res = fit(model, spec, step, validate, device, resume, on_step, log)
+    res["imbalance"] = stop_imbalance_study(table, out, preset, device, thr, log)
+    return res
+
+
+def _fit_linear(feats: torch.Tensor, stage: torch.Tensor, y: np.ndarray, soft: np.ndarray, method: str,
+                init: nn.Linear, steps: int = 300, seed: int = 0) -> nn.Linear:
+    """Fit the Stop Model's final layer on frozen features with one imbalance method."""
+    torch.manual_seed(seed)
+    lin = nn.Linear(init.in_features, init.out_features).to(feats.device)
+    lin.load_state_dict(init.state_dict())
+    opt = torch.optim.Adam(lin.parameters(), lr=3e-3, weight_decay=1e-3)
+    yt = torch.from_numpy(y).to(feats.device)
+    st = torch.from_numpy(soft).to(feats.device)
+    n_pos, n = max(int(y.sum()), 1), len(y)
+    w = torch.tensor([n / (2 * (n - n_pos)), n / (2 * n_pos)], device=feats.device)
+    p = np.where(y == 1, 0.5 / n_pos, 0.5 / max(n - n_pos, 1))
+    rng = np.random.default_rng(seed)
+    from ..models.stop import select_stage
+    for _ in range(steps):
+        if method == "sampling":
+            b = torch.from_numpy(rng.choice(n, size=min(n, 512), p=p / p.sum()))
+        else:
+            b = torch.from_numpy(rng.choice(n, size=min(n, 512), replace=False))
+        logits = select_stage(lin(feats[b]), stage[b], 2)
+        if method == "weights":
+            loss = F.cross_entropy(logits, yt[b], weight=w)
+        elif method == "smoothing":
+            loss = F.cross_entropy(logits, yt[b], label_smoothing=0.1)
+        elif method == "dense":
+            lp = F.log_softmax(logits, -1)
+            loss = -(st[b] * lp[:, 1] + (1 - st[b]) * lp[:, 0]).mean()
+        else:
+            loss = F.cross_entropy(logits, yt[b])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return lin
+
+
+def stop_imbalance_study(table: FrameTable, out: Path, preset: TrainPreset, device: torch.device,
+                         thr: dict[int, float], log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Measure weights / sampling / label smoothing / dense view-score targets (and none) for
+    the Stop Model's final layer on its frozen encoder; keep the best on val F1 (or the preset's)."""
+    from ..models.stop import select_stage
+    model = load_pretrained(out / "pretrained_model", expected_type=StopModel.model_type).to(device)
+    feats = encode_all(model.encoder, table, device)
+    tr, va = table.indices("train"), table.indices("val")
+    st = torch.from_numpy(table.stage).to(device)
+    soft = dense_stop_target(table, np.arange(len(table.frames)), thr)
+    results: dict[str, Any] = {}
+    heads = {}
+    methods = STOP_IMBALANCE if preset.stop_imbalance == "auto" else (preset.stop_imbalance,)
+    with torch.no_grad():
+        base = binary_metrics(table.stop[va], select_stage(model.head(feats[va]), st[va], 2).argmax(-1).cpu().numpy())
+    results["trained_head"] = base
+    for m in methods:
+        with torch.enable_grad():
+            lin = _fit_linear(feats[tr], st[tr], table.stop[tr], soft[tr], m, model.head)
+        with torch.no_grad():
+            pred = select_stage(lin(feats[va]), st[va], 2).argmax(-1).cpu().numpy()
+        results[m] = binary_metrics(table.stop[va], pred)
+        heads[m] = lin
+        log(f"[stop] imbalance '{m}': val F1 {results[m]['f1']:.3f} (P {results[m]['precision']:.2f} "
+            f"R {results[m]['recall']:.2f})")
+    best = max(methods, key=lambda k: results[k]["f1"])
+    chosen = best if results[best]["f1"] > base["f1"] or preset.stop_imbalance != "auto" else "trained_head"
+    if chosen != "trained_head":
+        model.head.load_state_dict(heads[chosen].state_dict())
+        tc = json.loads((out / "pretrained_model" / "train_config.json").read_text())
+        save_pretrained(model, out / "pretrained_model", {**tc, "stop_head": chosen})
+    summary = {"methods": results, "chosen": chosen,
+               "note": "final linear layer refit on frozen encoder features, selected on val F1"}
+    atomic_write_json(out / "imbalance.json", summary)
+    log(f"[stop] final layer: {chosen}")
+    return summary
+
+
+# ----------------------------------------------------------------------------- gate / corrector
+
+def policy_config(preset: TrainPreset, task: str, stage: int, T: int) -> PolicyConfig:
+    """The gate / corrector configuration a preset trains."""
+    enc = EncoderConfig(preset.stop_encoder if preset.frozen_shared_encoder else preset.policy_encoder, preset.img_size)
+    return PolicyConfig(task=task, stage=stage, seq_len=T, encoder=enc, d_image=preset.d_image,
+                        d_action_embed=preset.d_action_embed, d_action=preset.d_action, n_layers=preset.n_layers,
+                        n_heads=preset.n_heads, mlp_ratio=preset.mlp_ratio, dropout=preset.dropout,
+                        encoder_ref="../../stop/pretrained_model" if preset.frozen_shared_encoder else None)
+
+
+def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int) -> tuple[WindowSet, np.ndarray]:
+    """(windows, targets): gate on every frame of the stage; corrector on corrective frames."""
+    ws = windows(table, split, stage, T)
+    if task == "corrector":
+        ws = ws.subset((table.gate[ws.step] == 1) & (table.action[ws.step] >= 0))
+        if len(ws) == 0:
+            raise ValueError(f"no corrective frames in split {split!r}, stage {stage}: the corrector cannot train")
+        return ws, table.action[ws.step]
+    return ws, table.gate[ws.step]
+
+
+def predict_policy(model: CausalTransformerPolicy, table: FrameTable, ws: WindowSet, device: torch.device,
+                   feats: torch.Tensor | None = None) -> np.ndarray:
+    """Logits ``[M, classes]`` of a policy on windows (cached features if given)."""
+    model.eval().to(device)
+
+    def fn(b: np.ndarray) -> torch.Tensor:
+        hist = _t(ws.action_history[b], device)
+        if feats is not None:
+            return model(feats[_t(ws.window[b], device)], hist)
+        u, inv = unique_frames(ws.window[b])
+        return model(table.tensor(u, device), hist, inverse=_t(inv, device))
+
+    with torch.no_grad():
+        return _logits_in_batches(fn, len(ws), batch=256)
+
+
+def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, T: int, out: Path,
+                 device: torch.device, resume: bool, train_config: dict[str, Any],
+                 feats: torch.Tensor | None, log: Callable[[str], None] = print,
+                 on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """One gate or corrector (``task``) for one stage and window length."""
+    cfg = policy_config(preset, task, stage, T)
+    model = CausalTransformerPolicy(cfg)
+    if preset.frozen_shared_encoder:
+        shared = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+        model.encoder.load_state_dict(shared.encoder.state_dict())
+        model.encoder.requires_grad_(False)
+        if feats is None:
+            raise ValueError("frozen_shared_encoder needs the cached features of the shared encoder")
+    tr_ws, tr_y = policy_samples(table, task, "train", stage, T)
+    va_ws, va_y = policy_samples(table, task, "val", stage, T)
+    ncls = cfg.num_classes
+
+    def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
+        hist, y = _t(tr_ws.action_history[b], device), _t(tr_y[b], device)
+        if feats is not None:
+            logits = net(feats[_t(tr_ws.window[b], device)], hist)
+        else:  # end to end: each distinct frame of the batch encoded once
+            u, inv = unique_frames(tr_ws.window[b])
+            logits = net(table.tensor(u, device), hist, inverse=_t(inv, device))
+        loss = F.cross_entropy(logits.float(), y)
+        return loss, int((logits.argmax(-1) == y).sum()), len(b)
+
+    def validate(m: nn.Module) -> dict[str, float]:
+        pred = predict_policy(m, table, va_ws, device, feats).argmax(-1)
+        r = binary_metrics(va_y, pred) if task == "gate" else macro_metrics(va_y, pred, ncls)
+        return {k: r[k] for k in ("accuracy", "precision", "recall", "f1")}
+
+    name = f"{task}_s{stage}_T{T}"
+    spec = FitSpec(name, out / name, len(tr_ws), preset.policy_epochs, preset.batch_size, preset.lr,
+                   preset.weight_decay, preset.min_lr, select="f1",
+                   train_config={**train_config, "model": name, "labels": "label.gate" if task == "gate"
+                                 else "action on corrective frames (label.gate == 1)",
+                                 "restart_at_stage_change": True})
+    return fit(model, spec, step, validate, device, resume, on_step, log)
+
+
+# ----------------------------------------------------------------------------- e2e
+
+def e2e_targets(table: FrameTable, idx: np.ndarray) -> np.ndarray:
+    """The 13-way target: the action, or E2E_STOP_CLASS on stop frames."""
+    a = table.action[idx]
+    return np.where((table.stop[idx] == 1) | (a < 0), E2E_STOP_CLASS, a)
+
+
+def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
+              train_config: dict[str, Any], log: Callable[[str], None] = print,
+              on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """The UltraBot-style single-frame baseline, from scratch."""
+    tr, va = table.indices("train"), table.indices("val")
+    model = E2EModel(E2EConfig(EncoderConfig(preset.e2e_encoder, preset.img_size), dropout=preset.dropout))
+    dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
+    dist_mean = np.nanmean(table.distances[tr], axis=0)
+    gen = torch.Generator().manual_seed(1)
+
+    def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
+        idx = tr[b]
+        x = table.tensor(idx)
+        if preset.augment:
+            x = augment(x, gen)
+        logits, d = net(x.to(device), _t(table.stage[idx], device))
+        y = _t(e2e_targets(table, idx), device)
+        loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device))
+        return loss, int((logits.argmax(-1) == y).sum()), len(idx)
+
+    def validate(m: nn.Module) -> dict[str, float]:
+        logits = _logits_in_batches(lambda b: m(table.tensor(va[b], device), _t(table.stage[va[b]], device))[0], len(va))
+        r = macro_metrics(e2e_targets(table, va), logits.argmax(-1), 13)
+        return {k: r[k] for k in ("accuracy", "precision", "recall", "f1")}
+
+    spec = FitSpec("e2e", out / "e2e", len(tr), preset.e2e_epochs, preset.batch_size, preset.cnn_lr,
+                   preset.weight_decay, preset.min_lr, select="f1",
+                   train_config={**train_config, "model": "e2e", "distance_mean": dist_mean.tolist(),
+                                 "distance_std": dist_std.tolist()})
+    return fit(model, spec, step, validate, device, resume, on_step, log)
