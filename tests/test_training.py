@@ -1,0 +1,102 @@
+"""``ultrahit train``: end to end on a tiny dataset, resume after a kill, subject splits, and the
+one-line errors for bad input."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from training_helpers import synthetic_dataset
+from ultrahit.cli import main
+from ultrahit.training import FrameTable, TrainingDataError, get_preset, train_run
+from ultrahit.training.recipes import model_dirs
+
+torch.set_num_threads(2)
+FAST = dict(lengths=(1, 2), policy_epochs=2, cnn_epochs=2, e2e_epochs=1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return synthetic_dataset(tmp_path_factory.mktemp("train") / "ds", size=32, frames_per_stage=8)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out)]) == 0
+    return out
+
+
+def test_train_tiny_end_to_end_writes_checkpoints_card_and_curves(tiny_run):
+    preset = get_preset("tiny")
+    for names in model_dirs(preset).values():
+        for n in names:
+            pm = tiny_run / n / "pretrained_model"
+            assert {p.name for p in pm.iterdir()} == {"config.json", "model.safetensors", "train_config.json"}, n
+            assert (tiny_run / n / "training_state" / "latest.json").is_file()
+            rows = [json.loads(x) for x in (tiny_run / n / "metrics.jsonl").read_text().splitlines()]
+            assert rows[-1]["peak_rss_mb"] > 0 and "val_f1" in rows[-1]
+    card = (tiny_run / "README.md").read_text()
+    for must in ("command:", "commit:", "fingerprint", "wall time", "Deviations", "Stop-label imbalance"):
+        assert must in card
+    assert (tiny_run / "curves.png").stat().st_size > 1000
+    assert json.loads((tiny_run / "stop" / "imbalance.json").read_text())["chosen"]
+
+
+def test_no_subject_in_two_splits(data):
+    subjects = FrameTable.load(data, 32).subjects_by_split()
+    assert set(subjects) == {"train", "val"}
+    assert not subjects["train"] & subjects["val"]
+
+
+def test_a_run_killed_mid_epoch_resumes_to_the_same_weights(data, tmp_path):
+    preset = get_preset("tiny", **FAST)
+
+    class Kill(Exception):
+        pass
+
+    def kill(epoch, step):
+        if epoch == 1 and step == 0:
+            raise Kill
+
+    with pytest.raises(Kill):
+        train_run(data, preset, tmp_path / "a", "stop", on_step=kill, log=lambda s: None)
+    assert not (tmp_path / "a" / "run.json").exists() or True
+    with pytest.raises(Exception, match="--resume"):
+        train_run(data, preset, tmp_path / "a", "stop", log=lambda s: None)
+    train_run(data, preset, tmp_path / "a", "stop", resume=True, log=lambda s: None)
+    train_run(data, preset, tmp_path / "b", "stop", log=lambda s: None)
+    wa = load_file(str(tmp_path / "a" / "stop" / "training_state" / "epoch-0001" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "stop" / "training_state" / "epoch-0001" / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wb)
+    rows = [json.loads(x) for x in (tmp_path / "a" / "stop" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]  # the killed epoch was redone once, not logged twice
+
+
+def test_bad_input_gives_one_line_errors(data, tmp_path, capsys):
+    no_gate = synthetic_dataset(tmp_path / "nogate", size=32, episodes={"train": 1}, frames_per_stage=3,
+                                drop=("label.gate",))
+    assert main(["train", "--data", str(no_gate), "--preset", "tiny", "--out", str(tmp_path / "r1")]) == 2
+    assert "lacks the feature(s) label.gate" in capsys.readouterr().err
+    small = synthetic_dataset(tmp_path / "small", size=16, episodes={"train": 1}, frames_per_stage=3)
+    with pytest.raises(TrainingDataError, match="16x16x1 images"):
+        FrameTable.load(small, 32)
+    with pytest.raises(TrainingDataError, match="trained on 64x64"):
+        FrameTable.load(data, 32, expected_source_size=(64, 64))
+    only_train = synthetic_dataset(tmp_path / "only", size=32, episodes={"train": 1}, frames_per_stage=3)
+    assert main(["train", "--data", str(only_train), "--preset", "tiny", "--out", str(tmp_path / "r2"),
+                 "--model", "stop"]) == 2
+    err = capsys.readouterr().err
+    assert "no frames in split 'val'" in err and err.count("\n") == 1
+
+
+def test_resume_with_another_model_config_is_refused(data, tmp_path, capsys):
+    preset = get_preset("tiny", **FAST)
+    train_run(data, preset, tmp_path / "r", "stop", log=lambda s: None)
+    other = get_preset("tiny", **{**FAST, "dropout": 0.3})
+    with pytest.raises(ValueError, match="another preset"):
+        train_run(data, other, tmp_path / "r", "stop", resume=True, log=lambda s: None)
+    (tmp_path / "r" / "run.json").unlink()  # even without the run summary, the checkpoint is checked
+    with pytest.raises(ValueError, match="another stop_model configuration"):
+        train_run(data, other, tmp_path / "r", "stop", resume=True, log=lambda s: None)

@@ -1,0 +1,50 @@
+"""A small synthetic expert dataset for the learning-stack tests (no simulation: seconds to write).
+
+Frames are 64x64 with a bright blob whose position encodes the gate label and a stripe whose
+brightness encodes the view score, so a tiny model can learn something; subjects are split
+train / val as a population would be.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ultrahit.data import NO_ACTION, DatasetWriter, EpisodeMeta, ultrasound_schema
+
+
+def synthetic_dataset(root: Path, size: int = 64, episodes: dict[str, int] | None = None,
+                      frames_per_stage: int = 12, seed: int = 0, drop: tuple[str, ...] = ()) -> Path:
+    """Write a dataset with both stages, one stop frame per stage, train and val subjects."""
+    rng = np.random.default_rng(seed)
+    schema = ultrasound_schema(size, size)
+    if drop:
+        from ultrahit.data import DatasetSchema
+        schema = DatasetSchema({k: v for k, v in schema.features.items() if k not in drop})
+    episodes = episodes or {"train": 4, "val": 2}
+    with DatasetWriter(root, schema, fps=1.5) as w:
+        n = 0
+        for split, count in episodes.items():
+            for e in range(count):
+                w.start_episode(EpisodeMeta(split=split, subject_id=f"{split}-S{e // 2}"))
+                for stage in (1, 2):
+                    routine = 0 if stage == 1 else 10
+                    for t in range(frames_per_stage):
+                        last = t == frames_per_stage - 1
+                        gate = int(not last and rng.random() < 0.35)
+                        action = NO_ACTION if last else (int(rng.choice([2, 3, 4, 5])) if gate else routine)
+                        img = rng.integers(0, 40, (size, size, 1)).astype(np.uint8)
+                        c = size // 4 if gate else 3 * size // 4
+                        img[c - 4:c + 4, c - 4:c + 4] = 220
+                        score = t / (frames_per_stage - 1)
+                        img[:, :3] = int(255 * score)
+                        frame = {"observation.images.ultrasound": img,
+                                 "observation.state": np.zeros(13, np.float32), "action": action,
+                                 "label.stage": stage, "label.gate": gate, "label.stop": int(last),
+                                 "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
+                                 "label.view_scores": np.array([score if stage == 1 else 0, score if stage == 2 else 0],
+                                                               np.float32)}
+                        w.add_frame({k: v for k, v in frame.items() if k not in drop})
+                        n += 1
+                w.save_episode(success=True)
+    return root
