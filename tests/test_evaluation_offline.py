@@ -7,7 +7,7 @@ from test_training import data, tiny_run  # noqa: F401  (module fixtures: one ti
 from ultrahit.cli import main
 from ultrahit.training.metrics import binary_metrics, copycat_rate, macro_metrics
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 
 
 def test_evaluate_offline_end_to_end(tiny_run, capsys):  # noqa: F811

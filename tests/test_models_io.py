@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 from ultrahit.models import (CausalTransformerPolicy, CheckpointError, E2EConfig, E2EModel, EncoderConfig,
                              PolicyConfig, StopConfig, StopModel, load_pretrained, save_pretrained)
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 ENC = EncoderConfig("resnet_small", 32)
 
 

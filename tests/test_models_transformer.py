@@ -5,7 +5,7 @@ import torch
 
 from ultrahit.models import CausalTransformerPolicy, EncoderConfig, PolicyConfig
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 
 
 def small(task="gate", T=5, **kw):

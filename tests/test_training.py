@@ -12,7 +12,7 @@ from ultrahit.cli import main
 from ultrahit.training import FrameTable, TrainingDataError, get_preset, train_run
 from ultrahit.training.recipes import model_dirs
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 FAST = dict(lengths=(1, 2), policy_epochs=2, cnn_epochs=2, e2e_epochs=1)
 
 

@@ -109,6 +109,13 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
                 f = feats[torch.from_numpy(idx).to(device)] if feats is not None else stop.encode(table.tensor(idx, device))
                 pred = stop(f, torch.from_numpy(table.stage[idx]).to(device)).argmax(-1).cpu().numpy()
             st["stop"] = binary_metrics(table.stop[idx], pred)
+            # The paper's stop labels mark every frame with the target view on screen (its stop
+            # accuracy is 93 %, so positives are common); label.stop marks one frame per stage.
+            # Also score against "target view on screen": view score at or above the lowest
+            # score the expert stopped at on train (recorded with the Stop Model), or label.stop.
+            thr = json.loads((run / "stop" / "pretrained_model" / "train_config.json").read_text())["stop_thresholds"]
+            on_screen = (table.view_scores[idx, s - 1] >= float(thr[str(s)] if str(s) in thr else thr[s])) | (table.stop[idx] == 1)
+            st["stop_view"] = binary_metrics(on_screen.astype(int), pred)
             _confusion_png(confusion(table.stop[idx], pred, 2), ["continue", "stop"], f"Stop Model, stage {s} ({split})",
                            outdir / f"confusion_stop_s{s}.png")
         preds: dict[tuple[str, int], tuple[Any, np.ndarray, np.ndarray]] = {}
@@ -189,6 +196,14 @@ def _markdown(res: dict[str, Any], preset: TrainPreset) -> str:
             g, c = st.get(f"gate_{tkey}"), st.get(f"corrector_{tkey}")
             L.append(f"| {s} | **{label} — ours** | " + " | ".join((_fmt(g) if g else dash) + (_fmt(c) if c else dash)
                                                                 + stop) + " |")
+    if any("stop_view" in res["stages"].get(s, {}) for s in (1, 2)):
+        L += ["", "Stop Model against *target view on screen* (view score at or above the expert's stop score, "
+              "the paper's dense notion of a stop frame) instead of the single `label.stop` frame:", "",
+              "| Stage | Acc. | Prec. | Rec. | F1 | positives |", "|---|---|---|---|---|---|"]
+        for s in (1, 2):
+            v = res["stages"].get(s, {}).get("stop_view")
+            if v:
+                L.append(f"| {s} | " + " | ".join(_fmt(v)) + f" | {v['positives']} of {v['n']} |")
     if any("e2e" in res["stages"].get(s, {}) for s in (1, 2)):
         L += ["", "E2E single-frame baseline (UltraBot-style; 13 classes = 12 motions + stop):", "",
               "| Stage | 13-way Acc. | mF1 | as gate F1 | as stop F1 |", "|---|---|---|---|---|"]

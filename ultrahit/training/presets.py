@@ -38,7 +38,9 @@ class TrainPreset:
             the best on val.
         augment: random shifts and gain on training frames of the CNNs.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        threads: torch CPU threads.
+        threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on the shared, oversubscribed
+            2-core machine (load ~18) 300 Adam steps of a small linear layer took 39.4 s with 2
+            threads and 1.2 s with 1 (threads spin-wait for each other at every op).
     """
 
     name: str
@@ -79,6 +81,10 @@ class TrainPreset:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def recipe(self) -> dict[str, Any]:
+        """The fields that change what is trained (not where: ``device`` and ``threads`` left out)."""
+        return {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
+
 
 PRESETS: dict[str, TrainPreset] = {
     "paper": TrainPreset("paper"),
@@ -86,12 +92,12 @@ PRESETS: dict[str, TrainPreset] = {
         "cpu", img_size=48, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
         frozen_shared_encoder=True, aux_weight=1.0, d_image=128, d_action_embed=64, d_action=128,
         policy_epochs=15, cnn_epochs=8, e2e_epochs=6, batch_size=64, lr=3e-4, cnn_lr=1e-3,
-        stop_imbalance="auto", augment=True),
+        stop_imbalance="auto", augment=True, threads=1),
     "tiny": TrainPreset(
         "tiny", img_size=32, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
         frozen_shared_encoder=True, aux_weight=1.0, d_image=32, d_action_embed=16, d_action=32, n_layers=2,
         n_heads=4, mlp_ratio=2, lengths=(1, 5), policy_epochs=2, cnn_epochs=2, e2e_epochs=1, batch_size=32,
-        lr=1e-3, cnn_lr=1e-3, stop_imbalance="auto", augment=True),
+        lr=1e-3, cnn_lr=1e-3, stop_imbalance="auto", augment=True, threads=1),
 }
 
 CPU_DEVIATIONS = (

@@ -38,8 +38,11 @@ def model_dirs(preset: TrainPreset) -> dict[str, list[str]]:
 
 # ----------------------------------------------------------------------------- helpers
 
-def augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Random shifts (up to 1/16 of the side, edge-padded) and gain x U(0.8, 1.2) per frame."""
+def augment(x: torch.Tensor, gen: torch.Generator | None = None) -> torch.Tensor:
+    """Random shifts (up to 1/16 of the side, edge-padded) and gain x U(0.8, 1.2) per frame.
+
+    Draws from torch's global generator by default, which :func:`~.loop.fit` re-seeds every
+    epoch, so a resumed run augments exactly as the uninterrupted one."""
     B, _, S, _ = x.shape
     m = max(1, S // 16)
     pad = F.pad(x, (m, m, m, m), mode="replicate")
@@ -100,18 +103,18 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
     thr = stop_thresholds(table)
     cfg = StopConfig(EncoderConfig(preset.stop_encoder, preset.img_size), aux_dims=AUX_DIMS if preset.aux_weight else 0,
                      dropout=preset.dropout)
+    torch.manual_seed(0)  # same initial weights on every run of the preset
     model = StopModel(cfg)
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
     dist_mean = np.nanmean(table.distances[tr], axis=0)
     y_dense = dense_stop_target(table, np.arange(len(table.frames)), thr)
-    gen = torch.Generator().manual_seed(0)
     pos_w = float((table.stop[tr] == 0).sum() / max((table.stop[tr] == 1).sum(), 1))
 
     def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
         idx = tr[b]
         x = table.tensor(idx)
         if preset.augment:
-            x = augment(x, gen)
+            x = augment(x)
         x, stage = x.to(device), _t(table.stage[idx], device)
         if cfg.aux_dims:
             logits, aux = net(x, stage, with_aux=True)
@@ -264,6 +267,7 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
                  on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """One gate or corrector (``task``) for one stage and window length."""
     cfg = policy_config(preset, task, stage, T)
+    torch.manual_seed(0)
     model = CausalTransformerPolicy(cfg)
     if preset.frozen_shared_encoder:
         shared = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
@@ -312,16 +316,16 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
               on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """The UltraBot-style single-frame baseline, from scratch."""
     tr, va = table.indices("train"), table.indices("val")
+    torch.manual_seed(0)
     model = E2EModel(E2EConfig(EncoderConfig(preset.e2e_encoder, preset.img_size), dropout=preset.dropout))
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
     dist_mean = np.nanmean(table.distances[tr], axis=0)
-    gen = torch.Generator().manual_seed(1)
 
     def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
         idx = tr[b]
         x = table.tensor(idx)
         if preset.augment:
-            x = augment(x, gen)
+            x = augment(x)
         logits, d = net(x.to(device), _t(table.stage[idx], device))
         y = _t(e2e_targets(table, idx), device)
         loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device))

@@ -60,7 +60,8 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     out.mkdir(parents=True, exist_ok=True)
     run_json = out / "run.json"
     prev = json.loads(run_json.read_text()) if run_json.is_file() else None
-    if prev and prev["preset"] != preset.to_dict():
+    if prev and {k: v for k, v in prev["preset"].items() if k not in ("device", "threads")} != \
+            {**preset.recipe(), "lengths": list(preset.lengths)}:
         raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}); use another --out")
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
