@@ -14,3 +14,19 @@ def anat():
 def views(anat):
     """Named standard probe poses of the standard subject."""
     return standard_views(anat)
+
+
+@pytest.fixture(scope="session")
+def learn_data(tmp_path_factory):
+    """A small synthetic expert dataset for the learning-stack tests (tests/training_helpers.py)."""
+    from training_helpers import synthetic_dataset
+    return synthetic_dataset(tmp_path_factory.mktemp("train") / "ds", size=32, frames_per_stage=8)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(learn_data, tmp_path_factory):
+    """One `ultrahit train --preset tiny` run, shared by the training and offline-evaluation tests."""
+    from ultrahit.cli import main
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    assert main(["train", "--data", str(learn_data), "--preset", "tiny", "--out", str(out)]) == 0
+    return out

@@ -3,14 +3,15 @@ import json
 
 import torch
 
-from test_training import data, tiny_run  # noqa: F401  (module fixtures: one tiny run for both files)
+import pytest
+
 from ultrahit.cli import main
 from ultrahit.training.metrics import binary_metrics, copycat_rate, macro_metrics
 
 torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 
 
-def test_evaluate_offline_end_to_end(tiny_run, capsys):  # noqa: F811
+def test_evaluate_offline_end_to_end(tiny_run, capsys):
     assert main(["evaluate-offline", str(tiny_run), "--split", "val"]) == 0
     md = capsys.readouterr().out
     assert "0.7860" in md and "0.8316" in md  # the paper's sequence gate F1, stages 1 and 2
@@ -22,7 +23,8 @@ def test_evaluate_offline_end_to_end(tiny_run, capsys):  # noqa: F811
     res = json.loads((off / "table2.json").read_text())
     assert set(res["ablation"]["gate_s1"]) == {"1", "5"}
     assert "Offline evaluation (Table II)" in (tiny_run / "README.md").read_text()
-    assert main(["evaluate-offline", str(tiny_run), "--split", "test"]) == 2
+    with pytest.raises(SystemExit):  # test subjects are for closed-loop trials only
+        main(["evaluate-offline", str(tiny_run), "--split", "test"])
 
 
 def test_metrics_match_hand_counts():

@@ -16,16 +16,9 @@ torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed c
 FAST = dict(lengths=(1, 2), policy_epochs=2, cnn_epochs=2, e2e_epochs=1)
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return synthetic_dataset(tmp_path_factory.mktemp("train") / "ds", size=32, frames_per_stage=8)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out)]) == 0
-    return out
+@pytest.fixture
+def data(learn_data):
+    return learn_data
 
 
 def test_train_tiny_end_to_end_writes_checkpoints_card_and_curves(tiny_run):

@@ -18,6 +18,8 @@ def build_train(p: argparse.ArgumentParser) -> None:
                    help="train one model family (gate / corrector need the run's Stop Model under the cpu preset)")
     p.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoints")
     p.add_argument("--device", default=None, help="override the preset's device (auto, cpu, cuda)")
+    p.add_argument("--lengths", default=None,
+                   help="window lengths T to train, comma-separated (default: the preset's, 1,3,5,7 for the ablation)")
     p.add_argument("--epochs-scale", type=float, default=1.0, help="multiply every epoch count (>= 1 epoch)")
 
 
@@ -30,6 +32,12 @@ def run_train(args: argparse.Namespace) -> int:
     preset = get_preset(args.preset)
     if args.device:
         preset = replace(preset, device=args.device)
+    if args.lengths:
+        try:
+            lengths = tuple(int(t) for t in args.lengths.split(","))
+        except ValueError:
+            raise ValueError(f"--lengths must be comma-separated integers like 1,5; got {args.lengths!r}") from None
+        preset = replace(preset, lengths=lengths)
     if args.epochs_scale != 1.0:
         sc = lambda n: max(1, round(n * args.epochs_scale))  # noqa: E731
         preset = replace(preset, policy_epochs=sc(preset.policy_epochs), cnn_epochs=sc(preset.cnn_epochs),
