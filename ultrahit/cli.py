@@ -98,7 +98,13 @@ def _run_subject(args: argparse.Namespace) -> int:
     return 0
 
 
-@command("population", "list the variation parameters, their distributions and the splits")(_add_population)
+def _build_population(p: argparse.ArgumentParser) -> None:
+    _add_population(p)
+    p.add_argument("--census", action="store_true",
+                   help="also draw every subject: rejected fraction and the variation table (~1 min)")
+
+
+@command("population", "list the variation parameters, their distributions and the splits")(_build_population)
 def _run_population(args: argparse.Namespace) -> int:
     pop = _population(args)
     print(f"population seed {pop.seed}, {pop.size} subjects")
@@ -111,6 +117,9 @@ def _run_population(args: argparse.Namespace) -> int:
     print(f"\n{'parameter':26s} {'unit':5s} {'range':>12s}  distribution")
     for s in PARAM_SPECS:
         print(f"{s.name:26s} {s.unit:5s} {f'[{s.lo:g}, {s.hi:g}]':>12s}  {s.describe()}")
+    if args.census:
+        from .anatomy.census import format_census, take_census
+        print("\n" + format_census(take_census(pop)))
     return 0
 
 

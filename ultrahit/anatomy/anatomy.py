@@ -33,6 +33,7 @@ class Anatomy:
         self._ijv_z = ijv.centerline[:, 2]
         self._ijv_aw, self._ijv_ah = self.tree.ijv_semi_axes
         self._ijv_wall = ijv.wall
+        self._ijv_eh = self.tree.ijv_height_dir
 
     # --- skin ----------------------------------------------------------------------------
     def skin_signed_distance(self, pts: np.ndarray) -> np.ndarray:
@@ -65,12 +66,12 @@ class Anatomy:
         x = pts[:, 0]
         dy = pts[:, 1] - np.interp(x, self._ijv_x, self._ijv_y)
         dz = pts[:, 2] - np.interp(x, self._ijv_x, self._ijv_z)
-        # Local axes: height along the radial direction from the neck axis (toward the skin,
-        # roughly the probe axis), width tangential around the neck.
-        c = np.array([0.0, self._ijv_y[0], self._ijv_z[0] - float(self.neck.axis_z(self._ijv_x[0]))])
-        er = c / np.linalg.norm(c)
-        eh = (er[1], er[2])
-        ew = (er[2], -er[1])
+        # Local axes: height along the radial direction from the neck axis through the vein's
+        # centre (toward the skin, roughly the probe axis), width around the neck.
+        ehy = np.interp(x, self._ijv_x, self._ijv_eh[:, 0])
+        ehz = np.interp(x, self._ijv_x, self._ijv_eh[:, 1])
+        eh = (ehy, ehz)
+        ew = (ehz, -ehy)
         aw = self._ijv_aw * (1 + 0.35 * compression)
         ah = max(self._ijv_ah * (1 - compression), 0.05 * MM)
         u = (dy * ew[0] + dz * ew[1]) / aw

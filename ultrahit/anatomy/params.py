@@ -80,15 +80,16 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("skin_thickness_mm", "mm", 1.0, 3.0, 1.8, 0.3, "skin (dermis) thickness"),
     ParamSpec("fat_thickness_mm", "mm", 1.5, 15.0, {"F": 5.5, "M": 4.5}, 2.0,
               "subcutaneous fat thickness"),
-    ParamSpec("muscle_thickness_mm", "mm", 4.0, 16.0, {"F": 8.0, "M": 10.0}, {"F": 1.8, "M": 2.0},
-              "sternocleidomastoid thickness over the carotid sheath"),
+    ParamSpec("muscle_thickness_mm", "mm", 1.0, 16.0, {"F": 6.0, "M": 7.0}, {"F": 1.5, "M": 1.5},
+              "sternocleidomastoid thickness over the carotid sheath (the sheath lies deep to it)",
+              "normal, mean F 6 / M 7, sd 1.5, truncated by the room above the carotid sheath"),
     ParamSpec("cca_depth_mm", "mm", 12.0, 32.0, 20.0, 3.0,
               "depth of the CCA centreline below the skin at the clavicle level"),
     ParamSpec("cca_lateral_offset_mm", "mm", 15.0, 40.0, 27.0, 4.0,
               "distance of the CCA centreline from the midline (patient y) at the clavicle level"),
-    ParamSpec("cca_course_lateral_deg", "deg", -15.0, 15.0, 0.0, 4.0,
+    ParamSpec("cca_course_lateral_deg", "deg", -15.0, 15.0, 2.0, 3.5,
               "CCA course angle in the coronal plane (+ = drifts laterally going cranially)"),
-    ParamSpec("cca_course_depth_deg", "deg", -15.0, 15.0, 0.0, 4.0,
+    ParamSpec("cca_course_depth_deg", "deg", -10.0, 10.0, 0.0, 2.5,
               "CCA course angle in the sagittal plane (+ = runs deeper going cranially)"),
     ParamSpec("bif_height_mm", "mm", -20.0, 60.0, 16.0, 12.0,
               "bifurcation height above the upper border of the thyroid cartilage "
@@ -113,10 +114,15 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("ica_diameter_mm", "mm", 2.5, 8.0, {"F": 4.66, "M": 5.11}, {"F": 0.78, "M": 0.87},
               "distal ICA lumen diameter (Krejza 2006)"),
     ParamSpec("eca_diameter_mm", "mm", 2.0, 7.0, 4.0, 0.7, "ECA lumen diameter"),
-    ParamSpec("ijv_lateral_mm", "mm", 3.0, 20.0, 9.0, 2.5,
-              "IJV centre offset from the CCA centre, laterally (+y)"),
-    ParamSpec("ijv_anterior_mm", "mm", -4.0, 12.0, 4.0, 2.0,
-              "IJV centre offset from the CCA centre, anteriorly (+z, toward the skin)"),
+    ParamSpec("ijv_lateral_mm", "mm", 3.0, 25.0, 11.5, 1.5,
+              "IJV centre offset from the CCA centre (above the bifurcation: the ICA's course) "
+              "around the neck, laterally, in the local carotid frame",
+              "set by the wall-to-wall gap between IJV and carotid bulb: normal(1.0, 0.7) mm "
+              "clipped to [0.2, 4]"),
+    ParamSpec("ijv_anterior_mm", "mm", -8.0, 8.0, 0.0, 1.5,
+              "IJV centre offset from the CCA centre toward the skin (local radial direction); "
+              "the vein lies lateral, often slightly superficial, in the carotid sheath",
+              "set so the IJV's wall lies normal(1.0, 0.5) mm (clipped [0.5, 3]) deep to the SCM"),
     ParamSpec("ijv_diameter_mm", "mm", 5.0, 20.0, 11.0, 2.5,
               "IJV circle-equivalent lumen diameter at rest"),
     ParamSpec("ijv_aspect", "1", 1.0, 2.5, 1.5, 0.25, "IJV cross-section width / height at rest"),
@@ -138,7 +144,7 @@ class SubjectParams:
     neck_curvature_per_m: float = 2.0
     skin_thickness_mm: float = 1.8
     fat_thickness_mm: float = 5.0
-    muscle_thickness_mm: float = 9.0
+    muscle_thickness_mm: float = 5.91
     cca_depth_mm: float = 20.0
     cca_lateral_offset_mm: float = 27.0
     cca_course_lateral_deg: float = 0.0
@@ -153,15 +159,16 @@ class SubjectParams:
     bulb_diameter_mm: float = 7.6
     ica_diameter_mm: float = 4.885
     eca_diameter_mm: float = 4.0
-    ijv_lateral_mm: float = 9.0
-    ijv_anterior_mm: float = 4.0
+    ijv_lateral_mm: float = 12.556
+    ijv_anterior_mm: float = 0.0
     ijv_diameter_mm: float = 11.0
     ijv_aspect: float = 1.5
     ijv_collapse_force_n: float = 4.0
     thyroid_scale: float = 1.0
 
-    def validate(self) -> "SubjectParams":
-        """Raise ``ValueError`` naming the first offending parameter and its allowed range."""
+    def validate(self, anatomy: bool = True) -> "SubjectParams":
+        """Raise ``ValueError`` naming the first offending parameter and its allowed range, or
+        (``anatomy=True``) the first collision of the anatomy it builds (``validity``)."""
         _check_choice("sex", self.sex, SEXES)
         _check_choice("ica_takeoff_variant", self.ica_takeoff_variant, TAKEOFF_VARIANTS)
         _check_choice("ica_tortuosity", self.ica_tortuosity, TORTUOSITY_TYPES)
@@ -179,6 +186,9 @@ class SubjectParams:
                              f"ica_takeoff_variant '{self.ica_takeoff_variant}': allowed "
                              f"[{lo}, {hi}] deg for that variant")
         _check_cross_constraints(self)
+        if anatomy:
+            from .validity import check_anatomy  # noqa: PLC0415 (validity builds on this module)
+            check_anatomy(self)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -222,18 +232,8 @@ def _check_cross_constraints(p: SubjectParams) -> None:
     if p.bulb_diameter_mm < max(p.cca_diameter_mm, p.ica_diameter_mm):
         raise ValueError(f"bulb_diameter_mm = {p.bulb_diameter_mm} must be at least the CCA and "
                          f"ICA diameters ({max(p.cca_diameter_mm, p.ica_diameter_mm):.2f} mm)")
-    # The IJV must not overlap the CCA wall: centre distance beyond both radii plus walls.
-    a_w, a_h = ijv_semi_axes_mm(p.ijv_diameter_mm, p.ijv_aspect)
-    sep = math.hypot(p.ijv_lateral_mm, p.ijv_anterior_mm)
-    need = 0.5 * p.cca_diameter_mm + 1.0 + min(a_w, a_h) + 0.5
-    if sep < need:
-        raise ValueError(f"IJV overlaps the CCA: offset (ijv_lateral_mm, ijv_anterior_mm) has "
-                         f"length {sep:.1f} mm, it must be at least {need:.1f} mm")
-    ijv_depth = p.cca_depth_mm - p.ijv_anterior_mm
-    if ijv_depth - a_h < p.skin_thickness_mm + p.fat_thickness_mm * 0.5:
-        raise ValueError(f"IJV reaches the skin: ijv_anterior_mm = {p.ijv_anterior_mm} is too large "
-                         f"for cca_depth_mm = {p.cca_depth_mm} and an IJV half-height of "
-                         f"{a_h:.1f} mm")
+    # Collisions in 3-D (arteries against skin, air, bone, the jugular lumen; the sheath
+    # against the sternocleidomastoid) are checked on the geometry (validity.check_anatomy).
 
 
 def ijv_semi_axes_mm(diameter_mm: float, aspect: float) -> tuple[float, float]:
@@ -242,18 +242,122 @@ def ijv_semi_axes_mm(diameter_mm: float, aspect: float) -> tuple[float, float]:
     return r * math.sqrt(aspect), r / math.sqrt(aspect)
 
 
+IJV_GAP_MM = (1.0, 0.7, 0.2, 4.0)  # wall-to-wall gap IJV - carotid bulb: mean, sd, lo, hi
+IJV_TOP_GAP_MM = (1.0, 0.5, 0.5, 3.0)  # IJV wall top below the SCM's deep border: mean, sd, lo, hi
+# The CCA lies deeper in the sheath than the (taller) IJV: its wall's top at least this far
+# below the SCM, so that the vein's centre comes out level with or superficial to the CCA's.
+CCA_BELOW_SCM_MM = 3.5
+CCA_WALL_MM = 0.9  # kept equal to geometry's CCA wall (geometry imports this module)
+IJV_WALL_MM = 0.4
+
+
+def ijv_lateral_for_gap(p: "SubjectParams", gap_mm: float) -> float:
+    """Lateral IJV offset (mm, local carotid frame) that leaves ``gap_mm`` between the vein's
+    wall and the carotid bulb's wall at the subject's ``ijv_anterior_mm``.
+
+    The vein's height axis points away from the neck axis through its own centre, so the
+    section is turned by the angle the offset subtends at the neck axis.
+    """
+    r0 = p.neck_radius_mm - p.cca_depth_mm
+    a_w, a_h = ijv_semi_axes_mm(p.ijv_diameter_mm, p.ijv_aspect)
+    a_w, a_h = a_w + IJV_WALL_MM, a_h + IJV_WALL_MM
+    need = 0.5 * p.bulb_diameter_mm + CCA_WALL_MM + gap_mm
+    th = np.linspace(0.0, 2.0 * math.pi, 181)
+
+    def clearance(lat: float) -> float:
+        phi = math.atan2(lat, r0 + p.ijv_anterior_mm)
+        u, v = a_w * np.cos(th), a_h * np.sin(th)  # (around, radial) in the vein's own frame
+        t = lat + u * math.cos(phi) + v * math.sin(phi)
+        r = p.ijv_anterior_mm - u * math.sin(phi) + v * math.cos(phi)
+        return float(np.hypot(t, r).min()) - need
+
+    lo, hi = 0.0, 40.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if clearance(mid) < 0 else (lo, mid)
+    return round(hi + 5e-5, 4)
+
+
+def _fit_sheath(p: "SubjectParams", gap_mm: float, top_gap_mm: float) -> "SubjectParams":
+    """Valid by construction: thin the SCM to the room above the CCA (``CCA_BELOW_SCM_MM``
+    of sheath between them), then place the IJV in
+    the carotid sheath ``top_gap_mm`` deep to the SCM's deep border (at the sheath's shallowest
+    point below the bifurcation) and ``gap_mm`` beside the carotid bulb (wall to wall)."""
+    from .geometry import CarotidTree, X_RANGE  # noqa: PLC0415 (geometry imports this module)
+    from .validity import GeometryChecker  # noqa: PLC0415
+
+    tree = CarotidTree(p)
+    chk = GeometryChecker(tree)
+    x, top_cca, _ = chk.sheath_tops()
+    room = (float(top_cca.min()) - chk.layout.fat) * 1e3 - CCA_BELOW_SCM_MM
+    p.muscle_thickness_mm = round(min(p.muscle_thickness_mm, math.floor(room * 1e4) / 1e4), 4)
+    border = p.skin_thickness_mm + p.fat_thickness_mm + p.muscle_thickness_mm
+    xs = np.arange(X_RANGE[0], tree.bifurcation[0], 0.5e-3)
+    ref = tree.sheath_line(xs)
+    rho = np.hypot(ref[:, 1], ref[:, 2]) * 1e3  # sheath artery's distance from the neck axis
+    _, a_h = ijv_semi_axes_mm(p.ijv_diameter_mm, p.ijv_aspect)
+    ant = 0.0
+    for _ in range(4):  # the lateral offset and the depth of the vein's top depend on each other
+        p.ijv_anterior_mm = round(ant, 4)
+        lat = ijv_lateral_for_gap(p, gap_mm)
+        top = p.neck_radius_mm - np.hypot(rho + ant, lat) - a_h - IJV_WALL_MM
+        ant = ant + float(top.min()) - (border + top_gap_mm)
+    p.ijv_anterior_mm = round(ant, 4)
+    p.ijv_lateral_mm = ijv_lateral_for_gap(p, gap_mm)
+    return p
+
+
 def standard_params(sex: str = "X") -> SubjectParams:
-    """The population-mean subject for ``sex`` (pooled statistics for 'X')."""
+    """The population-mean subject for ``sex`` (pooled statistics for 'X'), with the IJV at
+    the mean gap beside the carotid and the SCM thinned where the sheath needs the room."""
     _check_choice("sex", sex, SEXES)
     vals = {s.name: round(s.mean_for(sex), 4) for s in PARAM_SPECS}
     vals["ica_tortuosity_dir_deg"] = 0.0
-    return SubjectParams(sex=sex, **vals).validate()
+    return _fit_sheath(SubjectParams(sex=sex, **vals), IJV_GAP_MM[0], IJV_TOP_GAP_MM[0]).validate()
+
+
+@dataclass
+class SamplingStats:
+    """What the population sampler threw away to get one valid subject."""
+
+    draws: int = 0  # complete subjects drawn (the returned one included)
+    tortuosity_redraws: int = 0  # kinks/coils re-aimed because they left the carotid space
+    reasons: list[str] = field(default_factory=list)  # why each rejected draw was rejected
+
+    @property
+    def rejected(self) -> int:
+        return self.draws - 1
 
 
 def sample_params(rng: np.random.Generator, sex: str) -> SubjectParams:
-    """Draw one subject from the population distributions, rejecting inconsistent draws."""
+    """Draw one valid subject from the population distributions (see ``sample_params_counted``)."""
+    return sample_params_counted(rng, sex)[0]
+
+
+def _draw_tortuosity(rng: np.random.Generator, vals: dict[str, Any], tort: str) -> None:
+    amp = {"none": (1.5, 1.0), "kink": (7.0, 2.0), "coil": (5.0, 1.5)}[tort]
+    vals["ica_tortuosity_amp_mm"] = round(float(np.clip(rng.normal(*amp), 0.0, 14.0)), 4)
+    spec = SPEC_BY_NAME["ica_tortuosity_pos_mm"]
+    vals["ica_tortuosity_pos_mm"] = round(float(np.clip(rng.normal(spec.mean, spec.std), spec.lo + 1e-4, spec.hi - 1e-4)), 4)
+    vals["ica_tortuosity_dir_deg"] = round(float(rng.uniform(-180.0, 180.0)), 4)
+
+
+def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectParams, SamplingStats]:
+    """Draw one subject, rejecting and redrawing impossible anatomy; returns the subject and
+    the sampling statistics.
+
+    Valid by construction: the IJV is placed at a drawn wall-to-wall gap beside the carotid
+    and the SCM over the sheath is thinned to the room above it. Valid by rejection: a draw
+    whose arteries meet skin, air, bone or the jugular lumen over the scanned length
+    (``validity``) is redrawn whole; a kink or coil that leaves the carotid space is first
+    re-aimed (position, size, direction; up to 10 times) so tortuosity keeps its prevalence.
+    """
+    from .validity import find_collisions  # noqa: PLC0415 (validity builds on this module)
+
     _check_choice("sex", sex, ("F", "M"))
+    stats = SamplingStats()
     for _ in range(200):
+        stats.draws += 1
         vals: dict[str, Any] = {}
         for s in PARAM_SPECS:
             margin = 1e-6 * (s.hi - s.lo)
@@ -271,15 +375,32 @@ def sample_params(rng: np.random.Generator, sex: str) -> SubjectParams:
         u = rng.random()
         tort = "none" if u < TORTUOSITY_PREVALENCE["none"] else (
             "kink" if u < TORTUOSITY_PREVALENCE["none"] + TORTUOSITY_PREVALENCE["kink"] else "coil")
-        amp = {"none": (1.5, 1.0), "kink": (7.0, 2.0), "coil": (5.0, 1.5)}[tort]
-        vals["ica_tortuosity_amp_mm"] = float(np.clip(rng.normal(*amp), 0.0, 14.0))
-        vals["ica_tortuosity_dir_deg"] = float(rng.uniform(-180.0, 180.0))
         vals["bulb_diameter_mm"] = max(vals["bulb_diameter_mm"],
                                        vals["cca_diameter_mm"] + 0.3, vals["ica_diameter_mm"] + 0.3)
+        gap = float(np.clip(rng.normal(IJV_GAP_MM[0], IJV_GAP_MM[1]), IJV_GAP_MM[2], IJV_GAP_MM[3]))
+        top_gap = float(np.clip(rng.normal(IJV_TOP_GAP_MM[0], IJV_TOP_GAP_MM[1]), IJV_TOP_GAP_MM[2], IJV_TOP_GAP_MM[3]))
         vals = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vals.items()}
+        _draw_tortuosity(rng, vals, tort)
         p = SubjectParams(sex=sex, ica_takeoff_variant=variant, ica_tortuosity=tort, **vals)
         try:
-            return p.validate()
-        except ValueError:
+            p.validate(anatomy=False)
+            _fit_sheath(p, gap, top_gap)
+            p.validate(anatomy=False)
+        except ValueError as e:
+            stats.reasons.append(f"parameters: {str(e).split(' ')[0]}")
             continue
-    raise RuntimeError("could not draw a consistent subject in 200 tries; check PARAM_SPECS")
+        cols = find_collisions(p)
+        tries = 0
+        while cols and tort != "none" and tries < 10 and all(c.structure == "ICA" for c in cols):
+            tries += 1
+            stats.tortuosity_redraws += 1
+            d = p.to_dict()
+            _draw_tortuosity(rng, d, tort)
+            p = SubjectParams(**d)
+            cols = find_collisions(p)
+        if cols:
+            stats.reasons.append(f"{cols[0].structure} into {cols[0].tissue}")
+            continue
+        return p.validate(anatomy=False), stats  # collisions: just checked
+    raise RuntimeError("could not draw a valid subject in 200 tries; check PARAM_SPECS and the "
+                       f"clearances in ultrahit.anatomy.validity (last reasons: {stats.reasons[-5:]})")

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .anatomy import Anatomy
-from .params import SubjectParams, sample_params, standard_params
+from .params import SamplingStats, SubjectParams, sample_params_counted, standard_params
 
 SCHEMA = "ultrahit.subject/1"
 SPLITS = ("train", "val", "test")
@@ -36,12 +36,20 @@ class Subject:
 
     @classmethod
     def sample(cls, seed: int, sex: str | None = None, subject_id: str | None = None) -> "Subject":
-        """Draw a subject from the population distributions; sex is drawn 50/50 if not given."""
+        """Draw a valid subject from the population distributions; sex is drawn 50/50 if not
+        given. Impossible anatomy is redrawn (see ``params.sample_params_counted``)."""
+        return cls.sample_with_stats(seed, sex, subject_id)[0]
+
+    @classmethod
+    def sample_with_stats(cls, seed: int, sex: str | None = None,
+                          subject_id: str | None = None) -> "tuple[Subject, SamplingStats]":
+        """``sample`` plus what the sampler rejected on the way (draws, reasons)."""
         if not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         rng = np.random.default_rng(int(seed))
         s = sex if sex is not None else ("F" if rng.random() < 0.5 else "M")
-        return cls(subject_id or f"seed-{seed}", sample_params(rng, s), int(seed))
+        params, stats = sample_params_counted(rng, s)
+        return cls(subject_id or f"seed-{seed}", params, int(seed)), stats
 
     # --- persistence ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

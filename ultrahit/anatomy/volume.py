@@ -7,13 +7,13 @@ is *not* in the grid: it deforms with probe force, so ``Anatomy`` adds it analyt
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import MM, X_RANGE, CarotidTree
+from .layout import NeckLayout
 from .tissues import Tissue
 
 VESSEL_LABEL = {"CCA": Tissue.CCA, "ICA": Tissue.ICA, "ECA": Tissue.ECA}
@@ -56,64 +56,27 @@ def build_label_grid(tree: CarotidTree, spacing: float = 0.3 * MM) -> LabelGrid:
     """Voxelise skin, fat, muscles, thyroid, trachea, vertebrae and the carotid tree."""
     if not 0.05 * MM <= spacing <= 2.0 * MM:
         raise ValueError(f"grid spacing {spacing} m out of range [5e-5, 2e-3] m")
-    p = tree.p
     lo, hi = grid_bounds(tree)
     n = np.ceil((hi - lo) / spacing).astype(int) + 1
     xs = lo[0] + spacing * np.arange(n[0], dtype=np.float32)
     ys = lo[1] + spacing * np.arange(n[1], dtype=np.float32)
-    zs = lo[2] + spacing * np.arange(n[2], dtype=np.float32)
     labels = np.empty(tuple(n), dtype=np.uint8)
-    neck = tree.neck
-    R = neck.radius
-    skin = p.skin_thickness_mm * MM
-    fat = skin + p.fat_thickness_mm * MM
-    musc = fat + p.muscle_thickness_mm * MM
-    cca0 = tree.cca_start
-    theta_cca = math.atan2(cca0[1], cca0[2])
+    layout = NeckLayout(tree)
     # The bent neck is the straight neck shifted in z slice by slice, so the x-independent
     # layers are computed once on a taller template and each slice takes a window of it.
-    zc = neck.axis_z(xs.astype(np.float64))
+    zc = tree.neck.axis_z(xs.astype(np.float64))
     shift = np.rint(zc / spacing).astype(int)
     pad_lo, pad_hi = max(0, shift.max()), max(0, -shift.min())
     zt = lo[2] + spacing * np.arange(-pad_lo, n[2] + pad_hi, dtype=np.float64)
     Y, DZ = np.meshgrid(ys.astype(np.float64), zt, indexing="ij")
-    rho = np.hypot(Y, DZ)
-    depth = R - rho
-    theta = np.arctan2(Y, DZ).astype(np.float32)
-    base = np.full(Y.shape, Tissue.SOFT, dtype=np.uint8)
-    band = (depth >= fat) & (depth < musc)
-    strap = (depth >= fat) & (depth < fat + 3 * MM) & (theta > -0.3)
-    base[depth < fat] = Tissue.FAT
-    base[depth < skin] = Tissue.SKIN
-    base[depth < 0] = Tissue.OUTSIDE
-    # Trachea (air in a cartilage ring) on the midline.
-    rt = np.hypot(Y, DZ - (R - fat - 13 * MM))
-    base[rt < 11.5 * MM] = Tissue.SOFT
-    base[rt < 9.5 * MM] = Tissue.AIR
-    # Vertebral body posterior to the carotid sheath: a bright surface with a shadow below.
-    base[np.hypot(Y, DZ - (cca0[2] - 24 * MM)) < 14 * MM] = Tissue.BONE
-    th_w = math.radians(24)
-    s_thy = p.thyroid_scale
-    ty, tz, tx = cca0[1] - 13 * MM, cca0[2] + 1 * MM, 0.030
-    thy_yz = ((Y - ty) / (8 * MM * s_thy)) ** 2 + ((DZ - tz) / (11 * MM * s_thy)) ** 2
-    tp_yz = ((Y - cca0[1] - 2 * MM) / (9 * MM)) ** 2 + ((DZ - (cca0[2] - 13 * MM)) / (3 * MM)) ** 2
-    outside_ring = rt >= 11.5 * MM
+    depth = layout.R - np.hypot(Y, DZ)
+    theta = np.arctan2(Y, DZ)
+    ring_r = layout.trachea_r(Y, DZ)
+    base = layout.base_labels(Y, DZ)
     for i, x in enumerate(xs):
         w = slice(pad_lo - shift[i], pad_lo - shift[i] + n[2])
-        sl = base[:, w].copy()
-        # Sternocleidomastoid: a band over the carotid sheath that slants laterally cranially,
-        # and thin strap muscles anteromedially over the thyroid and trachea.
-        th_scm = theta_cca + math.radians(5.0 + 25.0 * (x - X_RANGE[0]) / 0.12)
-        th = theta[:, w]
-        sl[band[:, w] & (np.abs(th - th_scm) < th_w)] = Tissue.MUSCLE
-        sl[strap[:, w] & (th < th_scm - th_w) & (sl != Tissue.AIR)] = Tissue.MUSCLE
-        ex = ((x - tx) / (22 * MM * s_thy)) ** 2
-        if ex < 1.0:  # thyroid lobe: medial to the CCA, in the lower neck
-            sl[(thy_yz[:, w] < 1.0 - ex) & outside_ring[:, w]] = Tissue.THYROID
-        level = (((x - 0.005) % 0.016) - 0.008) / (5 * MM)
-        if level * level < 1.0:  # transverse processes, one per vertebral level
-            sl[tp_yz[:, w] < 1.0 - level * level] = Tissue.BONE
-        labels[i] = sl
+        labels[i] = layout.slice_labels(float(x), Y[:, w], DZ[:, w], base[:, w], theta=theta[:, w],
+                                        depth=depth[:, w], ring_r=ring_r[:, w])
     _stamp_arteries(tree, labels, lo, spacing)
     return LabelGrid(lo.astype(np.float64), float(spacing), labels)
 
