@@ -84,9 +84,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "sternocleidomastoid thickness over the carotid sheath (the sheath lies deep to it)",
               "normal, mean F 6 / M 7, sd 1.5, truncated by the room above the carotid sheath"),
     ParamSpec("cca_depth_mm", "mm", 12.0, 32.0, 20.0, 3.0,
-              "depth of the CCA centreline below the skin at the clavicle level"),
+              "depth of the CCA centreline below the skin at the clavicle level",
+              "normal, mean 20, sd 3, truncated below by skin + fat + SCM + sheath + bulb radius"),
     ParamSpec("cca_lateral_offset_mm", "mm", 15.0, 40.0, 27.0, 4.0,
-              "distance of the CCA centreline from the midline (patient y) at the clavicle level"),
+              "distance of the CCA centreline from the midline (patient y) at the clavicle level",
+              "normal, mean 27, sd 4, truncated above at 60 deg round the neck from the midline"),
     ParamSpec("cca_course_lateral_deg", "deg", -15.0, 15.0, 2.0, 3.5,
               "CCA course angle in the coronal plane (+ = drifts laterally going cranially)"),
     ParamSpec("cca_course_depth_deg", "deg", -10.0, 10.0, 0.0, 2.5,
@@ -144,10 +146,10 @@ class SubjectParams:
     neck_curvature_per_m: float = 2.0
     skin_thickness_mm: float = 1.8
     fat_thickness_mm: float = 5.0
-    muscle_thickness_mm: float = 5.91
+    muscle_thickness_mm: float = 5.0
     cca_depth_mm: float = 20.0
     cca_lateral_offset_mm: float = 27.0
-    cca_course_lateral_deg: float = 0.0
+    cca_course_lateral_deg: float = 2.0
     cca_course_depth_deg: float = 0.0
     bif_height_mm: float = 16.0
     bif_angle_deg: float = 50.0
@@ -159,8 +161,8 @@ class SubjectParams:
     bulb_diameter_mm: float = 7.6
     ica_diameter_mm: float = 4.885
     eca_diameter_mm: float = 4.0
-    ijv_lateral_mm: float = 12.556
-    ijv_anterior_mm: float = 0.0
+    ijv_lateral_mm: float = 12.8226
+    ijv_anterior_mm: float = 0.2314
     ijv_diameter_mm: float = 11.0
     ijv_aspect: float = 1.5
     ijv_collapse_force_n: float = 4.0
@@ -304,6 +306,15 @@ def _fit_sheath(p: "SubjectParams", gap_mm: float, top_gap_mm: float) -> "Subjec
         ant = ant + float(top.min()) - (border + top_gap_mm)
     p.ijv_anterior_mm = round(ant, 4)
     p.ijv_lateral_mm = ijv_lateral_for_gap(p, gap_mm)
+    # The gap above holds in the plane across the CCA; branches cross the vein's transverse
+    # sections obliquely (wider sections), so move the vein out until the arteries' scanned
+    # walls clear its lumen in 3-D too.
+    for _ in range(6):
+        tree.vessels["IJV"] = tree._ijv()
+        deficit = GeometryChecker(tree).ijv_deficit_mm(gap_mm)
+        if deficit <= 0.0:
+            break
+        p.ijv_lateral_mm = round(p.ijv_lateral_mm + deficit + 0.05, 4)
     return p
 
 
@@ -321,7 +332,7 @@ class SamplingStats:
     """What the population sampler threw away to get one valid subject."""
 
     draws: int = 0  # complete subjects drawn (the returned one included)
-    tortuosity_redraws: int = 0  # kinks/coils re-aimed because they left the carotid space
+    tortuosity_redraws: int = 0  # ICA kinks/coils/curves re-aimed because they left the carotid space
     reasons: list[str] = field(default_factory=list)  # why each rejected draw was rejected
 
     @property
@@ -342,6 +353,38 @@ def _draw_tortuosity(rng: np.random.Generator, vals: dict[str, Any], tort: str) 
     vals["ica_tortuosity_dir_deg"] = round(float(rng.uniform(-180.0, 180.0)), 4)
 
 
+def _redraw(rng: np.random.Generator, vals: dict[str, Any], name: str, sex: str, lo: float, hi: float) -> None:
+    """Redraw one parameter from its normal until it falls in ``[lo, hi]`` (a truncated
+    normal; after 50 tries the nearest bound)."""
+    s = SPEC_BY_NAME[name]
+    v = vals[name]
+    for _ in range(50):
+        if lo <= v <= hi:
+            break
+        v = float(rng.normal(s.mean_for(sex), s.std_for(sex)))
+    vals[name] = float(np.clip(v, lo, hi))
+
+
+def _truncate_to_neck(rng: np.random.Generator, vals: dict[str, Any], sex: str) -> None:
+    """Valid by construction: the CCA lies deep to skin, fat and a minimal SCM plus the
+    sheath above it (cca_depth_mm), and no further round the neck than the anterolateral
+    position the scan assumes (cca_lateral_offset_mm): both are drawn from their normals
+    truncated to what this subject's neck allows, instead of rejecting the whole subject."""
+    need = (vals["skin_thickness_mm"] + vals["fat_thickness_mm"] + SPEC_BY_NAME["muscle_thickness_mm"].lo
+            + CCA_BELOW_SCM_MM + 0.5 * vals["bulb_diameter_mm"] + CCA_WALL_MM + 1.5)
+    # A CCA that rises toward the skin cranially needs the room at the bifurcation.
+    run = THYROID_CARTILAGE_X_MM + vals["bif_height_mm"] + 10.0
+    need += max(0.0, -math.tan(math.radians(vals["cca_course_depth_deg"])) * run)
+    spec = SPEC_BY_NAME["cca_depth_mm"]
+    if need < spec.hi:
+        _redraw(rng, vals, "cca_depth_mm", sex, max(need, spec.lo), spec.hi)
+    r0 = vals["neck_radius_mm"] - vals["cca_depth_mm"]
+    spec = SPEC_BY_NAME["cca_lateral_offset_mm"]
+    top = min(r0 - 2.0, r0 * math.sin(math.radians(60.0))) - 0.05
+    if top > spec.lo:
+        _redraw(rng, vals, "cca_lateral_offset_mm", sex, spec.lo, min(top, spec.hi))
+
+
 def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectParams, SamplingStats]:
     """Draw one subject, rejecting and redrawing impossible anatomy; returns the subject and
     the sampling statistics.
@@ -349,8 +392,9 @@ def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectPa
     Valid by construction: the IJV is placed at a drawn wall-to-wall gap beside the carotid
     and the SCM over the sheath is thinned to the room above it. Valid by rejection: a draw
     whose arteries meet skin, air, bone or the jugular lumen over the scanned length
-    (``validity``) is redrawn whole; a kink or coil that leaves the carotid space is first
-    re-aimed (position, size, direction; up to 10 times) so tortuosity keeps its prevalence.
+    (``validity``) is redrawn whole; an ICA whose kink, coil or mild curve leaves the carotid
+    space is first re-aimed (position, size, direction; up to 10 times), so that tortuosity
+    keeps its prevalence.
     """
     from .validity import find_collisions  # noqa: PLC0415 (validity builds on this module)
 
@@ -377,6 +421,7 @@ def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectPa
             "kink" if u < TORTUOSITY_PREVALENCE["none"] + TORTUOSITY_PREVALENCE["kink"] else "coil")
         vals["bulb_diameter_mm"] = max(vals["bulb_diameter_mm"],
                                        vals["cca_diameter_mm"] + 0.3, vals["ica_diameter_mm"] + 0.3)
+        _truncate_to_neck(rng, vals, sex)
         gap = float(np.clip(rng.normal(IJV_GAP_MM[0], IJV_GAP_MM[1]), IJV_GAP_MM[2], IJV_GAP_MM[3]))
         top_gap = float(np.clip(rng.normal(IJV_TOP_GAP_MM[0], IJV_TOP_GAP_MM[1]), IJV_TOP_GAP_MM[2], IJV_TOP_GAP_MM[3]))
         vals = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vals.items()}
@@ -391,7 +436,7 @@ def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectPa
             continue
         cols = find_collisions(p)
         tries = 0
-        while cols and tort != "none" and tries < 10 and all(c.structure == "ICA" for c in cols):
+        while cols and tries < 10 and all(c.structure == "ICA" for c in cols):
             tries += 1
             stats.tortuosity_redraws += 1
             d = p.to_dict()

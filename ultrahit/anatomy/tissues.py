@@ -53,7 +53,10 @@ TISSUE_PROPS: dict[Tissue, TissueProps] = {
     Tissue.FAT: TissueProps("fat", 0.45, 1.38, 0.6, (250, 240, 120)),
     Tissue.MUSCLE: TissueProps("muscle", 0.75, 1.70, 1.3, (200, 70, 70)),
     Tissue.SOFT: TissueProps("soft tissue", 1.0, 1.63, 0.8, (150, 110, 90)),
-    Tissue.THYROID: TissueProps("thyroid", 1.35, 1.65, 0.9, (120, 190, 120)),
+    # Thyroid: homogeneous and clearly brighter than the strap muscles and the SCM (brief §7):
+    # 2.4 is +7.6 dB over soft tissue and +10 dB over muscle in mean scatter amplitude
+    # (was 1.35, +2.6 dB: nearly invisible). scripts/measure_thyroid_echo.py measures it.
+    Tissue.THYROID: TissueProps("thyroid", 2.4, 1.65, 0.9, (120, 190, 120)),
     Tissue.BONE: TissueProps("bone", 2.5, 7.80, 15.0, (235, 235, 235)),
     Tissue.AIR: TissueProps("air", 0.1, 0.0004, 40.0, (60, 60, 200)),
     Tissue.WALL: TissueProps("vessel wall", 2.2, 1.75, 1.0, (255, 255, 255)),

@@ -13,6 +13,7 @@ independently on the voxelised labels (``Anatomy.labels_at``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,9 +28,10 @@ SCANNED: dict[str, tuple[str, float]] = {"CCA": ("end", 40.0), "ICA": ("start", 
 
 #: Least distance (mm) between an artery's outer wall and each forbidden tissue: subcutaneous
 #: fat/fascia under the dermis, the trachea's cartilage and paratracheal tissue, the
-#: prevertebral fascia and longus colli over bone, the vein's own wall plus a sliver of sheath.
+#: prevertebral fascia and longus colli over bone, the vein's own wall plus a sliver of sheath;
+#: the arteries run in the carotid space, deep to (never through) the SCM and strap muscles.
 CLEARANCE_MM: dict[Tissue, float] = {Tissue.OUTSIDE: 2.0, Tissue.SKIN: 2.0, Tissue.AIR: 2.5,
-                                     Tissue.BONE: 1.0, Tissue.IJV: 0.5}
+                                     Tissue.BONE: 1.0, Tissue.IJV: 0.5, Tissue.MUSCLE: 0.3}
 RING_MM = (0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 2.5)  # ring distances outside the wall that are probed
 SHEATH_BELOW_SCM_MM = 0.3  # the sheath's top lies at least this far below the SCM's deep border
 IJV_CLEARANCE_MM = 0.3  # beyond the vein's wall: no bone, air, skin or outside
@@ -161,6 +163,21 @@ class GeometryChecker:
                                          tuple(float(c) * 1e3 for c in rings[j, i, k]), float(d_all[j]), need))
         return out
 
+    def ijv_deficit_mm(self, gap_mm: float) -> float:
+        """How much (mm, along the vein's width) the IJV lumen must move out for every scanned
+        artery wall to clear it by ``IJV clearance`` and the vein wall plus ``gap_mm``."""
+        grow = (self._ijv_wall + gap_mm * MM)
+        worst = 0.0
+        for name in SCANNED:
+            v = self.tree.vessels[name]
+            s0, s1 = scanned_range(v, self.tree.p)
+            rings, _ = artery_rings(v, 0.0, s0, s1, step=1.0 * MM)
+            q = self.ijv_q(self.straight(rings.reshape(-1, 3)), grow)
+            if np.isfinite(q).any() and q.min() < 1.0:
+                # Radial shortfall at the innermost ring point, in units of the grown width.
+                worst = max(worst, (1.0 - math.sqrt(max(q.min(), 0.0))) * (self._aw + grow) / MM)
+        return worst
+
     def ijv_collisions(self, step: float = 1.0 * MM) -> list[Collision]:
         """The vein stays inside the neck and off bone and air from the clavicle to
         ``IJV_CHECK_ABOVE_BIF_MM`` above the bifurcation (the region any scan images)."""
@@ -227,7 +244,8 @@ class GeometryChecker:
 
 
 TISSUE_NAMES = {Tissue.OUTSIDE: "the outside (air beyond the skin)", Tissue.SKIN: "the skin",
-                Tissue.AIR: "the tracheal air", Tissue.BONE: "bone", Tissue.IJV: "the IJV lumen"}
+                Tissue.AIR: "the tracheal air", Tissue.BONE: "bone", Tissue.IJV: "the IJV lumen",
+                Tissue.MUSCLE: "the SCM or strap muscles"}
 
 
 def find_collisions(p: SubjectParams) -> list[Collision]:

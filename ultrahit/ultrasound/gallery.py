@@ -23,7 +23,8 @@ from matplotlib.patches import Patch, Polygon  # noqa: E402
 from .probe import ProbeSpec  # noqa: E402
 from .renderer import Frame, UltrasoundRenderer  # noqa: E402
 
-__all__ = ["GalleryView", "GALLERY_VIEWS", "bifurcation_two_lumens_pose", "label_overlay", "render_gallery"]
+__all__ = ["GalleryView", "GALLERY_VIEWS", "bifurcation_two_lumens_pose", "label_overlay", "render_gallery",
+           "draw_section_sketch", "section_structures"]
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,112 @@ def _draw_view(ax_img: Any, ax_lab: Any, frame: Frame, title: str, probe: ProbeS
         ax.tick_params(labelsize=7)
 
 
+# Names of the structures in a textbook axial section, by tissue label. Muscle and bone are
+# split into their parts by connected components (see ``section_structures``).
+_SECTION_NAMES = {"AIR": "trachea", "THYROID": "thyroid lobe", "CCA": "CCA", "ICA": "ICA", "ECA": "ECA",
+                  "IJV": "IJV", "FAT": "subcut. fat"}
+
+
+def section_structures(labels: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> list[tuple[str, float, float]]:
+    """Named structures of an axial label slice ``labels[i, j]`` at patient ``(ys[i], zs[j])``
+    (m): ``(name, y, z)`` at each structure's centre. The largest muscle is the SCM, others
+    strap muscles; the bone nearest the midline is the vertebral body, others transverse
+    processes."""
+    from scipy import ndimage
+
+    from ultrahit.anatomy import Tissue
+
+    out: list[tuple[str, float, float]] = []
+    Y, Z = np.meshgrid(ys, zs, indexing="ij")
+    min_px = 12
+    for t in Tissue:
+        if t.name not in _SECTION_NAMES and t not in (Tissue.MUSCLE, Tissue.BONE):
+            continue
+        comp, n = ndimage.label(labels == t)
+        if n == 0:
+            continue
+        sizes = ndimage.sum(np.ones_like(comp), comp, index=np.arange(1, n + 1))
+        order = np.argsort(sizes)[::-1]
+        parts = []
+        for k in order:
+            if sizes[k] < min_px:
+                continue
+            m = comp == k + 1
+            # The anchor is the component's pixel nearest its centroid (inside curved shapes).
+            cy, cz = Y[m].mean(), Z[m].mean()
+            i = np.argmin((Y[m] - cy) ** 2 + (Z[m] - cz) ** 2)
+            parts.append((float(Y[m][i]), float(Z[m][i]), float(sizes[k])))
+        if not parts:
+            continue
+        if t == Tissue.MUSCLE:
+            # One band often holds the SCM and the strap muscles: name the SCM where the band
+            # is thickest toward the side (largest y), the straps at its medial end.
+            m = labels == t
+            ym, zm = Y[m], Z[m]
+            lateral = ym > np.percentile(ym, 55)
+            i = np.argmin((ym - np.median(ym[lateral])) ** 2 + (zm - np.median(zm[lateral])) ** 2 + 1e9 * ~lateral)
+            out.append(("SCM", float(ym[i]), float(zm[i])))
+            j = np.argmin(np.abs(ym))
+            if ym[j] < 0.6 * ym[i]:
+                out.append(("strap m.", float(ym[j]), float(zm[j])))
+        elif t == Tissue.BONE:
+            parts.sort(key=lambda p: abs(p[0]))
+            out.append(("vertebral body" if abs(parts[0][0]) < 0.01 else "transverse proc.", parts[0][0], parts[0][1]))
+            out += [("transverse proc.", y, z) for y, z, _ in parts[1:2]]
+        elif t == Tissue.FAT:
+            y, z, _ = parts[0]
+            out.append((_SECTION_NAMES[t.name], y, z))
+        else:
+            out += [(_SECTION_NAMES[t.name], y, z) for y, z, _ in parts[:1]]
+    return out
+
+
+def draw_section_sketch(ax: Any, anat: Any, T: np.ndarray, probe: ProbeSpec, tissue_props: Any,
+                        ijv_compression: float = 0.0, spacing: float = 0.4e-3) -> None:
+    """Labelled sketch of the textbook axial section through the probe's image plane.
+
+    The patient's right half-neck at the height of the probe, seen from the feet
+    (radiological convention: the patient's right on the left, anterior up), coloured by
+    tissue and annotated with the named structures; the probe footprint and the imaged
+    rectangle are drawn on it, so the B-mode image beside it can be read against anatomy.
+    """
+    x = float(T[0, 3] + 0.5 * probe.depth_mm * 1e-3 * T[0, 2])  # height of the image centre
+    R = anat.neck.radius
+    zc = float(anat.neck.axis_z(np.array(x)))
+    ys = np.arange(-0.022, R + 0.006, spacing)
+    zs = np.arange(zc - 0.030, zc + R + 0.006, spacing)
+    Y, Z = np.meshgrid(ys, zs, indexing="ij")
+    pts = np.stack([np.full(Y.size, x), Y.ravel(), Z.ravel()], axis=1)
+    lab = anat.labels_at(pts, ijv_compression).reshape(Y.shape)
+    palette = np.zeros((256, 3))
+    for tissue, props in tissue_props.items():
+        palette[int(tissue)] = props.color
+    # Muted textbook colours: the label colours blended toward white; outside stays white.
+    rgb = 0.55 * palette[lab] / 255.0 + 0.45
+    rgb[lab == 0] = 1.0
+    ax.imshow(np.transpose(rgb, (1, 0, 2)), origin="lower",
+              extent=(ys[0] * 1e3, ys[-1] * 1e3, zs[0] * 1e3, zs[-1] * 1e3), aspect="equal")
+    for name, y, z in section_structures(lab, ys, zs):
+        ax.annotate(name, (y * 1e3, z * 1e3), fontsize=6.5, ha="center", va="center", color="black",
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.7))
+    half = probe.footprint_mm * 1e-3 / 2.0
+    depth = probe.depth_mm * 1e-3
+    o, ey, ez = T[:3, 3], T[:3, 1], T[:3, 2]
+    rect = np.array([o - half * ey, o + half * ey, o + half * ey + depth * ez, o - half * ey + depth * ez])
+    ax.add_patch(Polygon(rect[:, 1:] * 1e3, closed=True, fill=False, edgecolor="tab:blue", linewidth=1.0,
+                         linestyle="--"))
+    ax.plot(rect[:2, 1] * 1e3, rect[:2, 2] * 1e3, color="tab:blue", linewidth=3.5, solid_capstyle="butt")
+    ax.annotate("probe", tuple(o[1:] * 1e3), xytext=(0, 8), textcoords="offset points", fontsize=7,
+                color="tab:blue", ha="center")
+    # Image column 0 (probe -y) marked, so the sketch and the image can be matched side by side.
+    ax.plot(*(rect[0, 1:] * 1e3), "o", color="tab:blue", markersize=3)
+    ax.invert_xaxis()  # patient's right on the viewer's left, as in the B-mode image
+    ax.set_xlabel("patient y, right lateral (mm)  [viewed from the feet]", fontsize=8)
+    ax.set_ylabel("patient z, anterior (mm)", fontsize=8)
+    ax.set_title(f"Axial section at x = {x * 1e3:.0f} mm (dot: image left edge)", fontsize=9)
+    ax.tick_params(labelsize=7)
+
+
 def _vessel_outline(centerline: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Polygon (mm) of a vessel projected on the patient x-y plane: centreline +- radius."""
     xy = centerline[:, :2] * 1e3
@@ -139,6 +246,10 @@ def _draw_top_view(ax: Any, anat: Any, poses: dict[str, np.ndarray], probe: Prob
     ax.autoscale_view()
 
 
+def _is_transverse(v: GalleryView) -> bool:
+    return "transverse" in v.view or v.view == "bifurcation_two_lumens"
+
+
 def render_gallery(
     subject: Any,
     out_dir: str | Path,
@@ -148,8 +259,9 @@ def render_gallery(
 ) -> list[Path]:
     """Render the gallery of ``subject`` (an ``ultrahit.anatomy.Subject``) into ``out_dir``.
 
-    Returns the written PNG paths: one per view (B-mode + label overlay), ``top_view.png`` and
-    ``gallery.png`` (all panels on one sheet).
+    Returns the written PNG paths: one per view (B-mode + label overlay, and for transverse
+    views the labelled textbook section beside them), ``top_view.png`` and ``gallery.png``
+    (all B-mode panels on one sheet).
     """
     from ultrahit.anatomy import TISSUE_PROPS, standard_views
 
@@ -167,8 +279,12 @@ def render_gallery(
     frames = [(v, renderer.render(named[v.view], force_n=v.force_n)) for v in views]
     paths: list[Path] = []
     for v, frame in frames:
-        fig, (a, b) = plt.subplots(1, 2, figsize=(8.0, 4.2), constrained_layout=True)
-        _draw_view(a, b, frame, v.title, probe, TISSUE_PROPS)
+        transverse = _is_transverse(v)
+        fig, axes = plt.subplots(1, 3 if transverse else 2, figsize=(12.5 if transverse else 8.0, 4.2),
+                                 constrained_layout=True)
+        _draw_view(axes[0], axes[1], frame, v.title, probe, TISSUE_PROPS)
+        if transverse:
+            draw_section_sketch(axes[2], anat, named[v.view], probe, TISSUE_PROPS, frame.ijv_compression)
         path = out / f"{v.key}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
