@@ -128,7 +128,7 @@ def test_jugular_vein_compresses_with_force(std):
 def test_tortuosity_makes_the_ica_tortuous():
     def tortuosity(kind):
         d = Subject.standard().to_dict()
-        d["params"].update(ica_tortuosity=kind, ica_tortuosity_amp_mm=7.0, ica_tortuosity_dir_deg=-60.0)
+        d["params"].update(ica_tortuosity=kind, ica_tortuosity_amp_mm=7.0, ica_tortuosity_dir_deg=-120.0)
         v = Subject.from_dict(d).anatomy().vessels["ICA"]
         chord = np.linalg.norm(v.point_at(0.045) - v.point_at(0.005))
         return 0.040 / chord

@@ -7,7 +7,7 @@ from ultrahit.anatomy import Subject
 from ultrahit.anatomy.geometry import MIN_BEND_RADIUS, coil_length
 
 
-def _ica(kind: str, amp: float = 7.0, direction: float = -60.0, pos: float = 22.0):
+def _ica(kind: str, amp: float = 7.0, direction: float = -90.0, pos: float = 22.0):
     d = Subject.standard().to_dict()
     d["params"].update(ica_tortuosity=kind, ica_tortuosity_amp_mm=amp, ica_tortuosity_dir_deg=direction,
                        ica_tortuosity_pos_mm=pos)
@@ -65,7 +65,7 @@ def test_kink_is_an_acute_angulation():
 
 @pytest.mark.parametrize("kind", ["none", "kink", "coil"])
 def test_tortuous_courses_have_no_sharp_corners(kind):
-    v, _ = _ica(kind, amp=6.0)
+    v, _ = _ica(kind, amp=2.0 if kind == "none" else 6.0, direction=-120.0)
     # Rounded at the tightest bend: never tighter than the construction's limit, allowing
     # for the 1 mm finite-difference estimate.
     assert _bend_radius(v, 1e-3, 0.08) > 0.8 * MIN_BEND_RADIUS

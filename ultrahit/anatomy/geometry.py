@@ -298,8 +298,16 @@ class CarotidTree:
                 # A coil is a helical 360-degree loop: shift the returning limb out of the
                 # loop's plane by a pitch wider than the vessel so it never runs through itself.
                 f = np.cross(t, e)
+                # Toward the side with room: the pitch points away from the spine (outward
+                # from the neck axis), the returning limb passing superficial to the loop.
+                outward = np.stack([np.zeros(len(t)), self._bif_straight[1] * np.ones(len(t)),
+                                    self._bif_straight[2] * np.ones(len(t))], axis=1)
+                f = f * np.sign(np.sum(f * outward, axis=1) + 1e-12)[:, None]
                 pitch = p.ica_diameter_mm * MM + 2 * 0.8 * MM + 1.0 * MM
-                pts = pts + pitch * _smoothstep((s - s0) / loop)[:, None] * f
+                # The limb returns to the course over the next 15 mm, so the ICA above the
+                # coil runs where it would have run (a coil does not displace the whole ICA).
+                shift = _smoothstep((s - s0) / loop) - _smoothstep((s - s0 - loop) / (15 * MM))
+                pts = pts + pitch * shift[:, None] * f
         pts, _ = _resample(self._bend(pts))
         s_new = np.arange(len(pts)) * STEP
         taper = _smoothstep(s_new / (15 * MM))

@@ -35,6 +35,7 @@ THYROID_HALF = (22.0 * MM, 8.0 * MM, 7.0 * MM)  # half-length (x), half-width (a
 THYROID_GAP = 1.5 * MM  # between the CCA's wall and the lobe's lateral edge
 THYROID_ANTERIOR = 2.5 * MM  # lobe centre above (toward the skin) the CCA centre
 TP_DEPTH = 13.0 * MM  # transverse process centre below the CCA centre (local radial)
+TP_DEEPEN, TP_DEEPEN_OVER = 6.0 * MM, 20.0 * MM  # ... and 6 mm more below the ICA, 20 mm up
 TP_HALF = (6.0 * MM, 3.0 * MM)  # around the neck, radial (the anterior tubercle)
 TP_PERIOD, TP_PHASE, TP_HALF_X = 0.016, 0.005, 5.0 * MM  # one process per vertebral level
 
@@ -90,7 +91,10 @@ class NeckLayout:
         """Transverse processes (carotid tubercles), one per vertebral level, just posterior
         to the carotid sheath's artery (``TP_DEPTH`` below it in the local carotid frame)."""
         ref, er, et = self.frame_at(x)
-        c = ref - TP_DEPTH * er
+        # Above the bifurcation the ICA lies on the longus capitis, further from the
+        # transverse processes than the CCA lies from the carotid tubercles.
+        up = np.clip((np.atleast_1d(np.asarray(x, dtype=np.float64)) - self.tree.bifurcation[0]) / TP_DEEPEN_OVER, 0, 1)
+        c = ref - (TP_DEPTH + TP_DEEPEN * up * up * (3 - 2 * up))[:, None] * er
         if np.ndim(x) == 0:
             c, er, et = c[0], er[0], et[0]
         else:

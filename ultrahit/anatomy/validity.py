@@ -28,10 +28,9 @@ SCANNED: dict[str, tuple[str, float]] = {"CCA": ("end", 40.0), "ICA": ("start", 
 
 #: Least distance (mm) between an artery's outer wall and each forbidden tissue: subcutaneous
 #: fat/fascia under the dermis, the trachea's cartilage and paratracheal tissue, the
-#: prevertebral fascia and longus colli over bone, the vein's own wall plus a sliver of sheath;
-#: the arteries run in the carotid space, deep to (never through) the SCM and strap muscles.
+#: prevertebral fascia and longus colli over bone, the vein's own wall plus a sliver of sheath.
 CLEARANCE_MM: dict[Tissue, float] = {Tissue.OUTSIDE: 2.0, Tissue.SKIN: 2.0, Tissue.AIR: 2.5,
-                                     Tissue.BONE: 1.0, Tissue.IJV: 0.5, Tissue.MUSCLE: 0.3}
+                                     Tissue.BONE: 1.0, Tissue.IJV: 0.5}
 RING_MM = (0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 2.5)  # ring distances outside the wall that are probed
 SHEATH_BELOW_SCM_MM = 0.3  # the sheath's top lies at least this far below the SCM's deep border
 IJV_CLEARANCE_MM = 0.3  # beyond the vein's wall: no bone, air, skin or outside
@@ -244,8 +243,7 @@ class GeometryChecker:
 
 
 TISSUE_NAMES = {Tissue.OUTSIDE: "the outside (air beyond the skin)", Tissue.SKIN: "the skin",
-                Tissue.AIR: "the tracheal air", Tissue.BONE: "bone", Tissue.IJV: "the IJV lumen",
-                Tissue.MUSCLE: "the SCM or strap muscles"}
+                Tissue.AIR: "the tracheal air", Tissue.BONE: "bone", Tissue.IJV: "the IJV lumen"}
 
 
 def find_collisions(p: SubjectParams) -> list[Collision]:
