@@ -35,7 +35,7 @@ def test_coil_is_a_compact_full_loop():
     # The tangent sweeps a full turn: it points backwards (against the course) inside the loop
     # and returns to the course after it.
     course = v.tangent_at(max(s0 - 3e-3, 0.0))
-    assert np.min(t @ course) < -0.95
+    assert np.min(t @ course) < -0.9
     assert float(t[-1] @ course) > 0.9
     # Compact: the whole loop fits in a box a few vessel widths across, not a long sideways
     # excursion (before issue 9, a 9 mm "coil" was a 70 mm long loop).

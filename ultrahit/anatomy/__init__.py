@@ -5,11 +5,13 @@ from .params import PARAM_SPECS, SubjectParams, sample_params, standard_params
 from .subject import SPLITS, Population, Subject
 from .tissues import ARTERY_LUMENS, LUMENS, TISSUE_PROPS, Tissue, TissueProps, label_palette
 from .views import longitudinal_view, pose_from_axes, standard_views, transverse_view
+from .validity import Collision, check_anatomy, find_collisions
 from .volume import LabelGrid
 
 __all__ = [
     "Anatomy", "CarotidTree", "NeckShape", "Vessel", "PARAM_SPECS", "SubjectParams",
     "sample_params", "standard_params", "SPLITS", "Population", "Subject", "ARTERY_LUMENS",
     "LUMENS", "TISSUE_PROPS", "Tissue", "TissueProps", "label_palette", "longitudinal_view",
-    "pose_from_axes", "standard_views", "transverse_view", "LabelGrid",
+    "pose_from_axes", "standard_views", "transverse_view", "LabelGrid", "Collision", "check_anatomy",
+    "find_collisions",
 ]

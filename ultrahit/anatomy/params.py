@@ -400,6 +400,12 @@ def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectPa
 
     _check_choice("sex", sex, ("F", "M"))
     stats = SamplingStats()
+    # The categorical variants are drawn once and kept through redraws, so that rejecting
+    # impossible draws cannot change their prevalence (a coil is harder to fit than no coil).
+    variant = "medial" if rng.random() < MEDIAL_TAKEOFF_PREVALENCE else "standard"
+    u = rng.random()
+    tort = "none" if u < TORTUOSITY_PREVALENCE["none"] else (
+        "kink" if u < TORTUOSITY_PREVALENCE["none"] + TORTUOSITY_PREVALENCE["kink"] else "coil")
     for _ in range(200):
         stats.draws += 1
         vals: dict[str, Any] = {}
@@ -411,14 +417,10 @@ def sample_params_counted(rng: np.random.Generator, sex: str) -> tuple[SubjectPa
             vals["bif_height_mm"] = float(np.clip(rng.normal(38.0, 6.0), -20.0, 60.0))
         else:
             vals["bif_height_mm"] = float(np.clip(rng.normal(13.0, 9.0), -20.0, 60.0))
-        variant = "medial" if rng.random() < MEDIAL_TAKEOFF_PREVALENCE else "standard"
         if variant == "medial":
             vals["ica_takeoff_deg"] = float(np.clip(rng.normal(220.0, 20.0), 121.0, 299.0))
         else:
             vals["ica_takeoff_deg"] = float(np.clip(rng.normal(40.0, 20.0), -59.0, 119.0))
-        u = rng.random()
-        tort = "none" if u < TORTUOSITY_PREVALENCE["none"] else (
-            "kink" if u < TORTUOSITY_PREVALENCE["none"] + TORTUOSITY_PREVALENCE["kink"] else "coil")
         vals["bulb_diameter_mm"] = max(vals["bulb_diameter_mm"],
                                        vals["cca_diameter_mm"] + 0.3, vals["ica_diameter_mm"] + 0.3)
         _truncate_to_neck(rng, vals, sex)
