@@ -44,7 +44,7 @@ def label_collisions(anat) -> list[str]:
         v = anat.vessels[name]
         s0, s1 = (v.length - length * 1e-3, v.length) if side == "end" else (0.0, length * 1e-3)
         if name == "ICA" and p.ica_tortuosity != "none":
-            extent = 2 * np.pi * p.ica_tortuosity_amp_mm if p.ica_tortuosity == "coil" else 2 * p.ica_tortuosity_amp_mm + 15
+            extent = 2 * np.pi * p.ica_tortuosity_amp_mm + 25 if p.ica_tortuosity == "coil" else 2 * p.ica_tortuosity_amp_mm + 15
             s1 = max(s1, (p.ica_tortuosity_pos_mm + extent + 5) * 1e-3)
         for d, tissues in [(JUST_OUTSIDE_MM, NEVER_JUST_OUTSIDE)] + [(d, (t,)) for t, d in FURTHER.items()]:
             rings, ss = _rings(v, d, max(s0, 0.0), s1)

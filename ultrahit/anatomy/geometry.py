@@ -304,9 +304,9 @@ class CarotidTree:
                                     self._bif_straight[2] * np.ones(len(t))], axis=1)
                 f = f * np.sign(np.sum(f * outward, axis=1) + 1e-12)[:, None]
                 pitch = p.ica_diameter_mm * MM + 2 * 0.8 * MM + 1.0 * MM
-                # The limb returns to the course over the next 15 mm, so the ICA above the
-                # coil runs where it would have run (a coil does not displace the whole ICA).
-                shift = _smoothstep((s - s0) / loop) - _smoothstep((s - s0 - loop) / (15 * MM))
+                # Once clear of the loop (10 mm on), the limb returns to the course over 15 mm,
+                # so the ICA above the coil runs where it would have run.
+                shift = _smoothstep((s - s0) / loop) - _smoothstep((s - s0 - loop - 10 * MM) / (15 * MM))
                 pts = pts + pitch * shift[:, None] * f
         pts, _ = _resample(self._bend(pts))
         s_new = np.arange(len(pts)) * STEP

@@ -81,7 +81,8 @@ def scanned_range(v: Vessel, p: SubjectParams | None = None) -> tuple[float, flo
 def tortuous_end(p: SubjectParams) -> float:
     """Arclength (m) along the ICA at which its kink or coil has ended (plus 5 mm)."""
     amp = p.ica_tortuosity_amp_mm * MM
-    extent = coil_length(amp) if p.ica_tortuosity == "coil" else 2.0 * amp + 15 * MM
+    # A coil: the loop, then 25 mm over which its pitch returns to the course.
+    extent = coil_length(amp) + 25 * MM if p.ica_tortuosity == "coil" else 2.0 * amp + 15 * MM
     return p.ica_tortuosity_pos_mm * MM + extent + 5 * MM
 
 
