@@ -1,7 +1,8 @@
 """Parametric anatomy of the right side of the neck and the population of simulated subjects."""
 from .anatomy import Anatomy
 from .geometry import CarotidTree, NeckShape, Vessel
-from .params import PARAM_SPECS, SubjectParams, sample_params, standard_params
+from .params import PARAM_SPECS, SubjectParams
+from .sampling import sample_params, standard_params
 from .subject import SPLITS, Population, Subject
 from .tissues import ARTERY_LUMENS, LUMENS, TISSUE_PROPS, Tissue, TissueProps, label_palette
 from .views import longitudinal_view, pose_from_axes, standard_views, transverse_view

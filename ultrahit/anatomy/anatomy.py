@@ -8,6 +8,7 @@ import numpy as np
 from .geometry import MM, CarotidTree, Vessel
 from .params import SubjectParams
 from .tissues import ARTERY_LUMENS, Tissue
+from .validity import check_anatomy
 from .volume import LabelGrid, build_label_grid
 
 _ARTERY_OR_WALL = np.zeros(256, dtype=bool)
@@ -22,6 +23,7 @@ class Anatomy:
 
     def __init__(self, params: SubjectParams, grid_spacing: float = 0.3 * MM):
         self.params = params.validate()
+        check_anatomy(self.params)  # never image a neck that could not exist
         self.tree = CarotidTree(params)
         self.neck = self.tree.neck
         self.vessels: dict[str, Vessel] = self.tree.vessels

@@ -11,7 +11,9 @@ from typing import Any
 import numpy as np
 
 from .anatomy import Anatomy
-from .params import SamplingStats, SubjectParams, sample_params_counted, standard_params
+from .params import SubjectParams
+from .sampling import SamplingStats, sample_params_counted, standard_params
+from .validity import check_anatomy
 
 SCHEMA = "ultrahit.subject/1"
 SPLITS = ("train", "val", "test")
@@ -67,7 +69,9 @@ class Subject:
             raise ValueError("subject_id must be a non-empty string")
         if not isinstance(d.get("params"), dict):
             raise ValueError("params must be an object with every subject parameter")
-        return cls(d["subject_id"], SubjectParams.from_dict(d["params"]), d.get("seed"))
+        params = SubjectParams.from_dict(d["params"])
+        check_anatomy(params)  # a subject file must describe a neck that could exist
+        return cls(d["subject_id"], params, d.get("seed"))
 
     @classmethod
     def from_json(cls, text: str) -> "Subject":
