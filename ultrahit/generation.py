@@ -12,7 +12,9 @@ Presets:
   5 val); stage 2: 164 trajectories over 28 of them (25 train / 3 val). Each trajectory is a
   full expert scan; on subjects outside the stage-2 group it is recorded up to the end of
   stage 1 only.
-- ``cpu``: small enough to generate in about 10 minutes on 2 cores.
+- ``cpu``: 48 train / 8 val subjects, two scans each (~11k frames): four times the first cpu
+  preset (12 train subjects left the learned models far below the paper's Table II); about 10-15
+  minutes on 2 cores.
 """
 from __future__ import annotations
 
@@ -67,7 +69,7 @@ class GenerateConfig:
         presets = {
             "paper": cls(subjects={"train": 76, "val": 5}, trajectories_per_subject=233 / 81,
                          stage2_subjects={"train": 25, "val": 3}),
-            "cpu": cls(subjects={"train": 12, "val": 3}, trajectories_per_subject=2.0),
+            "cpu": cls(subjects={"train": 48, "val": 8}, trajectories_per_subject=2.0),
             "tiny": cls(subjects={"train": 2, "val": 1}, trajectories_per_subject=1.0, workers=1),
         }
         if name not in presets:
