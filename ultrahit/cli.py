@@ -168,6 +168,10 @@ def _run_population(args: argparse.Namespace) -> int:
     return 0
 
 
+_RUN_HELP = ("trained run folder (`ultrahit train --out`) for the learned policies (ultrahit, ultrahit-single, "
+             "e2e-single); default: the shipped models/ultrahit-cpu/")
+
+
 def _build_scan(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rule-based", help="registered policy name (see `ultrahit policies`)")
     p.add_argument("--subject", default="standard", help="subject spec (see `ultrahit subject --help`)")
@@ -175,6 +179,7 @@ def _build_scan(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", default="still", choices=["still", "moderate"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="outputs/scan.png", help="PNG report path")
+    p.add_argument("--run", default=None, help=_RUN_HELP)
     _add_population(p)
 
 
@@ -182,12 +187,12 @@ def _build_scan(p: argparse.ArgumentParser) -> None:
 def _run_scan(args: argparse.Namespace) -> int:
     from .env import ScanEnv
     from .evaluation.plots import key_steps, scan_report
-    from .evaluation.trials import run_scan
+    from .evaluation.trials import policy_kwargs_for, run_scan
     from .policies import make_policy
     subj = resolve_subject(args.subject, _population(args))
+    policy = make_policy(args.policy, **policy_kwargs_for([args.policy], args.run)[args.policy])
     env = ScanEnv()
     images: list = []
-    policy = make_policy(args.policy)
     res = run_scan(env, policy, subj, args.start, None if args.motion == "still" else args.motion, args.seed,
                    on_step=lambda o, i, d: images.append(o["image"]), on_reset=lambda o, i: images.append(o["image"]))
     frames = {i: images[i] for i in key_steps(env.trace)}
@@ -216,19 +221,21 @@ def _build_trials(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="write per-scan results as JSON here")
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
+    p.add_argument("--run", default=None, help=_RUN_HELP)
     _add_population(p)
 
 
 @command("trials", "closed-loop trials of policies over a subject split; prints Table-I metrics")(_build_trials)
 def _run_trials(args: argparse.Namespace) -> int:
-    from .evaluation.trials import format_table, run_trials, save_results, summarize
+    from .evaluation.trials import format_table, policy_kwargs_for, run_trials, save_results, summarize
     pop = _population(args)
     subjects = _trial_subjects(args, pop)
     motions = [None if m == "still" else m for m in (args.motion or ["still"])]
     summaries, all_results = [], []
+    kwargs = policy_kwargs_for(args.policy or ["rule-based"], getattr(args, "run", None))
     for name in args.policy or ["rule-based"]:
         res = run_trials(name, subjects, starts=args.start or ["good"], motions=motions,
-                         repeats=args.repeats, seed=args.seed, workers=args.workers)
+                         repeats=args.repeats, seed=args.seed, workers=args.workers, policy_kwargs=kwargs[name])
         all_results += res
         summaries.append(summarize(res))
     cohort = "given" if getattr(args, "subject", None) else args.split

@@ -144,7 +144,29 @@ def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good"
     return tally.result(policy.name, subject.subject_id, start, motion, seed, env.episode_summary(info), info)
 
 
+def policy_kwargs_for(names: Iterable[str], run: str | None) -> dict[str, dict[str, Any]]:
+    """Constructor keywords of each policy when a run folder is given (``--run``): the learned
+    policies get ``run``, the others nothing. A run folder no given policy takes is an error."""
+    from ..policies.registry import LEARNED_POLICIES, takes_run_folder
+    names = list(names)
+    if run is not None and not any(takes_run_folder(n) for n in names):
+        raise ValueError(f"--run names a trained run folder for the learned policies "
+                         f"({', '.join(LEARNED_POLICIES)}); none of {', '.join(names)} takes one")
+    return {n: ({"run": run} if run is not None and takes_run_folder(n) else {}) for n in names}
+
+
 _WORKER_ENV: ScanEnv | None = None
+_WORKER_POLICIES: dict[str, Policy] = {}  # learned policies loaded once per worker process
+
+
+def _worker_policy(policy_name: str, policy_kwargs: dict) -> Policy:
+    from ..policies.registry import takes_run_folder
+    if not takes_run_folder(policy_name):
+        return make_policy(policy_name, **policy_kwargs)
+    key = json.dumps([policy_name, policy_kwargs], sort_keys=True, default=str)
+    if key not in _WORKER_POLICIES:  # loading a run folder per scan would cost more than the scan's decisions
+        _WORKER_POLICIES[key] = make_policy(policy_name, **policy_kwargs)
+    return _WORKER_POLICIES[key]
 
 
 def _trial_job(job: tuple) -> ScanResult:
@@ -153,7 +175,7 @@ def _trial_job(job: tuple) -> ScanResult:
     policy_name, policy_kwargs, subject, start, motion, seed = job
     if _WORKER_ENV is None:
         _WORKER_ENV = ScanEnv()
-    return run_scan(_WORKER_ENV, make_policy(policy_name, **policy_kwargs), subject, start, motion, seed)
+    return run_scan(_WORKER_ENV, _worker_policy(policy_name, policy_kwargs), subject, start, motion, seed)
 
 
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),

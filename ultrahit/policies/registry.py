@@ -2,8 +2,9 @@
 
 The built-in policies are listed here (imported lazily, so that importing the registry never
 pulls in heavy modules); the policies themselves never import the registry, so the registry
-and its members form no import cycle. Policies defined elsewhere (e.g. a learned policy) are
-added with :func:`register_policy` by the module that defines them.
+and its members form no import cycle. The learned policies (``ultrahit``, ``ultrahit-single``,
+``e2e-single``) are listed by name and their torch module is imported only when one is built.
+Policies defined elsewhere are added with :func:`register_policy` by the module that defines them.
 
 A policy class carries ``name`` and a one-line ``description``.
 """
@@ -19,11 +20,36 @@ Factory = Callable[..., Policy]
 _EXTRA: dict[str, tuple[str, Factory]] = {}
 
 
+# The learned policies (ultrahit/policies/learned.py): name -> (class name, description). Their
+# module imports torch and loads a run folder, so it is imported only when one is built; listing
+# the policies stays light. Each takes a trained run folder: ``make_policy(name, run=DIR)``.
+LEARNED_POLICIES: dict[str, tuple[str, str]] = {
+    "ultrahit": ("UltraHiTPolicy", "UltraHiT (learned): Stop Model, Corrective Gate, routine path or "
+                                   "Adaptive Corrector; T from the run"),
+    "ultrahit-single": ("UltraHiTSinglePolicy", "Hier, single-frame (learned): the UltraHiT hierarchy with T = 1"),
+    "e2e-single": ("E2ESinglePolicy", "E2E single-frame (learned, UltraBot-style): one frame -> 12 motions + stop"),
+}
+
+
+def _learned_factory(class_name: str) -> Factory:
+    def build(**kwargs: Any) -> Policy:
+        from . import learned
+        return getattr(learned, class_name)(**kwargs)
+    return build
+
+
+def takes_run_folder(name: str) -> bool:
+    """True for the policies built from a trained run folder (``run=`` keyword)."""
+    return name in LEARNED_POLICIES
+
+
 def _builtin() -> dict[str, tuple[str, Factory]]:
     """The built-in policies: name -> (description, factory)."""
     from .expert import Expert
     from .rule_based import RuleBasedExplore, StandardizedPathExecutor
-    return {cls.name: (cls.description, cls) for cls in (StandardizedPathExecutor, RuleBasedExplore, Expert)}
+    table = {cls.name: (cls.description, cls) for cls in (StandardizedPathExecutor, RuleBasedExplore, Expert)}
+    table.update({n: (desc, _learned_factory(cls)) for n, (cls, desc) in LEARNED_POLICIES.items()})
+    return table
 
 
 def _all() -> dict[str, tuple[str, Factory]]:

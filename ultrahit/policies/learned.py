@@ -1,0 +1,237 @@
+"""The learned runtime policies: UltraHiT drives the probe from the image and its own actions.
+
+* ``ultrahit``: the paper's hierarchy with the run's window ``T`` (5). At each decision the
+  Stop Model of the current stage says "stop", else the Corrective Gate chooses between the
+  routine action of the Standardized Path Executor (Forward in stage 1, +Yaw in stage 2) and
+  the Adaptive Corrector's argmax.
+* ``ultrahit-single``: the same with ``T = 1`` (the paper's "Hier, single-frame").
+* ``e2e-single``: the UltraBot-style baseline, one frame -> 12 motions + stop.
+
+None of them is privileged: they never read ``info`` (nor the anatomy in the reset context)
+and need only ``obs["image"]``. The stage is tracked from the policy's own stop decisions (a
+console that hands over mid-scan passes ``context["stage"]`` at reset). Each new frame is
+preprocessed as in training and encoded once per encoder; the small heads then run over the
+cached features of the window (:class:`~ultrahit.policies.learned_history.FeatureHistory`).
+
+``Decision.extras`` carries what the console shows: ``stage``, ``stop_prob``, ``gate_prob``
+(probability of "corrective"; ``None`` when not evaluated), ``corrector_top`` (the
+corrector's ``top_k`` actions as ``[name, probability]``; ``None`` when not evaluated),
+``T`` and ``infer_ms`` (this decision's inference time).
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..models import E2E_STOP_CLASS as E2E_STOP
+from ..robot.actions import ACTIONS, ROUTINE, STOP, get_action
+from .base import Decision
+from .learned_history import FeatureHistory
+from .learned_run import LoadedRun, RunFolderError, load_run
+
+__all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
+
+@dataclass(frozen=True)
+class LearnedPolicyConfig:
+    """How a learned policy is loaded and decides.
+
+    Attributes:
+        run: run folder written by ``ultrahit train`` (``None``: the shipped default,
+            ``models/ultrahit-cpu/`` or ``$ULTRAHIT_MODEL``).
+        seq_len: window ``T`` of the gate and corrector (``None``: the run's, else 5).
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        threads: torch CPU threads for inference (process-wide ``torch.set_num_threads``;
+            ``None`` leaves it as it is). 1 by default: the console runs inference beside the
+            1 kHz simulation thread, and one decision is cheap on one core.
+        precision: ``fp32``, ``bf16`` or ``fp16`` (CUDA only).
+        stop_threshold: stop when the Stop Model's probability reaches it (0.5 = its argmax).
+        gate_threshold: corrective when the gate's probability reaches it (0.5 = its argmax).
+        top_k: corrector actions reported for display.
+        evaluate_all: run every head at every decision (the gate and corrector even when the
+            Stop Model stops, the corrector even on routine steps) so the console can always
+            show them; the decision is the same, only slower.
+    """
+
+    run: str | os.PathLike[str] | None = None
+    seq_len: int | None = None
+    device: str = "auto"
+    threads: int | None = 1
+    precision: str = "fp32"
+    stop_threshold: float = 0.5
+    gate_threshold: float = 0.5
+    top_k: int = 3
+    evaluate_all: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("stop_threshold", "gate_threshold"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {v!r}")
+        if not 1 <= self.top_k <= 12:
+            raise ValueError(f"top_k must be in 1..12, got {self.top_k!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be at least 1 (or None), got {self.threads!r}")
+
+
+def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
+    p, i = probs.float().topk(k)
+    return [[ACTIONS[int(j)].name, round(float(q), 4)] for q, j in zip(p, i)]
+
+
+class _LearnedBase:
+    """Loading, stage tracking and the observation check shared by the learned policies."""
+
+    name = ""
+    description = ""
+    privileged = False
+    _kind = "hierarchy"
+
+    def __init__(self, config: LearnedPolicyConfig | None = None, **kwargs: Any) -> None:
+        cfg = config or LearnedPolicyConfig()
+        self.config = replace(cfg, **kwargs) if kwargs else cfg
+        if self.config.threads is not None:
+            torch.set_num_threads(self.config.threads)
+        self.models: LoadedRun = load_run(self.config.run, self._kind, self._seq_len(), self.config.device,
+                                          self.config.precision)
+        self.history = FeatureHistory(self.models.seq_len, self.models.encoders, self.models.device,
+                                      self.models.dtype)
+        self.reset()
+
+    def _seq_len(self) -> int | None:
+        return self.config.seq_len
+
+    def reset(self, context: dict[str, Any] | None = None) -> None:
+        """Start a scan: empty history, stage 1 (or ``context["stage"]`` when handed over mid-scan)."""
+        stage = int((context or {}).get("stage", 1))
+        if stage not in (1, 2):
+            raise ValueError(f"context['stage'] must be 1 or 2, got {stage!r}")
+        self.stage, self.finished, self.decisions = stage, False, 0
+        self.history.reset()
+
+    def _push(self, obs: dict[str, Any]) -> None:
+        img = obs.get("image") if isinstance(obs, dict) else None
+        if img is None:
+            raise ValueError("a learned policy needs obs['image'] (an environment with render=True)")
+        want = self.models.source_size
+        shape = tuple(np.shape(img))[:2]
+        if want is not None and shape != tuple(want):
+            raise RunFolderError(f"the run {self.models.root} was trained on {want[0]}x{want[1]} images, "
+                                 f"this observation is {shape[0]}x{shape[1]}")
+        self.history.push(img)
+
+    def _stage_done(self) -> None:
+        """After this policy's own stop: stage 2 begins with an empty history, or the scan ends."""
+        if self.stage == 1:
+            self.stage = 2
+        else:
+            self.finished = True
+        self.history.reset()
+
+    def _decision(self, action: str, gate: int | None, note: str, t0: float, **extras: Any) -> Decision:
+        self.decisions += 1
+        extras.update(stage=self.stage, T=self.models.seq_len, infer_ms=round((time.perf_counter() - t0) * 1e3, 3))
+        if action == STOP:
+            self.history.set_action(None)
+            self._stage_done()
+        else:
+            self.history.set_action(get_action(action).index)
+        return Decision(action, gate=gate, note=note, extras=extras)
+
+    def act(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> Decision:  # noqa: ARG002
+        """One decision from ``obs["image"]`` alone (``info`` is never read)."""
+        t0 = time.perf_counter()
+        if self.finished:
+            return Decision(STOP, gate=None, note="scan complete",
+                            extras={"stage": self.stage, "T": self.models.seq_len, "infer_ms": 0.0})
+        self._push(obs)
+        with torch.inference_mode():
+            return self._decide(t0)
+
+    def _decide(self, t0: float) -> Decision:
+        raise NotImplementedError
+
+
+class UltraHiTPolicy(_LearnedBase):
+    """The paper's hierarchy: Stop Model -> Corrective Gate -> routine or Adaptive Corrector."""
+
+    name = "ultrahit"
+    description = "UltraHiT (learned): Stop Model, Corrective Gate, routine path or Adaptive Corrector; T from the run"
+
+    def _stage_tensor(self) -> torch.Tensor:
+        return torch.tensor([self.stage], device=self.models.device)
+
+    def stop_prob(self) -> float:
+        """The Stop Model's probability that the current stage is complete (newest frame)."""
+        m = self.models
+        f = self.history.features(m.encoder_keys["stop"], newest_only=True)
+        return float(torch.softmax(m.stop.forward_features(f, self._stage_tensor()).float(), -1)[0, 1])
+
+    def head_logits(self, task: str, reencode: bool = False) -> torch.Tensor:
+        """Logits ``[1, classes]`` of this stage's gate or corrector on the current window:
+        from the cached features, or (``reencode``) encoding every frame of the window again
+        (the reference path that benchmarks and tests compare with)."""
+        m = self.models
+        name = f"{task}_s{self.stage}_T{m.seq_len}"
+        model = (m.gates if task == "gate" else m.correctors)[self.stage]
+        hist = self.history.action_history()
+        if reencode:
+            return model(self.history.frames(m.encoder_keys[name]), hist)
+        return model.forward_features(self.history.features(m.encoder_keys[name]), hist)
+
+    def _decide(self, t0: float) -> Decision:
+        c = self.config
+        p_stop = self.stop_prob()
+        stop = p_stop >= c.stop_threshold
+        p_gate = top = None
+        if not stop or c.evaluate_all:
+            p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])
+        corrective = p_gate is not None and p_gate >= c.gate_threshold
+        if (corrective and not stop) or (c.evaluate_all and p_gate is not None):
+            probs = torch.softmax(self.head_logits("corrector").float(), -1)[0]
+            top = _top(probs, c.top_k)
+        extras = {"stop_prob": round(p_stop, 4), "gate_prob": None if p_gate is None else round(p_gate, 4),
+                  "corrector_top": top}
+        if stop:
+            return self._decision(STOP, None, f"stop model ({p_stop:.2f})", t0, **extras)
+        if corrective:
+            return self._decision(top[0][0], 1, f"corrector (gate {p_gate:.2f})", t0, **extras)
+        return self._decision(ROUTINE[self.stage], 0, f"routine (gate {p_gate:.2f})", t0, **extras)
+
+
+class UltraHiTSinglePolicy(UltraHiTPolicy):
+    """The hierarchy with single-frame gate and corrector (``T = 1``)."""
+
+    name = "ultrahit-single"
+    description = "Hier, single-frame (learned): the UltraHiT hierarchy with T = 1"
+
+    def _seq_len(self) -> int | None:
+        if self.config.seq_len not in (None, 1):
+            raise ValueError(f"ultrahit-single is the T = 1 variant; seq_len {self.config.seq_len} is the "
+                             f"'ultrahit' policy's option")
+        return 1
+
+
+class E2ESinglePolicy(_LearnedBase):
+    """The UltraBot-style single-frame baseline: one frame -> 12 motions + stop, per stage."""
+
+    name = "e2e-single"
+    description = "E2E single-frame (learned, UltraBot-style): one frame -> 12 motions + stop"
+    _kind = "e2e"
+
+    def _decide(self, t0: float) -> Decision:
+        m = self.models
+        f = self.history.features(m.encoder_keys["e2e"], newest_only=True)
+        logits, _ = m.e2e.forward_features(f, torch.tensor([self.stage], device=m.device))
+        probs = torch.softmax(logits.float(), -1)[0]
+        p_stop = float(probs[E2E_STOP])
+        top = _top(probs[:E2E_STOP], self.config.top_k)
+        extras = {"stop_prob": round(p_stop, 4), "gate_prob": None, "corrector_top": top}
+        if int(probs.argmax()) == E2E_STOP:
+            return self._decision(STOP, None, f"e2e stop ({p_stop:.2f})", t0, **extras)
+        action = top[0][0]
+        return self._decision(action, int(action != ROUTINE[self.stage]), "e2e", t0, **extras)
