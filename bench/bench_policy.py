@@ -88,14 +88,16 @@ def bench_one(label: str, run: Path, decisions: int, seed: int = 0) -> dict:
     cached = UltraHiTPolicy(run=run, threads=1, device="cpu", evaluate_all=True, stop_threshold=1.0)
     ref = UltraHiTPolicy(run=run, threads=1, device="cpu", evaluate_all=True, stop_threshold=1.0)
     cached.reset(), ref.reset()
-    t_cache, t_ref, diff = [], [], 0.0
+    t_cache, t_ref, c_cache, c_ref, diff = [], [], [], [], 0.0
     for k, img in enumerate(frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         d = cached.act({"image": img})
         t_cache.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        c_cache.append(time.thread_time() - c0)
+        t0, c0 = time.perf_counter(), time.thread_time()
         a_ref, out_ref = reencoded_decision(ref, img)
         t_ref.append(time.perf_counter() - t0)
+        c_ref.append(time.thread_time() - c0)
         if k >= 1 and d.action != STOP:  # the first window is the same on both paths
             diff = max(diff, float((cached_outputs(cached) - out_ref).abs().max()))
         assert d.action == a_ref, f"cached and re-encoded decisions differ at step {k}: {d.action} vs {a_ref}"
@@ -105,7 +107,7 @@ def bench_one(label: str, run: Path, decisions: int, seed: int = 0) -> dict:
     m = cached.models
     return {"label": label, "T": m.seq_len, "encoders": len(m.encoders), "params_M": m.n_parameters / 1e6,
             "cached_ms": ms(t_cache), "cached_p95": p95(t_cache), "reencode_ms": ms(t_ref),
-            "ratio": ms(t_ref) / ms(t_cache), "max_diff": diff,
+            "ratio": ms(t_ref) / ms(t_cache), "max_diff": diff, "cached_cpu": ms(c_cache), "reencode_cpu": ms(c_ref),
             "encoded": cached.history.encoded_frames, "decisions": decisions}
 
 
@@ -130,15 +132,17 @@ def main() -> None:
             rows.append(bench_one(label, run, args.decisions))
     print(f"\nOne UltraHiT decision (Stop Model + gate + corrector), 256x256 frame, 1 CPU thread, "
           f"{args.decisions} decisions (median after 2 warm-up)")
-    head = (f"{'model':30s} {'T':>2s} {'enc':>3s} {'params M':>8s} {'cached ms':>9s} {'p95':>6s} "
-            f"{'re-encode ms':>12s} {'ratio':>6s} {'max |diff|':>10s}")
+    head = (f"{'model':30s} {'T':>2s} {'enc':>3s} {'params M':>8s} {'cached ms':>9s} {'p95':>6s} {'cpu ms':>7s} "
+            f"{'re-encode ms':>12s} {'cpu ms':>7s} {'ratio':>6s} {'max |diff|':>10s}")
     print(head + "\n" + "-" * len(head))
     for r in rows:
         print(f"{r['label']:30s} {r['T']:2d} {r['encoders']:3d} {r['params_M']:8.2f} {r['cached_ms']:9.2f} "
-              f"{r['cached_p95']:6.2f} {r['reencode_ms']:12.2f} {r['ratio']:5.1f}x {r['max_diff']:10.2e}")
+              f"{r['cached_p95']:6.2f} {r['cached_cpu']:7.2f} {r['reencode_ms']:12.2f} {r['reencode_cpu']:7.2f} "
+              f"{r['ratio']:5.1f}x {r['max_diff']:10.2e}")
     for r in rows:
         print(f"{r['label']}: frames encoded per encoder over {r['decisions']} decisions: {r['encoded']}")
-    print("target: <= 15 ms per decision (cached) on one core")
+    print("ms: wall clock (median, p95); cpu ms: this thread's CPU time (what a busy shared machine inflates less); "
+          "ratio: re-encode / cached wall\ntarget: <= 15 ms per decision (cached) on one core")
 
 
 if __name__ == "__main__":

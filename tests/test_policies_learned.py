@@ -1,0 +1,221 @@
+"""The learned runtime policies (``ultrahit``, ``ultrahit-single``, ``e2e-single``) on a model
+trained here by ``ultrahit train --preset tiny``: closed-loop scans with ``info=None``, the
+feature cache against re-encoding, windows padded exactly as in training, and the one-line
+errors of bad run folders."""
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from ultrahit.anatomy import Subject
+from ultrahit.cli import main
+from ultrahit.data import NO_ACTION, DatasetWriter, EpisodeMeta, ultrasound_schema
+from ultrahit.data.frame_cache import load_frames
+from ultrahit.env import EnvConfig, ScanEnv
+from ultrahit.evaluation.trials import policy_kwargs_for, run_scan
+from ultrahit.policies import available_policies, make_policy
+from ultrahit.policies.learned import E2ESinglePolicy, UltraHiTPolicy, UltraHiTSinglePolicy
+from ultrahit.policies.learned_history import preprocess
+from ultrahit.policies.learned_run import DEFAULT_RUN_ENV, RunFolderError, default_run_dir
+from ultrahit.policies.registry import LEARNED_POLICIES
+from ultrahit.training import FrameTable
+from ultrahit.training.data import windows
+
+LEARNED = ("ultrahit", "ultrahit-single", "e2e-single")
+
+
+def synthetic_dataset(root, size=256, episodes=None, frames_per_stage=7, seed=0):
+    """Two-stage expert-like episodes at the environment's image size (256 px), so the run
+    fits the simulator's frames; a blob marks corrective frames, a stripe the view score."""
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(root, ultrasound_schema(size, size), fps=1.5) as w:
+        for split, count in (episodes or {"train": 4, "val": 2}).items():
+            for e in range(count):
+                w.start_episode(EpisodeMeta(split=split, subject_id=f"{split}-S{e // 2}"))
+                for stage in (1, 2):
+                    for t in range(frames_per_stage):
+                        last = t == frames_per_stage - 1
+                        gate = int(not last and rng.random() < 0.4)
+                        action = NO_ACTION if last else (int(rng.choice([2, 3, 6, 9])) if gate else (0, 10)[stage - 1])
+                        img = rng.integers(0, 40, (size, size, 1)).astype(np.uint8)
+                        c = size // 4 if gate else 3 * size // 4
+                        img[c - 16:c + 16, c - 16:c + 16] = 220
+                        score = t / (frames_per_stage - 1)
+                        img[:, :12] = int(255 * score)
+                        w.add_frame({"observation.images.ultrasound": img, "observation.state": np.zeros(13, np.float32),
+                                     "action": action, "label.stage": stage, "label.gate": gate, "label.stop": int(last),
+                                     "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
+                                     "label.view_scores": np.array([score * (stage == 1), score * (stage == 2)], np.float32)})
+                w.save_episode(success=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return synthetic_dataset(tmp_path_factory.mktemp("learned") / "ds")
+
+
+@pytest.fixture(scope="module")
+def run(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
+    torch.set_num_threads(2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    """A real scan environment whose scans time out after 20 s (30 decisions)."""
+    return ScanEnv(EnvConfig(max_scan_time_s=20.0))
+
+
+class Trap:
+    """Raises on any use: proves a policy never reads what it is handed."""
+
+    def __getattribute__(self, name):
+        raise AssertionError(f"the policy read info.{name}")
+
+    def __getitem__(self, key):
+        raise AssertionError(f"the policy read info[{key!r}]")
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_learned_policy_completes_a_scan_on_the_standard_subject_without_info(name, run, short_env):
+    policy = make_policy(name, run=run)
+    assert policy.privileged is False  # so run_scan hands it info=None
+    res = run_scan(short_env, policy, Subject.standard(), "good", None, seed=0)
+    assert res.policy == name and res.steps >= 1
+    assert res.failure is None or isinstance(res.failure, str)
+
+
+@pytest.mark.parametrize("cls", [UltraHiTPolicy, UltraHiTSinglePolicy, E2ESinglePolicy])
+def test_learned_policies_never_read_info_and_need_only_the_image(cls, run):
+    policy = cls(run=run)
+    policy.reset({"subject_id": "S", "seed": 0, "anatomy": Trap(), "scoring": Trap()})  # nor the anatomy
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        d = policy.act({"image": rng.integers(0, 255, (256, 256), dtype=np.uint8)}, Trap())
+        assert d.action in {"stop", *(a for a in ("forward", "back", "right", "left", "down", "up", "roll+", "roll-",
+                                                   "pitch+", "pitch-", "yaw+", "yaw-"))}
+        for key in ("stage", "stop_prob", "gate_prob", "corrector_top", "infer_ms", "T"):
+            assert key in d.extras
+        assert 0.0 <= d.extras["stop_prob"] <= 1.0
+
+
+def test_the_policy_tracks_the_stage_from_its_own_stops(run):
+    policy = UltraHiTPolicy(run=run, stop_threshold=1e-9)  # stops at once: stage 1, stage 2, done
+    img = np.zeros((256, 256), np.uint8)
+    assert [policy.act({"image": img}).extras["stage"] for _ in range(3)] == [1, 2, 2]
+    assert policy.finished and len(policy.history) == 0
+    policy.reset({"stage": 2})
+    assert policy.stage == 2
+
+
+# ----------------------------------------------------------------------------- cache
+
+def test_cached_features_give_the_logits_of_re_encoding_the_window(run):
+    policy = UltraHiTPolicy(run=run, evaluate_all=True, stop_threshold=1.0)
+    m = policy.models
+    assert m.seq_len == 5 and len(m.encoders) == 1  # the tiny preset shares the Stop Model's encoder
+    rng = np.random.default_rng(2)
+    n = 12
+    for k in range(n):
+        d = policy.act({"image": rng.integers(0, 255, (256, 256), dtype=np.uint8)})
+        with torch.inference_mode():
+            for task in ("gate", "corrector"):
+                cached, full = policy.head_logits(task), policy.head_logits(task, reencode=True)
+                torch.testing.assert_close(cached, full, rtol=1e-5, atol=1e-5)
+        assert d.extras["gate_prob"] is not None and d.extras["corrector_top"] is not None
+    # every frame encoded once in total, for the Stop Model, gate and corrector together
+    assert policy.history.encoded_frames == {"stop": n}
+
+
+def test_windows_are_padded_as_in_training(data, run):
+    """Frame by frame through each episode: the runtime window's action history and features
+    equal the training windows (training.data.windows) of the same steps."""
+    policy = UltraHiTPolicy(run=run)
+    m, h = policy.models, policy.history
+    key = m.encoder_keys["gate_s1_T5"]
+    enc = m.encoders[key][0]
+    table = FrameTable.load(data, 32)
+    raw = load_frames(table.reader, "observation.images.ultrasound", "memory", None, 1)
+    np.testing.assert_array_equal((preprocess(raw[5], 32)[0, 0] * 255).round().numpy().astype(np.uint8), table.frames[5])
+    for stage in (1, 2):
+        ws = windows(table, "train", stage, 5)
+        row_of = {int(s): i for i, s in enumerate(ws.step)}
+        episode = table.reader.column("episode_index")
+        for ep in np.unique(episode[ws.step])[:2]:
+            h.reset()
+            for idx in np.flatnonzero((episode == ep) & (table.stage == stage)):
+                h.push(raw[idx])
+                i = row_of[int(idx)]
+                np.testing.assert_array_equal(h.action_history().numpy()[0], ws.action_history[i])
+                with torch.inference_mode():
+                    want = enc(table.tensor(ws.window[i]))[None]
+                    torch.testing.assert_close(h.features(key), want, rtol=1e-5, atol=1e-5)
+                a = int(table.action[idx])
+                h.set_action(a if a >= 0 else None)
+
+
+# ----------------------------------------------------------------------------- errors
+
+def test_registry_lists_the_learned_policies_without_importing_torch():
+    assert set(LEARNED) <= set(available_policies())
+    for name, cls in zip(LEARNED, (UltraHiTPolicy, UltraHiTSinglePolicy, E2ESinglePolicy)):
+        assert cls.name == name and LEARNED_POLICIES[name][1] == cls.description
+    code = "import sys, ultrahit.policies as p; p.available_policies(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_a_missing_run_folder_is_a_clear_error(tmp_path, monkeypatch):
+    with pytest.raises(RunFolderError, match="does not exist"):
+        UltraHiTPolicy(run=tmp_path / "nope")
+    monkeypatch.setenv(DEFAULT_RUN_ENV, str(tmp_path / "no-default"))
+    assert default_run_dir() == tmp_path / "no-default"
+    with pytest.raises(RunFolderError, match="ultrahit train"):
+        make_policy("ultrahit")
+
+
+def test_an_incomplete_or_mismatched_run_folder_is_a_clear_error(run, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(run, bad)
+    shutil.rmtree(bad / "gate_s2_T5")
+    with pytest.raises(RunFolderError, match=r"lacks the model gate_s2_T5/pretrained_model.*--model gate"):
+        UltraHiTPolicy(run=bad)
+    UltraHiTSinglePolicy(run=bad)  # T = 1 models are all there
+    shutil.rmtree(bad / "corrector_s1_T1" / "pretrained_model")
+    shutil.copytree(run / "stop" / "pretrained_model", bad / "corrector_s1_T1" / "pretrained_model")
+    with pytest.raises(RunFolderError, match="holds a stop_model, not a causal_transformer_policy"):
+        UltraHiTSinglePolicy(run=bad)
+    with pytest.raises(RunFolderError, match="lacks the model e2e"):
+        shutil.rmtree(bad / "e2e")
+        E2ESinglePolicy(run=bad)
+    with pytest.raises(ValueError, match="T = 1 variant"):
+        UltraHiTSinglePolicy(run=run, seq_len=5)
+
+
+def test_an_image_of_another_size_than_the_run_was_trained_on_is_a_clear_error(run):
+    policy = UltraHiTPolicy(run=run)
+    with pytest.raises(RunFolderError, match=r"trained on 256x256 images, this observation is 128x128"):
+        policy.act({"image": np.zeros((128, 128), np.uint8)})
+    with pytest.raises(ValueError, match=r"obs\['image'\]"):
+        policy.act({"image": None})
+
+
+def test_cli_bad_run_folder_is_exit_2_with_one_line(tmp_path, capsys):
+    assert main(["scan", "--policy", "ultrahit", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "s.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "does not exist" in err
+    assert main(["trials", "--policy", "rule-based", "--run", str(tmp_path), "--subject", "standard"]) == 2
+    assert "learned policies" in capsys.readouterr().err
+
+
+def test_run_folder_reaches_only_the_learned_policies():
+    assert policy_kwargs_for(["rule-based", "ultrahit"], "runs/x") == {"rule-based": {}, "ultrahit": {"run": "runs/x"}}
+    assert policy_kwargs_for(["expert"], None) == {"expert": {}}
