@@ -176,6 +176,9 @@ def test_registry_lists_the_learned_policies_without_importing_torch():
 def test_a_missing_run_folder_is_a_clear_error(tmp_path, monkeypatch):
     with pytest.raises(RunFolderError, match="does not exist"):
         UltraHiTPolicy(run=tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunFolderError, match="not a run folder: it holds no trained models"):
+        E2ESinglePolicy(run=tmp_path / "empty")
     monkeypatch.setenv(DEFAULT_RUN_ENV, str(tmp_path / "no-default"))
     assert default_run_dir() == tmp_path / "no-default"
     with pytest.raises(RunFolderError, match="ultrahit train"):
@@ -219,3 +222,16 @@ def test_cli_bad_run_folder_is_exit_2_with_one_line(tmp_path, capsys):
 def test_run_folder_reaches_only_the_learned_policies():
     assert policy_kwargs_for(["rule-based", "ultrahit"], "runs/x") == {"rule-based": {}, "ultrahit": {"run": "runs/x"}}
     assert policy_kwargs_for(["expert"], None) == {"expert": {}}
+
+
+def test_bf16_weights_decide_with_nearly_the_same_probabilities(run):
+    full = UltraHiTPolicy(run=run, evaluate_all=True, stop_threshold=1.0)
+    half = UltraHiTPolicy(run=run, evaluate_all=True, stop_threshold=1.0, precision="bf16")
+    assert half.models.stop.head.weight.dtype == torch.bfloat16
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        img = rng.integers(0, 255, (256, 256), dtype=np.uint8)
+        a, b = full.act({"image": img}).extras, half.act({"image": img}).extras
+        assert abs(a["gate_prob"] - b["gate_prob"]) < 0.05 and abs(a["stop_prob"] - b["stop_prob"]) < 0.05
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        UltraHiTPolicy(run=run, precision="fp16", device="cpu")

@@ -209,6 +209,9 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
     if precision == "fp16" and dev.type != "cuda":
         raise ValueError("precision fp16 needs a CUDA device (on a CPU use fp32 or bf16)")
     root = resolve_run(run)
+    if not any(root.glob(f"*/{PRETRAINED}/config.json")):
+        raise RunFolderError(f"{root} is not a run folder: it holds no trained models (*/{PRETRAINED}/); "
+                             f"write one with `ultrahit train --out {root}`")
     meta = _run_json(root)
     if kind == "e2e":
         names = {"e2e": E2EModel.model_type}
