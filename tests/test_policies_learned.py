@@ -62,7 +62,6 @@ def data(tmp_path_factory):
 def run(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny"
     assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
-    torch.set_num_threads(2)
     return out
 
 
