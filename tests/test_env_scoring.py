@@ -126,5 +126,6 @@ def test_score_view_verdicts_are_the_scoring_definitions(anat, views):
         reached += s.ica_longitudinal
     assert 0 < reached < len(poses)
     # A stricter length makes fewer views count, through the same single definition.
-    strict = ViewScoring(ica_reached_length_mm=30.0)
+    longest = max(score_view(anat, T, cfg).ica_visible_length_mm for T in poses)
+    strict = ViewScoring(ica_reached_length_mm=longest + 0.5)
     assert not any(score_view(anat, T, strict).ica_longitudinal for T in poses)

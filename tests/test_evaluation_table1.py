@@ -144,8 +144,8 @@ def test_resume_after_a_partial_run_and_refuse_changed_settings(tmp_path, monkey
 
 
 def test_unknown_method_is_a_clear_error_naming_the_registered(capsys, tmp_path) -> None:
-    with pytest.raises(ValueError, match=r"'ultrahit' is not a registered policy; registered: .*rule-based"):
-        parse_methods(["ultrahit=runs/cpu"])
+    with pytest.raises(ValueError, match=r"'ultrahit-v9' is not a registered policy; registered: .*rule-based"):
+        parse_methods(["ultrahit-v9=runs/cpu"])
     assert main(["table1", "--out", str(tmp_path / "r"), "--method", "no-such-policy", "--subjects", "1"]) == 2
     err = capsys.readouterr().err
     assert "no-such-policy" in err and "expert" in err and "rule-based-explore" in err

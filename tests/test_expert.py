@@ -47,22 +47,26 @@ def test_expert_needs_ground_truth():
 
 
 def test_expert_eases_the_pressure_on_a_shallow_ica_pressed_out_of_focus():
-    # S0149's ICA lies shallow: aligned on it but pressed 3 mm in, the vessel leaves the focus.
-    from ultrahit.env.scoring import score_view
+    # The valid population keeps every ICA well below the 9L's near focus edge, so the case is
+    # built with the scoring the expert is given: a focus band starting at 20 mm puts the
+    # standard subject's ICA just inside it, and pressing 3 mm in takes it out of focus.
+    from ultrahit.anatomy import Subject
+    from ultrahit.env.scoring import ViewScoring, score_view
 
-    anat = Population().subject("S0149").anatomy()
+    anat = Subject.standard().anatomy()
+    cfg = ViewScoring(focus_mm=(20.0, 35.0))
     ex = Expert(seed=0)
-    ex.reset({"anatomy": anat, "seed": 0})
+    ex.reset({"anatomy": anat, "seed": 0, "scoring": cfg})
     target = ex._t2
     pressed = target.copy()
     pressed[:3, 3] += 0.003 * target[:3, 2]
-    s = score_view(anat, pressed).stage2
-    assert s < score_view(anat, target).stage2 - 0.1
+    s = score_view(anat, pressed, cfg).stage2
+    assert s < score_view(anat, target, cfg).stage2 - 0.1
 
     def decide(T, score, force):
         ex._stage, ex._stage_steps, ex._pending = 2, 10, []
         info = {"T_patient_probe": T, "contact_force_n": force, "scores": {"stage2": score},
-                "view": score_view(anat, T)}
+                "view": score_view(anat, T, cfg)}
         return ex.act({"stage": 2}, info)
 
     d = decide(pressed, s, force=5.8)
