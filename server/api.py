@@ -23,6 +23,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from ultrahit.policies import available_policies
+from ultrahit.policies.registry import takes_run_folder
 from ultrahit.robot.actions import ACTIONS
 
 from .api_guard import (BodyLimit, error_responses, estop_source, finite_safe, origin_allowed,
@@ -131,7 +132,9 @@ def create_app(service: ConsoleService) -> FastAPI:
 
     @app.get("/api/policies", tags=["scans"])
     def policies() -> dict:
-        return {"policies": available_policies()}
+        pols = available_policies()
+        return {"policies": pols, "learned": sorted(n for n in pols if takes_run_folder(n)),
+                "default": service.autonomy.public()}
 
     @app.get("/api/actions", tags=["teleop"])
     def actions() -> dict:
@@ -209,7 +212,7 @@ def create_app(service: ConsoleService) -> FastAPI:
               summary="Start an autonomous scan (console in autonomous mode)")
     def scan_start(body: ScanBody) -> dict:
         return run(service.start_scan, body.policy, body.subject, body.start, body.motion, body.seed, body.record,
-                   body.operator, body.notes)
+                   body.operator, body.notes, body.run)
 
     @app.get("/api/scans/current", tags=["scans"])
     def scan_current() -> dict:
@@ -233,7 +236,7 @@ def create_app(service: ConsoleService) -> FastAPI:
               summary="Queue a batch of scans over subjects (own simulator, not the live robot)")
     def trial_submit(body: TrialBody) -> dict:
         return run(service.submit_trials, body.policy, body.subjects, body.split, body.count, list(body.starts),
-                   list(body.motions), body.repeats, body.seed)
+                   list(body.motions), body.repeats, body.seed, body.run)
 
     @app.get("/api/trials/{trial_id}", tags=["trials"], responses=error_responses(404))
     def trial_get(trial_id: str) -> dict:
@@ -416,7 +419,10 @@ def create_app(service: ConsoleService) -> FastAPI:
         for name, model in comps.items():
             props = model.get("properties", {})
             if name in ("ScanBody", "TrialBody") and "policy" in props:
-                props["policy"]["enum"] = policies
+                pol = props["policy"]
+                # An optional field is anyOf [string, null]: the names go on the string branch.
+                target = next((b for b in pol.get("anyOf", []) if b.get("type") == "string"), pol)
+                target["enum"] = policies
             if name == "ActionBody" and "action" in props:
                 props["action"]["enum"] = actions
             if "subject" in props:

@@ -59,14 +59,21 @@ class RecordingSaveBody(_Body):
 
 
 class ScanBody(EpisodeBody):
-    policy: str = Field(..., min_length=1, max_length=64, description="registered policy (GET /api/policies)")
+    policy: str = Field(..., min_length=1, max_length=64,
+                        description="registered policy (GET /api/policies; its 'default' is the console's)")
+    run: Optional[str] = Field(None, min_length=1, max_length=500,
+                               description="run folder of a learned policy (written by `ultrahit train --out`; "
+                                           "default: the console's model)")
     record: bool = Field(False, description="record the scan into the dataset (saved when it ends)")
     operator: Optional[str] = Field(None, max_length=80)
     notes: str = Field("", max_length=2000)
 
 
 class TrialBody(_Body):
-    policy: str = Field(..., min_length=1, max_length=64)
+    policy: str = Field(..., min_length=1, max_length=64, description="registered policy (GET /api/policies)")
+    run: Optional[str] = Field(None, min_length=1, max_length=500,
+                               description="run folder of a learned policy (written by `ultrahit train --out`; "
+                                           "default: the console's model)")
     subjects: Optional[list[str]] = Field(None, max_length=1000, description="subject ids; or give a split")
     split: Optional[Literal["train", "val", "test"]] = None
     count: Optional[int] = Field(None, ge=1, le=1000, description="first N subjects of the split")

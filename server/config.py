@@ -59,6 +59,10 @@ class ConsoleConfig:
         max_trial_scans: largest scripted-trial batch accepted (2000).
         max_body_bytes: largest request body accepted (64 KiB; a bigger one is a 413
             before it is parsed; the emergency stop is never refused, its body is cut).
+        policy: default autonomous policy (``None``: ``ultrahit`` when its model folder
+            loads, else ``expert``; see :mod:`server.policies`).
+        run: run folder of the learned policies (``None``: ``models/ultrahit-cpu/`` or
+            ``$ULTRAHIT_MODEL``).
         allowed_origins: web origins (``"https://lab.example:8443"``) whose pages may open the
             console's WebSockets besides its own and the viser console's (none).
     """
@@ -87,6 +91,8 @@ class ConsoleConfig:
     max_trial_scans: int = 2000
     max_body_bytes: int = 65536
     allowed_origins: tuple[str, ...] = ()
+    policy: str | None = None
+    run: Path | None = None
     log_level: str = "info"
 
     def __post_init__(self) -> None:

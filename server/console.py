@@ -19,13 +19,13 @@ from typing import Any
 
 from ultrahit.anatomy import Population
 from ultrahit.env import EnvConfig
-from ultrahit.policies import available_policies, make_policy
 from ultrahit.robot.actions import get_action
 from ultrahit.robot.backend import EpisodeSpec, SimBackend
 
 from .config import ConsoleConfig
 from .control import ControlLeases, Lease, check_token
-from .errors import Conflict, ConsoleError, InvalidRequest, NotFound
+from .errors import Conflict, ConsoleError, InvalidRequest, NotFound, Unavailable
+from .policies import AutonomyChoice, PolicyPool, choose_default
 from .recorder import RecorderService
 from .scan_run import ScanRun
 from .sim_loop import MODES, SimulationLoop
@@ -44,13 +44,18 @@ class ConsoleService:
     def __init__(self, config: ConsoleConfig | None = None, env_config: EnvConfig | None = None):
         self.config, self.token_generated = (config or ConsoleConfig()).resolved()
         cfg = self.config
+        # First, before the simulator is built: a bad --policy / --run fails fast (ValueError).
+        self.policies = PolicyPool(cfg.run)
+        self.autonomy: AutonomyChoice = choose_default(self.policies, cfg.policy, cfg.run)
+        log.info("autonomous policy: %s (%s)", self.autonomy.policy, self.autonomy.reason)
         self.env_config = env_config or EnvConfig()
         self.catalog = SubjectCatalog(Population(seed=cfg.population_seed, size=cfg.population_size))
         self.backend = SimBackend(self.env_config, cfg.estop_stiffness_scale)
         self.leases = ControlLeases(cfg.lease_timeout_s)
         self.recorder = RecorderService(cfg.dataset_root, fps=1.0 / self.env_config.decision_period_s)
         self.loop = SimulationLoop(self.backend, cfg, self.recorder, self.leases)
-        self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans)
+        self.loop.autonomy = self.autonomy.public()
+        self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans, pool=self.policies)
         self._prep_lock = threading.Lock()
         self._scan_ids = itertools.count(1)
         self.started_at = time.time()
@@ -227,11 +232,14 @@ class ConsoleService:
                 "episodes": self.recorder.list_episodes()}
 
     # --- autonomous scans ------------------------------------------------------------------------
-    def start_scan(self, policy: str, subject: str, start: str = "good", motion: str = "still", seed: int = 0,
-                   record: bool = False, operator: str | None = None, notes: str = "") -> dict[str, Any]:
-        names = available_policies()
-        if policy not in names:
-            raise InvalidRequest(f"unknown policy {policy!r}; available: {sorted(names)}")
+    def start_scan(self, policy: str | None, subject: str, start: str = "good", motion: str = "still", seed: int = 0,
+                   record: bool = False, operator: str | None = None, notes: str = "",
+                   run: str | None = None) -> dict[str, Any]:
+        """Start an autonomous scan with ``policy`` (``None``: the default autonomous policy)
+        and, for a learned policy, the run folder ``run`` (``None``: the console's)."""
+        if policy is None:
+            policy = self.autonomy.policy
+        self.policies.key(policy, run)  # the name and run-folder use, before anything else
         if self.recorder.active:  # a new scan would end the recorded episode under it
             raise Conflict("an episode is being recorded: save or discard it before starting a scan")
         if not self._prep_lock.acquire(blocking=False):
@@ -241,22 +249,34 @@ class ConsoleService:
             st = self.loop.call("check_motion")
             if st["mode"] != "autonomous":
                 raise Conflict("switch the console to autonomous mode to start a scan (PUT /api/mode)")
-            pol = make_policy(policy)
-            prepared = self._prepare(spec)
-            scan_id = f"A{next(self._scan_ids):04d}"
-            run = ScanRun(scan_id, policy, spec, bool(record), bool(getattr(pol, "privileged", False)))
-            if record:
-                motion_json = json.dumps({"motion": spec.motion or "still", "seed": spec.seed})
-                who = (operator or f"policy:{policy}").strip()
-                self.recorder.start(spec.subject, spec.start_label, motion_json, who, self.catalog.split_of(subject),
-                                    notes)
+            pol, key = self.policies.take(policy, run)  # RunFolderError (ValueError) -> 422
+            handed_over = False
             try:
-                return self.loop.call("start_scan", run=run, spec=spec, prepared=prepared, policy=pol,
-                                      context_extra={"scoring": self.env_config.scoring})
-            except Exception:
+                prepared = self._prepare(spec)
+                scan_id = f"A{next(self._scan_ids):04d}"
+                scan = ScanRun(scan_id, policy, spec, bool(record), bool(getattr(pol, "privileged", False)),
+                               run_folder=key[1])
                 if record:
-                    self.recorder.discard()
-                raise
+                    motion_json = json.dumps({"motion": spec.motion or "still", "seed": spec.seed})
+                    who = (operator or f"policy:{policy}").strip()
+                    self.recorder.start(spec.subject, spec.start_label, motion_json, who,
+                                        self.catalog.split_of(subject), notes)
+                try:
+                    out = self.loop.call("start_scan", run=scan, spec=spec, prepared=prepared, policy=pol,
+                                         context_extra={"scoring": self.env_config.scoring},
+                                         on_exit=lambda p: self.policies.give_back(key, p))
+                    handed_over = True
+                    return out
+                except Unavailable:
+                    handed_over = True  # the command may still run and start the policy's thread
+                    raise
+                except Exception:
+                    if record:
+                        self.recorder.discard()
+                    raise
+            finally:
+                if not handed_over:
+                    self.policies.give_back(key, pol)
         finally:
             self._prep_lock.release()
 
@@ -277,7 +297,8 @@ class ConsoleService:
 
     # --- trials --------------------------------------------------------------------------------
     def submit_trials(self, policy: str, subjects: list[str] | None, split: str | None, count: int | None,
-                      starts: list[str], motions: list[str], repeats: int, seed: int) -> dict[str, Any]:
+                      starts: list[str], motions: list[str], repeats: int, seed: int,
+                      run: str | None = None) -> dict[str, Any]:
         for s in starts:
             self._check_choice("start condition", s, ("good", "poor"))
         for m in motions:
@@ -292,7 +313,7 @@ class ConsoleService:
             raise InvalidRequest("give the subjects: a list of ids, or a split (and optionally a count)")
         if not ids:
             raise InvalidRequest("the batch has no subjects")
-        spec = TrialSpec(policy, tuple(ids), tuple(starts), tuple(motions), int(repeats), int(seed))
+        spec = TrialSpec(policy, tuple(ids), tuple(starts), tuple(motions), int(repeats), int(seed), run)
         return self.trials.submit(spec)
 
     # --- emergency stop --------------------------------------------------------------------------

@@ -47,12 +47,17 @@ class ScanRun:
     result: dict[str, Any] | None = None
     error: str | None = None
     ended_wall: float | None = None
+    run_folder: str | None = None  # the learned policy's run folder
+    #: What the last decision carried for display (see :func:`decision_view`).
+    last_view: dict[str, Any] | None = None
 
-    def note_decision(self, dec: Decision, stage: int) -> None:
-        """Count a decision taken in ``stage`` (before it executes)."""
+    def note_decision(self, dec: Decision, stage: int, wait_ms: float | None = None) -> None:
+        """Count a decision taken in ``stage`` (before it executes); ``wait_ms``: how long the
+        simulation waited for it (the policy thread's answer time)."""
         self.decisions += 1
         self.last_gate = dec.gate
         self.last_note = dec.note
+        self.last_view = decision_view(dec, stage, wait_ms)
         self.tally.note_action(dec.action, stage)
 
     def note_outcome(self, info: dict[str, Any]) -> bool:
@@ -70,9 +75,50 @@ class ScanRun:
             "start": self.spec.start_label, "motion": self.spec.motion or "still", "seed": self.spec.seed,
             "record": self.record, "state": self.state, "decisions": self.decisions,
             "corrections": self.corrections, "last_gate": self.last_gate, "last_note": self.last_note,
+            "run_folder": self.run_folder, "decision": self.last_view,
             "started_at": self.started_wall, "ended_at": self.ended_wall,
             "result": self.result, "error": self.error,
         }
+
+
+#: Keys of ``Decision.extras`` the console shows (the learned policies fill them; see
+#: :mod:`ultrahit.policies.learned`); other policies' extras are shown as they come.
+LEARNED_VIEW_KEYS = ("stage", "stop_prob", "gate_prob", "corrector_top", "T", "infer_ms")
+
+
+def _plain(v: Any, depth: int = 0) -> Any:
+    """A JSON-ready copy of an extras value (numbers rounded, unknown objects as text)."""
+    if v is None or isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, (int, float)):
+        return round(float(v), 4) if isinstance(v, float) else v
+    if hasattr(v, "item") and getattr(v, "ndim", 1) == 0:  # numpy / torch scalars
+        return _plain(v.item(), depth)
+    if isinstance(v, (list, tuple)) and depth < 3:
+        return [_plain(x, depth + 1) for x in v[:16]]
+    if isinstance(v, dict) and depth < 3:
+        return {str(k): _plain(x, depth + 1) for k, x in list(v.items())[:16]}
+    return str(v)[:200]
+
+
+def decision_view(dec: Decision, stage: int, wait_ms: float | None = None) -> dict[str, Any]:
+    """What the pages show of one decision: the action, the gate's choice, and for a learned
+    policy the gate's probability, the corrector's top actions, the stop probability and the
+    stage it decided in (``learned``: True); for any other policy whatever its ``extras`` hold."""
+    ex = dict(dec.extras or {})
+    learned = "stop_prob" in ex
+    view: dict[str, Any] = {
+        "action": dec.action, "note": dec.note, "stage": int(ex.get("stage", stage)) if learned else stage,
+        "gate": None if dec.gate is None else ("corrective" if dec.gate else "routine"),
+        "learned": learned, "wait_ms": None if wait_ms is None else round(wait_ms, 2),
+    }
+    if learned:
+        for k in LEARNED_VIEW_KEYS[1:]:
+            view[k] = _plain(ex.get(k))
+        view["extras"] = {k: _plain(v) for k, v in ex.items() if k not in LEARNED_VIEW_KEYS}
+    else:
+        view["extras"] = {k: _plain(v) for k, v in ex.items()}
+    return view
 
 
 def build_result(run: ScanRun, summary: dict[str, Any], final_info: dict[str, Any],
@@ -91,11 +137,13 @@ class PolicyWorker:
     """Runs ``policy.reset`` then ``policy.act`` per request on its own thread."""
 
     def __init__(self, policy: Policy, context: dict[str, Any], scan_id: str,
-                 post: Callable[[str, dict[str, Any]], None]):
+                 post: Callable[[str, dict[str, Any]], None],
+                 on_exit: Callable[[Policy], None] | None = None):
         self.policy = policy
         self.context = context
         self.scan_id = scan_id
         self._post = post
+        self._on_exit = on_exit
         self._requests: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name=f"policy-{scan_id}", daemon=True)
         self._thread.start()
@@ -111,6 +159,17 @@ class PolicyWorker:
 
     def _run(self) -> None:
         try:
+            self._serve()
+        finally:
+            # Only now may another scan use this policy instance (its act has returned).
+            if self._on_exit is not None:
+                try:
+                    self._on_exit(self.policy)
+                except Exception:
+                    log.exception("giving the policy back failed")
+
+    def _serve(self) -> None:
+        try:
             self.policy.reset(self.context)
         except Exception as e:  # a policy that cannot start must not take the console down
             log.exception("policy reset failed")
@@ -121,6 +180,7 @@ class PolicyWorker:
             if item is None:
                 return
             obs, info = item
+            t0 = time.perf_counter()
             try:
                 dec = self.policy.act(obs, info)
                 if not isinstance(dec, Decision):
@@ -129,4 +189,5 @@ class PolicyWorker:
                 log.exception("policy act failed")
                 self._post("policy_error", {"scan_id": self.scan_id, "error": f"policy failed: {e}"})
                 return
-            self._post("policy_decision", {"scan_id": self.scan_id, "decision": dec})
+            self._post("policy_decision", {"scan_id": self.scan_id, "decision": dec,
+                                           "wait_ms": (time.perf_counter() - t0) * 1e3})

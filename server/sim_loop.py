@@ -74,6 +74,8 @@ class SimulationLoop:
         self.scan: ScanRun | None = None
         self.worker: PolicyWorker | None = None
         self.scans: dict[str, dict[str, Any]] = {}  # scan id -> public state (finished ones kept)
+        #: The default autonomous policy and why (:class:`server.policies.AutonomyChoice`).
+        self.autonomy: dict[str, Any] | None = None
         self.watchdog_hold: str | None = None
         self.last_action: str | None = None
         self.last_result: dict[str, Any] | None = None  # teleop episode summary when it ends
@@ -420,7 +422,8 @@ class SimulationLoop:
                 "stage": int(b.env.stage) if b.env else None, "episode_done": b.episode_done}
 
     def _cmd_start_scan(self, run: ScanRun, spec: EpisodeSpec, prepared: Any, policy: Any,
-                        context_extra: dict[str, Any]) -> dict[str, Any]:
+                        context_extra: dict[str, Any],
+                        on_exit: Callable[[Any], None] | None = None) -> dict[str, Any]:
         self._cmd_check_motion()
         if self.mode != "autonomous":
             raise Conflict("switch the console to autonomous mode to start a scan")
@@ -430,7 +433,7 @@ class SimulationLoop:
         ctx = {"anatomy": self.backend.anatomy, "seed": int(spec.seed), "subject_id": spec.subject.subject_id,
                "start": spec.start_label, **context_extra}
         self.scan = run
-        self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post)
+        self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post, on_exit)
         self.scans[run.scan_id] = run.public()
         self._ask_policy()
         self.message = f"scan {run.scan_id} running: {run.policy_name} on {public_subject_id(spec.subject.subject_id)}"
@@ -443,7 +446,7 @@ class SimulationLoop:
         self._end_scan("operator abort")
         return run.public()
 
-    def _cmd_policy_decision(self, scan_id: str, decision: Decision) -> None:
+    def _cmd_policy_decision(self, scan_id: str, decision: Decision, wait_ms: float | None = None) -> None:
         run = self.scan
         if run is None or run.scan_id != scan_id or run.state != "running" or self.estop["latched"]:
             return  # a late answer for a scan that has ended
@@ -451,7 +454,7 @@ class SimulationLoop:
         b = self.backend
         try:
             stage = int(b.last_obs["stage"])
-            run.note_decision(decision, stage)
+            run.note_decision(decision, stage, wait_ms)
             res = self._begin(decision.action, decision)
         except (ValueError, RuntimeError) as e:
             self._end_scan(f"policy error: {e}")

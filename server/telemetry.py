@@ -165,6 +165,7 @@ def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: f
         "control": loop.leases.public(),
         "recording": loop.recorder.state(),
         "watchdog": loop.watchdog_hold,
+        "autonomy": getattr(loop, "autonomy", None),
     }
     if loop.estop.get("latched") is False and "last" in loop.estop:
         snap["estop"] = {"latched": False, "last": loop.estop["last"]}
@@ -174,6 +175,7 @@ def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: f
         snap["action"] = {"current": None, "progress": 0.0, "last": None, "queued": None}
         snap["gate"] = None
         snap["scan"] = None
+        snap["decision"] = None
         return snap
     env = b.env
     imp = b.env_config.sim.impedance
@@ -214,4 +216,6 @@ def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: f
     gate = run.last_gate if run is not None else None
     snap["gate"] = None if gate is None else ("corrective" if gate else "routine")
     snap["scan"] = run.public() if run is not None else None
+    # What the policy's last decision carried (learned: gate / corrector / stop probabilities).
+    snap["decision"] = run.last_view if run is not None else None
     return snap

@@ -18,9 +18,8 @@ from typing import Any
 
 from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.evaluation.trials import run_scan, summarize
-from ultrahit.policies import make_policy
-
 from .errors import Conflict, InvalidRequest, NotFound
+from .policies import PolicyPool
 from .subjects import SubjectCatalog
 
 log = logging.getLogger(__name__)
@@ -40,6 +39,7 @@ class TrialSpec:
     motions: tuple[str, ...] = ("still",)
     repeats: int = 1
     seed: int = 0
+    run: str | None = None  # run folder of a learned policy (None: the console's default)
 
     @property
     def total(self) -> int:
@@ -60,10 +60,12 @@ class TrialJob:
     started_at: float | None = None
     ended_at: float | None = None
     cancel: threading.Event = field(default_factory=threading.Event)
+    run_folder: str | None = None  # the run folder the learned policy loaded (resolved)
 
     def public(self, with_results: bool = True) -> dict[str, Any]:
         s = self.spec
-        d = {"trial_id": self.trial_id, "state": self.state, "policy": s.policy, "subjects": list(s.subjects),
+        d = {"trial_id": self.trial_id, "state": self.state, "policy": s.policy, "run": s.run,
+             "run_folder": self.run_folder, "subjects": list(s.subjects),
              "starts": list(s.starts), "motions": list(s.motions), "repeats": s.repeats, "seed": s.seed,
              "total": s.total, "completed": self.completed, "progress": round(self.completed / s.total, 4),
              "current": self.current, "summary": self.summary, "error": self.error,
@@ -77,8 +79,9 @@ class TrialManager:
     """Queue and worker of scripted-trial batches (thread-safe)."""
 
     def __init__(self, catalog: SubjectCatalog, env_config: EnvConfig | None = None, keep: int = 50,
-                 max_scans: int = 2000):
+                 max_scans: int = 2000, pool: PolicyPool | None = None):
         self.catalog = catalog
+        self.pool = pool or PolicyPool()
         self.env_config = env_config or EnvConfig()
         self.keep = keep
         self.max_scans = max_scans
@@ -90,17 +93,22 @@ class TrialManager:
         self._thread.start()
 
     def submit(self, spec: TrialSpec) -> dict[str, Any]:
-        """Validate and queue a batch; InvalidRequest names the bad field."""
-        from ultrahit.policies import available_policies
-        if spec.policy not in available_policies():
-            raise InvalidRequest(f"unknown policy {spec.policy!r}; available: {sorted(available_policies())}")
+        """Validate and queue a batch; InvalidRequest names the bad field. A learned policy's
+        run folder is loaded here, so a missing or mismatched one is refused now (422) rather
+        than failing the batch later."""
+        self.pool.key(spec.policy, spec.run)  # unknown policy, or a run folder it does not take
         for sid in spec.subjects:
             self.catalog.validate(sid)
         if spec.total > self.max_scans:
             raise InvalidRequest(f"a batch of {spec.total} scans is more than the {self.max_scans} allowed")
+        try:
+            pol, key = self.pool.take(spec.policy, spec.run)
+        except ValueError as e:  # RunFolderError: one line saying what is wrong with the folder
+            raise InvalidRequest(str(e)) from None
+        self.pool.give_back(key, pol)
         with self._lock:
             tid = f"T{next(self._ids):04d}"
-            job = TrialJob(tid, spec)
+            job = TrialJob(tid, spec, run_folder=key[1])
             self._jobs[tid] = job
             self._trim()
         self._q.put(job)
@@ -163,8 +171,9 @@ class TrialManager:
                 raise _Cancelled()
             time.sleep(0)  # let the real-time simulation thread have the interpreter
 
+        policy, key = None, None
         try:
-            policy = make_policy(s.policy)
+            policy, key = self.pool.take(s.policy, s.run)
             jobs = [(sid, st, m, r) for sid in s.subjects for st in s.starts for m in s.motions
                     for r in range(s.repeats)]
             for i, (sid, st, m, r) in enumerate(jobs):
@@ -186,6 +195,8 @@ class TrialManager:
         except Exception as e:  # a failing policy ends its batch, not the console
             log.exception("trial %s failed", job.trial_id)
             state, job.error = "failed", f"{type(e).__name__}: {e}"
+        if policy is not None and key is not None:
+            self.pool.give_back(key, policy)
         with self._lock:
             job.state, job.current, job.ended_at = state, None, time.time()
             if job.results:

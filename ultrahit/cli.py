@@ -478,6 +478,10 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="datasets/console", help="where recordings are saved")
     p.add_argument("--checkpoints", default="checkpoints", help="where learned policies look for checkpoints")
     p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
+    p.add_argument("--policy", default=None,
+                   help="default autonomous policy (default: ultrahit when its model folder loads, else expert)")
+    p.add_argument("--run", default=None, help="run folder of the learned policies (default: models/ultrahit-cpu/ "
+                                               "or $ULTRAHIT_MODEL)")
     p.add_argument("--display-fps", type=float, default=20.0, help="ultrasound display frames per second")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
@@ -496,7 +500,8 @@ def _run_serve(args: argparse.Namespace) -> int:
                         checkpoints_root=Path(args.checkpoints), population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,
                         display_fps=args.display_fps, log_level=args.log_level,
-                        allowed_origins=tuple(args.allow_origin))
+                        allowed_origins=tuple(args.allow_origin), policy=args.policy,
+                        run=None if args.run is None else Path(args.run))
     return serve(cfg)
 
 

@@ -1,0 +1,137 @@
+"""Which autonomous policy the console runs, and the policy instances it hands to scans.
+
+``ultrahit serve --policy NAME [--run DIR]`` names the default autonomous policy. Without
+``--policy`` the console prefers the learned ``ultrahit`` policy when its model folder (the
+shipped ``models/ultrahit-cpu/``, ``$ULTRAHIT_MODEL`` or ``--run``) loads, else the privileged
+``expert``; :class:`AutonomyChoice` says which one it chose and why (logged, in the state
+snapshot, on both pages).
+
+Loading a learned run folder takes a second or more, so :class:`PolicyPool` keeps the loaded
+instances: a scan takes one out and the scan's policy thread gives it back when it exits (two
+scans never share an instance, so a late ``act`` of an aborted scan cannot touch the history of
+the next one). A missing or mismatched run folder is a
+:class:`~ultrahit.policies.learned_run.RunFolderError` (a ``ValueError`` with one line), which
+the REST API answers with 422 and the CLI with exit status 2.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from ultrahit.policies import Policy, available_policies, make_policy
+from ultrahit.policies.registry import LEARNED_POLICIES, takes_run_folder
+
+from .errors import InvalidRequest
+
+log = logging.getLogger(__name__)
+
+#: The policy the console prefers when a trained model loads, and its fallback.
+PREFERRED, FALLBACK = "ultrahit", "expert"
+
+
+@dataclass(frozen=True)
+class AutonomyChoice:
+    """The default autonomous policy: ``policy``, its run folder (learned policies; ``None``:
+    the default model folder), ``reason`` (one line for the log and the pages) and whether the
+    operator chose it (``--policy``) or the console did."""
+
+    policy: str
+    run: str | None
+    reason: str
+    chosen_by: str  # "operator" | "console"
+    learned: bool
+
+    def public(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def check_policy_name(name: str) -> str:
+    """``name`` if registered, else an :class:`InvalidRequest` listing the valid names."""
+    names = available_policies()
+    if name not in names:
+        raise InvalidRequest(f"unknown policy {name!r}; available: {sorted(names)}")
+    return name
+
+
+def _run_key(run: str | os.PathLike[str] | None) -> str | None:
+    return None if run is None else str(Path(run).expanduser().resolve())
+
+
+class PolicyPool:
+    """Loaded policy instances by ``(name, run)``, taken by a scan and given back after it.
+
+    Args:
+        default_run: run folder of learned policies when a request names none (``None``: the
+            policies' own default, ``models/ultrahit-cpu/`` or ``$ULTRAHIT_MODEL``).
+        keep: idle instances kept per ``(name, run)`` (each learned one holds its models).
+    """
+
+    def __init__(self, default_run: str | os.PathLike[str] | None = None, keep: int = 1):
+        self.default_run = None if default_run is None else str(default_run)
+        self.keep = keep
+        self._idle: dict[tuple[str, str | None], list[Policy]] = {}
+        self._lock = threading.Lock()
+
+    def key(self, name: str, run: str | os.PathLike[str] | None = None) -> tuple[str, str | None]:
+        """The pool key; a run folder for a policy that takes none is an :class:`InvalidRequest`."""
+        check_policy_name(name)
+        if not takes_run_folder(name):
+            if run is not None:
+                raise InvalidRequest(f"policy {name!r} takes no run folder; the learned policies "
+                                     f"({', '.join(LEARNED_POLICIES)}) do")
+            return name, None
+        return name, _run_key(run if run is not None else self.default_run)
+
+    def take(self, name: str, run: str | os.PathLike[str] | None = None) -> tuple[Policy, tuple[str, str | None]]:
+        """An idle instance, or a new one (loads a learned run: RunFolderError when it cannot)."""
+        k = self.key(name, run)
+        with self._lock:
+            idle = self._idle.get(k)
+            if idle:
+                return idle.pop(), k
+        kwargs = {"run": k[1]} if takes_run_folder(name) else {}
+        return make_policy(name, **kwargs), k
+
+    def give_back(self, key: tuple[str, str | None], policy: Policy) -> None:
+        """Return an instance whose scan thread has exited (called from that thread)."""
+        with self._lock:
+            idle = self._idle.setdefault(key, [])
+            if len(idle) < self.keep:
+                idle.append(policy)
+
+    def idle_count(self) -> int:
+        with self._lock:
+            return sum(len(v) for v in self._idle.values())
+
+
+def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[str] | None) -> AutonomyChoice:
+    """Decide the default autonomous policy (see the module docstring).
+
+    An operator's ``policy`` (and ``run``) must load: a bad name or run folder raises (a
+    ``ValueError``; ``ultrahit serve`` exits with status 2). Without ``policy`` the console
+    tries ``ultrahit`` and falls back to ``expert`` with the reason. The loaded instance is
+    kept in ``pool`` for the first scan.
+    """
+    from ultrahit.policies.learned_run import default_run_dir  # torch: only when a choice is made
+    if policy is not None:
+        try:
+            k = pool.key(policy, run)
+        except InvalidRequest as e:
+            raise ValueError(e.message) from None
+        if takes_run_folder(policy):
+            inst, k = pool.take(policy, run)  # RunFolderError (a ValueError) when it cannot load
+            pool.give_back(k, inst)
+            where = k[1] or str(default_run_dir())
+            return AutonomyChoice(policy, where, f"--policy {policy}: model loaded from {where}", "operator", True)
+        return AutonomyChoice(policy, None, f"--policy {policy}", "operator", False)
+    try:
+        inst, k = pool.take(PREFERRED, run)
+    except ValueError as e:  # RunFolderError: no (usable) model, the expert scans instead
+        return AutonomyChoice(FALLBACK, None, f"{PREFERRED} unavailable, using {FALLBACK}: {e}", "console", False)
+    pool.give_back(k, inst)
+    where = k[1] or str(default_run_dir())
+    return AutonomyChoice(PREFERRED, where, f"trained model loaded from {where}", "console", True)
