@@ -19,7 +19,16 @@ Figures are printed; nothing is asserted (the tests check behaviour, not speed).
     .venv/bin/python bench/bench_console.py --fuzz /work/venv-fuzz/bin/schemathesis \
         [--fuzz-examples 150] [--fuzz-seconds 420]
 
-instead runs a bounded schema-driven fuzz of the OpenAPI (schemathesis, installed in a side
+    .venv/bin/python bench/bench_console.py --learned-run RUN_DIR [--scans 2] [--policy-nice 10]
+
+instead measures the simulation's timing during autonomous scans of a learned policy against
+the rule-based one and an idle console, in one console process: real-time factor (sampled every
+0.2 s), control ticks that ran late (> ``late_tick_s`` after they fell due), the largest tick
+lag, dropped ticks, and the policy's inference time and answer time per decision; then the
+resident memory of a separate ``ultrahit serve --policy ultrahit --run RUN_DIR`` process (VmRSS
+after start and after a scan, VmHWM peak).
+
+    .venv/bin/python bench/bench_console.py --fuzz of the OpenAPI (schemathesis, installed in a side
 venv, never in the project's) against a console on 127.0.0.1 and counts the responses by
 status from its HAR report: the 5xx count must be 0.
 """
@@ -89,6 +98,12 @@ def main() -> int:
     ap.add_argument("--estops", type=int, default=10, help="emergency stops to time")
     ap.add_argument("--no-browser", action="store_true", help="skip the headless-Chromium measurement")
     ap.add_argument("--viser-detail", default="full", choices=["full", "light"], help="3-D detail of viser")
+    ap.add_argument("--learned-run", default=None, metavar="RUN_DIR",
+                    help="measure loop timing and memory with a learned policy from this run folder instead")
+    ap.add_argument("--scans", type=int, default=2, help="--learned-run: scans per policy")
+    ap.add_argument("--learned-policy", default="ultrahit", help="--learned-run: the learned policy")
+    ap.add_argument("--policy-nice", type=int, default=None,
+                    help="--learned-run: nice steps of the policy thread (default: the console's)")
     ap.add_argument("--fuzz", metavar="SCHEMATHESIS", default=None,
                     help="run a bounded schemathesis fuzz (path of its executable) instead of the benchmark")
     ap.add_argument("--fuzz-examples", type=int, default=150, help="fuzz: examples per operation")
@@ -96,6 +111,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.fuzz:
         return fuzz(args.fuzz, args.fuzz_examples, args.fuzz_seconds)
+    if args.learned_run:
+        return learned(args)
 
     tmp = Path(tempfile.mkdtemp(prefix="ultrahit-bench-"))
     cfg = ConsoleConfig(api_port=free_port(), viser_port=free_port(), token=TOKEN, dataset_root=tmp / "ds",
@@ -164,6 +181,138 @@ def main() -> int:
         srv.stop()
     width = max(len(k) for k, _ in rows)
     print("\nUltraHiT console benchmark (this machine; Chromium uses software WebGL)")
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+    return 0
+
+
+def _timed_scans(b: Bench, policy: str | None, scans: int, idle_s: float = 8.0) -> dict:
+    """Timing of the simulation over ``scans`` scans of ``policy`` (None: idle for idle_s)."""
+    import threading
+    rtfs: list[float] = []
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(0.2):
+            rtfs.append(b.state()["rtf"])
+    s0 = b.state()
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    infer, wait, decisions, outcomes, lag = [], [], 0, [], 0.0
+    t0 = time.monotonic()
+    if policy is None:
+        time.sleep(idle_s)
+        lag = b.state()["max_tick_lag_ms"]
+    for _ in range(scans if policy else 0):
+        b.acquire()
+        scan_id = b.post("/api/scans", {"policy": policy, "subject": "standard", "start": "good"})["scan_id"]
+        seen = -1
+        while True:
+            st = b.state()
+            sc, d = st.get("scan") or {}, st.get("decision")
+            if sc.get("scan_id") == scan_id and d and sc["decisions"] != seen:
+                seen = sc["decisions"]
+                if d.get("infer_ms") is not None:
+                    infer.append(float(d["infer_ms"]))
+                if d.get("wait_ms") is not None:
+                    wait.append(float(d["wait_ms"]))
+            if sc.get("scan_id") == scan_id and sc["state"] != "running":
+                decisions += sc["decisions"]
+                outcomes.append(sc["state"] + ("" if not sc.get("result") else
+                                               f" ({'Final-ICA' if sc['result']['final_ica'] else sc['result']['failure']})"))
+                lag = max(lag, st["max_tick_lag_ms"])
+                break
+            time.sleep(0.05)
+    stop.set()
+    t.join()
+    s1 = b.state()
+    return {"wall_s": time.monotonic() - t0, "rtf_min": min(rtfs), "rtf_mean": statistics.mean(rtfs),
+            "late": s1["late_ticks"] - s0["late_ticks"], "dropped": s1["dropped_ticks"] - s0["dropped_ticks"],
+            "ticks": s1["tick"] - s0["tick"], "max_lag_ms": lag, "decisions": decisions, "outcomes": outcomes,
+            "infer": infer, "wait": wait}
+
+
+def _rss_of_serve(run: str, policy: str) -> str:
+    """Resident memory of ``ultrahit serve`` with the learned model loaded (own process)."""
+    import os
+    import subprocess
+    port, vport = free_port(), free_port()
+    env = dict(os.environ, ULTRAHIT_TOKEN=TOKEN)
+    p = subprocess.Popen([sys.executable, "-m", "ultrahit", "serve", "--policy", policy, "--run", run,
+                          "--port", str(port), "--viser-port", str(vport), "--log-level", "warning",
+                          "--dataset", tempfile.mkdtemp(prefix="ultrahit-bench-")],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def mem() -> dict[str, float]:
+        out = {}
+        for line in Path(f"/proc/{p.pid}/status").read_text().splitlines():
+            if line.startswith(("VmRSS", "VmHWM")):
+                k, v = line.split(":")
+                out[k] = int(v.split()[0]) / 1024
+        return out
+    try:
+        url = f"http://127.0.0.1:{port}"
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            try:
+                if httpx.get(url + "/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.5)
+        time.sleep(3.0)
+        started = mem()
+        http = httpx.Client(base_url=url, timeout=30)
+        h = {"Authorization": f"Bearer {TOKEN}"}
+        h["X-Lease"] = http.post("/api/control/acquire", json={"client": "bench"}, headers=h).json()["lease_id"]
+        http.put("/api/mode", json={"mode": "autonomous"}, headers=h).raise_for_status()
+        http.post("/api/scans", json={"policy": policy, "subject": "standard", "start": "good"},
+                  headers=h).raise_for_status()
+        end = time.monotonic() + 300
+        while time.monotonic() < end and (http.get("/api/state").json().get("scan") or {}).get("state") == "running":
+            time.sleep(0.5)
+        after = mem()
+    finally:
+        p.terminate()
+        p.wait(30)
+    return (f"VmRSS {started['VmRSS']:.0f} MiB after start, {after['VmRSS']:.0f} MiB after a {policy} scan; "
+            f"peak VmHWM {after['VmHWM']:.0f} MiB (target < 1536 MiB; viser on)")
+
+
+def learned(args: argparse.Namespace) -> int:
+    """Simulation timing during learned vs rule-based scans, and the console's memory."""
+    if args.policy_nice is not None:
+        import server.scan_run as scan_run
+        scan_run.POLICY_NICE = args.policy_nice
+    tmp = Path(tempfile.mkdtemp(prefix="ultrahit-bench-"))
+    cfg = ConsoleConfig(api_port=free_port(), viser=False, token=TOKEN, dataset_root=tmp / "ds",
+                        log_level="warning", policy=args.learned_policy, run=Path(args.learned_run))
+    srv = ConsoleServer(cfg).start()
+    rows: list[tuple[str, str]] = []
+    try:
+        b = Bench(srv)
+        b.http.put("/api/mode", json={"mode": "autonomous"}, headers=b.h).raise_for_status()
+        time.sleep(2.0)
+        for label, pol in (("idle console", None), ("rule-based scans", "rule-based"),
+                           (f"{args.learned_policy} scans", args.learned_policy)):
+            r = _timed_scans(b, pol, args.scans)
+            v = (f"RTF min {r['rtf_min']:.3f} mean {r['rtf_mean']:.3f}; late ticks {r['late']} of {r['ticks']}, "
+                 f"dropped {r['dropped']}, max tick lag {r['max_lag_ms']:.1f} ms; {r['wall_s']:.0f} s")
+            if pol:
+                v += f"; {r['decisions']} decisions, {', '.join(r['outcomes'])}"
+            rows.append((label, v))
+            if r["infer"]:
+                rows.append((f"  {pol} inference per decision", f"median {statistics.median(r['infer']):.1f} ms, "
+                             f"p95 {_pct(r['infer'], 0.95):.1f}, max {max(r['infer']):.1f} (policy thread, "
+                             f"n={len(r['infer'])})"))
+            if r["wait"]:
+                rows.append((f"  {pol} answer time", f"median {statistics.median(r['wait']):.1f} ms, "
+                             f"max {max(r['wait']):.1f} (act() wall time on its thread)"))
+    finally:
+        srv.stop()
+    rows.append(("ultrahit serve resident memory", _rss_of_serve(args.learned_run, args.learned_policy)))
+    width = max(len(k) for k, _ in rows)
+    print(f"\nUltraHiT console, learned policy timing (policy thread nice +"
+          f"{args.policy_nice if args.policy_nice is not None else 'default'})")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
     return 0

@@ -51,6 +51,8 @@ class ConsoleConfig:
             an emergency stop wakes the thread at once, so this does not add latency.
         max_lag_s: if the simulation falls further behind the wall clock than this (machine
             overloaded), the debt is dropped instead of fast-forwarding; RTF shows it (0.25).
+        late_tick_s: a control tick that runs more than this after it fell due counts as late
+            (0.025 s: five batches of 5 ms; the snapshot's ``late_ticks``).
         lease_timeout_s: a control lease lapses after this long without a heartbeat (10).
         teleop_watchdog_s: in teleop, the robot holds when the controlling client has been
             silent this long while a motion runs (0.5, as a teleop dead-man).
@@ -84,6 +86,7 @@ class ConsoleConfig:
     stream_hz: float = 20.0
     tick_batch: int = 5
     max_lag_s: float = 0.25
+    late_tick_s: float = 0.025
     lease_timeout_s: float = 10.0
     teleop_watchdog_s: float = 0.5
     plot_window_s: float = 10.0
@@ -98,7 +101,7 @@ class ConsoleConfig:
     def __post_init__(self) -> None:
         _port("api_port", self.api_port)
         _port("viser_port", self.viser_port)
-        for name in ("display_fps", "snapshot_hz", "stream_hz", "max_lag_s", "lease_timeout_s",
+        for name in ("display_fps", "snapshot_hz", "stream_hz", "max_lag_s", "late_tick_s", "lease_timeout_s",
                      "teleop_watchdog_s", "plot_window_s"):
             _positive(name, getattr(self, name))
         if self.viser_detail not in ("full", "light"):

@@ -13,6 +13,7 @@ corrections, failure class, the 12-decision lost abort).
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -133,6 +134,23 @@ def build_result(run: ScanRun, summary: dict[str, Any], final_info: dict[str, An
     return out
 
 
+#: How much lower than the console's the policy thread's OS priority is (``nice`` steps). On a
+#: loaded machine a learned policy's inference must never take the core the 1 kHz simulation
+#: thread wakes up on; the policy only has to answer within a decision (~0.67 s).
+POLICY_NICE = 10
+
+
+def lower_thread_priority(steps: int) -> bool:
+    """Raise the calling thread's nice value by ``steps`` (Linux: threads have their own nice
+    value; an unprivileged process may always lower its own priority). False where unsupported."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + steps))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 class PolicyWorker:
     """Runs ``policy.reset`` then ``policy.act`` per request on its own thread."""
 
@@ -158,6 +176,7 @@ class PolicyWorker:
         self._thread.join(timeout)
 
     def _run(self) -> None:
+        lower_thread_priority(POLICY_NICE)
         try:
             self._serve()
         finally:

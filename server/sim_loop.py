@@ -81,6 +81,10 @@ class SimulationLoop:
         self.last_result: dict[str, Any] | None = None  # teleop episode summary when it ends
         self.message = "starting"
         self.dropped_ticks = 0
+        #: Ticks that ran more than ``config.late_tick_s`` after they fell due, since start,
+        #: and the largest lag of a tick (seconds) since the current scan started.
+        self.late_ticks = 0
+        self.max_tick_lag_s = 0.0
         self._frame: tuple[int, np.ndarray | None] = (0, None)
         self._frame_labels: np.ndarray | None = None
         self.snapshot: dict[str, Any] = {"seq": 0, "message": "starting"}
@@ -177,6 +181,12 @@ class SimulationLoop:
             now = time.perf_counter()
             self._alive_at = now
             due = int((now - self._t0) / dt) - done
+            if due > 0:  # how late the oldest tick due now runs (a tick may wait one batch by design)
+                lag = now - (self._t0 + (done + 1) * dt)
+                if lag > self.max_tick_lag_s:
+                    self.max_tick_lag_s = lag
+                if lag > cfg.late_tick_s:
+                    self.late_ticks += min(due, int((now - cfg.late_tick_s - self._t0) / dt) - done)
             if due * dt > cfg.max_lag_s:  # overloaded: drop the debt rather than fast-forward
                 skip = due - batch
                 self.dropped_ticks += skip
@@ -433,6 +443,7 @@ class SimulationLoop:
         ctx = {"anatomy": self.backend.anatomy, "seed": int(spec.seed), "subject_id": spec.subject.subject_id,
                "start": spec.start_label, **context_extra}
         self.scan = run
+        self.max_tick_lag_s = 0.0
         self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post, on_exit)
         self.scans[run.scan_id] = run.public()
         self._ask_policy()

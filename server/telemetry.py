@@ -158,6 +158,8 @@ def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: f
         "sim_time_s": round(sim_time, 3),
         "rtf": round(rtf, 3),
         "dropped_ticks": loop.dropped_ticks,
+        "late_ticks": getattr(loop, "late_ticks", 0),
+        "max_tick_lag_ms": round(1e3 * getattr(loop, "max_tick_lag_s", 0.0), 2),
         "mode": loop.mode,
         "estop": dict(loop.estop),
         "message": loop.message,

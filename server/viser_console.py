@@ -64,7 +64,7 @@ def status_html(snap: dict[str, Any]) -> str:
                   f"({'transverse → bifurcation' if ep.get('stage') == 1 else 'longitudinal ICA'})"),
         ("Action", _fmt_action(act)),
         ("Last action", html.escape(str(act.get("last") or "—"))),
-        ("Gate", html.escape(snap.get("gate") or "— (no gated policy)")),
+        ("Gate", _gate_cell(snap)),
         ("Force", f"normal {force:.2f} N · total {total if total is not None else float('nan'):.2f} N "
                   f"(safe {rob.get('safe_force_n', 0):g} N)" if force is not None else "—"),
         ("Scan timer", f"{ep.get('scan_time_s', 0):.1f} s · {ep.get('steps', 0)} decisions"),
@@ -79,17 +79,59 @@ def status_html(snap: dict[str, Any]) -> str:
     return f"<table style='font-size:13px'>{body}</table><div style='font-size:12px;color:#555'>{msg}</div>"
 
 
+def _gate_cell(snap: dict[str, Any]) -> str:
+    gate = snap.get("gate")
+    if not gate:
+        return "— (no gated policy)"
+    p = (snap.get("decision") or {}).get("gate_prob")
+    return html.escape(gate) + (f" · P(corrective) {100 * p:.0f}%" if p is not None else "")
+
+
+def _pct(p: Any) -> str:
+    return "— (not evaluated)" if p is None else f"{100 * float(p):.1f} %"
+
+
+def decision_markdown(snap: dict[str, Any]) -> str:
+    """The default autonomous policy and the policy's last decision: for a learned policy the
+    stage, the stop probability, the gate's choice and probability and the corrector's top
+    actions; for another, what its decision carries."""
+    a = snap.get("autonomy") or {}
+    lines = [f"Default policy: **{a['policy']}** — {a['reason']}"] if a else []
+    d = snap.get("decision")
+    if not d:
+        return "\n\n".join(lines)
+    head = f"**Decision:** `{d['action']}`" + (f" · {d['gate']}" if d.get("gate") else "") + \
+           (f" — {d['note']}" if d.get("note") else "")
+    lines.append(head)
+    if d.get("learned"):
+        gp = d.get("gate_prob")
+        rows = [("Stage", str(d.get("stage"))), ("Stop Model P(stop)", _pct(d.get("stop_prob"))),
+                ("Gate P(corrective)", _pct(gp))]
+        for name, p in d.get("corrector_top") or []:
+            rows.append((f"Corrector: {name}", _pct(p)))
+        if not d.get("corrector_top"):
+            rows.append(("Corrector", "— (not evaluated)"))
+        wait = d.get("wait_ms")
+        rows.append(("Inference", f"{d.get('infer_ms')} ms (T = {d.get('T')})"
+                                  + (f", answered in {wait:.1f} ms" if wait is not None else "")))
+        lines.append("\n".join(["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]))
+    elif d.get("extras"):
+        lines.append("Carries: " + ", ".join(f"{k} = {v}" for k, v in d["extras"].items()))
+    return "\n\n".join(lines)
+
+
 def scan_markdown(snap: dict[str, Any]) -> str:
     s = snap.get("scan")
+    extra = decision_markdown(snap)
     if not s:
-        return "No scan yet."
+        return "No scan yet." + (f"\n\n{extra}" if extra else "")
     txt = f"**{s['scan_id']}** {s['policy']} on {s['subject_id']}: **{s['state']}**, {s['decisions']} decisions, " \
           f"{s['corrections']} corrections"
     r = s.get("result")
     if r:
         txt += (f"\n\nFinal-ICA **{'yes' if r['final_ica'] else 'no'}**, Pass-ICA {'yes' if r['pass_ica'] else 'no'}, "
                 f"{r['scan_time_s']:.1f} s, failure: {r['failure'] or 'none'}")
-    return txt
+    return txt + (f"\n\n{extra}" if extra else "")
 
 
 class ViserConsole:

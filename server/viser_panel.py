@@ -146,8 +146,10 @@ class ClientPanel:
             gui.add_markdown("Keyboard shortcuts (UltraBot keys) work on the operator page.")
         with tabs.add_tab("Autonomous"):
             names = tuple(available_policies())
-            self.policy = gui.add_dropdown("Policy", names, initial_value="expert" if "expert" in names
-                                           else names[0])
+            # The console's default autonomous policy (ultrahit when its model loaded, else expert).
+            dflt = service.autonomy.policy
+            self.policy = gui.add_dropdown("Policy", names, initial_value=dflt if dflt in names
+                                           else ("expert" if "expert" in names else names[0]))
             self.record_scan = gui.add_checkbox("Record this scan", False)
             self.go_btn = gui.add_button("Start scan", color="green", icon=viser.Icon.PLAYER_PLAY,
                                          hint="takes control and switches to autonomous mode if needed")

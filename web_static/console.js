@@ -234,6 +234,41 @@ function render(s) {
     if (sc.result) t += ` — Final-ICA ${sc.result.final_ica ? "yes" : "no"}, Pass-ICA ${sc.result.pass_ica ? "yes" : "no"}, ${sc.result.scan_time_s.toFixed(1)} s, failure: ${sc.result.failure || "none"}`;
     $("scan-status").textContent = t;
   }
+  renderAutonomy(s.autonomy);
+  renderDecision(s.decision);
+}
+
+// --- the default autonomous policy and the policy's last decision -------------------------------
+function renderAutonomy(a) {
+  if (!a) return;
+  $("autonomy").textContent = `Default policy: ${a.policy} (${a.chosen_by === "operator" ? "--policy" : "chosen by the console"}) — ${a.reason}`;
+}
+const pbar = (p, cls) => (p === null || p === undefined) ? "— (not evaluated)" :
+  `<span class="bar ${cls || ""}" style="width:${Math.round(80 * p)}px"></span>${(100 * p).toFixed(1)}%`;
+function renderDecision(d) {
+  const rows = document.querySelectorAll("#decision tr.learned"), other = document.querySelectorAll("#decision tr.other");
+  if (!d) {
+    $("dec-kind").textContent = "no autonomous decision yet";
+    $("d-action").textContent = "—";
+    rows.forEach((r) => r.classList.add("hidden")); other.forEach((r) => r.classList.add("hidden"));
+    return;
+  }
+  $("d-action").innerHTML = `<b>${esc(d.action)}</b>` + (d.gate ? ` · ${esc(d.gate)}` : "") + (d.note ? ` <span class="hint">${esc(d.note)}</span>` : "");
+  rows.forEach((r) => r.classList.toggle("hidden", !d.learned));
+  const ex = d.extras || {}, keys = Object.keys(ex);
+  other.forEach((r) => r.classList.toggle("hidden", d.learned || !keys.length));
+  if (d.learned) {
+    $("dec-kind").textContent = `learned policy, window T = ${d.T}`;
+    $("d-stage").textContent = d.stage === 1 ? "1 — transverse, to the bifurcation" : "2 — longitudinal ICA";
+    $("d-stop").innerHTML = pbar(d.stop_prob, "stop");
+    $("d-gate").innerHTML = (d.gate_prob === null || d.gate_prob === undefined) ? "— (not evaluated: the Stop Model stopped)" :
+      `${esc(d.gate || (d.gate_prob >= 0.5 ? "corrective" : "routine"))} · P(corrective) ${pbar(d.gate_prob, "gate")}`;
+    $("d-top").innerHTML = d.corrector_top ? d.corrector_top.map(([n, p]) => `<div class="top">${esc(n).padEnd(8, " ")} ${pbar(p)}</div>`).join("") : "— (not evaluated)";
+    $("d-infer").textContent = `${d.infer_ms} ms` + (d.wait_ms !== null && d.wait_ms !== undefined ? ` (answer ${d.wait_ms.toFixed(1)} ms, off the control thread)` : "");
+  } else {
+    $("dec-kind").textContent = "this policy reports no probabilities";
+    $("d-extras").textContent = keys.map((k) => `${k}: ${JSON.stringify(ex[k])}`).join(" · ");
+  }
 }
 
 // --- controls that cannot act: disabled, with the reason shown -------------------------------
@@ -356,8 +391,9 @@ async function init() {
     const [pol, subj, acts] = await Promise.all([api("GET", "/api/policies"), api("GET", "/api/subjects"), api("GET", "/api/actions")]);
     const opts = Object.entries(pol.policies).map(([k, v]) => `<option value="${esc(k)}" title="${esc(v)}">${esc(k)}</option>`).join("");
     $("policy").innerHTML = opts; $("trial-policy").innerHTML = opts;
-    // Default: the privileged expert, the policy that completes scans until UltraHiT is trained.
-    if (pol.policies["expert"]) { $("policy").value = "expert"; }
+    // Default: the console's autonomous policy (ultrahit when its model loaded, else expert).
+    const dflt = (pol.default || {}).policy;
+    if (dflt && pol.policies[dflt]) { $("policy").value = dflt; } else if (pol.policies["expert"]) { $("policy").value = "expert"; }
     if (pol.policies["rule-based"]) { $("trial-policy").value = "rule-based"; }
     subjectsBySplit = {standard: subj.standard, ...subj.splits};
     fillSubjects();
