@@ -232,14 +232,14 @@ def _timed_scans(b: Bench, policy: str | None, scans: int, idle_s: float = 8.0) 
             "infer": infer, "wait": wait}
 
 
-def _rss_of_serve(run: str, policy: str) -> str:
+def _rss_of_serve(run: str | None, policy: str) -> str:
     """Resident memory of ``ultrahit serve`` with the learned model loaded (own process)."""
     import os
     import subprocess
     port, vport = free_port(), free_port()
     env = dict(os.environ, ULTRAHIT_TOKEN=TOKEN)
-    p = subprocess.Popen([sys.executable, "-m", "ultrahit", "serve", "--policy", policy, "--run", run,
-                          "--port", str(port), "--viser-port", str(vport), "--log-level", "warning",
+    p = subprocess.Popen([sys.executable, "-m", "ultrahit", "serve", "--policy", policy,
+                          *(["--run", run] if run else []), "--port", str(port), "--viser-port", str(vport), "--log-level", "warning",
                           "--dataset", tempfile.mkdtemp(prefix="ultrahit-bench-")],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -309,7 +309,9 @@ def learned(args: argparse.Namespace) -> int:
                              f"max {max(r['wait']):.1f} (act() wall time on its thread)"))
     finally:
         srv.stop()
-    rows.append(("ultrahit serve resident memory", _rss_of_serve(args.learned_run, args.learned_policy)))
+    rows.append((f"ultrahit serve --policy {args.learned_policy} memory",
+                 _rss_of_serve(args.learned_run, args.learned_policy)))
+    rows.append(("ultrahit serve --policy expert memory", _rss_of_serve(None, "expert")))
     width = max(len(k) for k, _ in rows)
     print(f"\nUltraHiT console, learned policy timing (policy thread nice +"
           f"{args.policy_nice if args.policy_nice is not None else 'default'})")

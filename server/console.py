@@ -45,17 +45,19 @@ class ConsoleService:
         self.config, self.token_generated = (config or ConsoleConfig()).resolved()
         cfg = self.config
         # First, before the simulator is built: a bad --policy / --run fails fast (ValueError).
-        self.policies = PolicyPool(cfg.run)
+        self.env_config = env_config or EnvConfig()
+        size = self.env_config.probe.image_size
+        self.policies = PolicyPool(cfg.run, evaluate_all=True, image_size=size)  # the pages show every head
         self.autonomy: AutonomyChoice = choose_default(self.policies, cfg.policy, cfg.run)
         log.info("autonomous policy: %s (%s)", self.autonomy.policy, self.autonomy.reason)
-        self.env_config = env_config or EnvConfig()
         self.catalog = SubjectCatalog(Population(seed=cfg.population_seed, size=cfg.population_size))
         self.backend = SimBackend(self.env_config, cfg.estop_stiffness_scale)
         self.leases = ControlLeases(cfg.lease_timeout_s)
         self.recorder = RecorderService(cfg.dataset_root, fps=1.0 / self.env_config.decision_period_s)
         self.loop = SimulationLoop(self.backend, cfg, self.recorder, self.leases)
         self.loop.autonomy = self.autonomy.public()
-        self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans, pool=self.policies)
+        self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans,
+                                   pool=PolicyPool(cfg.run, image_size=size))
         self._prep_lock = threading.Lock()
         self._scan_ids = itertools.count(1)
         self.started_at = time.time()

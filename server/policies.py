@@ -68,11 +68,20 @@ class PolicyPool:
         default_run: run folder of learned policies when a request names none (``None``: the
             policies' own default, ``models/ultrahit-cpu/`` or ``$ULTRAHIT_MODEL``).
         keep: idle instances kept per ``(name, run)`` (each learned one holds its models).
+        evaluate_all: learned policies run every head at every decision (the gate and the
+            corrector even when the Stop Model stops, the corrector on routine steps), so the
+            live pages can always show them; the decisions are the same, only slower. The live
+            console sets it; scripted trials do not.
+        image_size: ``(H, W)`` of the simulator's B-mode frames: a learned run trained on
+            another size is refused when it loads (not at its first decision).
     """
 
-    def __init__(self, default_run: str | os.PathLike[str] | None = None, keep: int = 1):
+    def __init__(self, default_run: str | os.PathLike[str] | None = None, keep: int = 1,
+                 evaluate_all: bool = False, image_size: tuple[int, int] | None = None):
         self.default_run = None if default_run is None else str(default_run)
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.keep = keep
+        self.evaluate_all = evaluate_all
         self._idle: dict[tuple[str, str | None], list[Policy]] = {}
         self._lock = threading.Lock()
 
@@ -93,8 +102,21 @@ class PolicyPool:
             idle = self._idle.get(k)
             if idle:
                 return idle.pop(), k
-        kwargs = {"run": k[1]} if takes_run_folder(name) else {}
-        return make_policy(name, **kwargs), k
+        if not takes_run_folder(name):
+            return make_policy(name), k
+        pol = make_policy(name, run=k[1], evaluate_all=self.evaluate_all)
+        self._check_fits(pol)
+        return pol, k
+
+    def _check_fits(self, policy: Policy) -> None:
+        """A run trained on other image sizes cannot read this simulator's frames."""
+        models = getattr(policy, "models", None)
+        want = getattr(models, "source_size", None)
+        if self.image_size is None or want is None or tuple(want) == self.image_size:
+            return
+        from ultrahit.policies.learned_run import RunFolderError
+        raise RunFolderError(f"the run {models.root} was trained on {want[0]}x{want[1]} images, this console's "
+                             f"simulator renders {self.image_size[0]}x{self.image_size[1]}")
 
     def give_back(self, key: tuple[str, str | None], policy: Policy) -> None:
         """Return an instance whose scan thread has exited (called from that thread)."""
@@ -116,18 +138,19 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
     tries ``ultrahit`` and falls back to ``expert`` with the reason. The loaded instance is
     kept in ``pool`` for the first scan.
     """
-    from ultrahit.policies.learned_run import default_run_dir  # torch: only when a choice is made
     if policy is not None:
         try:
             k = pool.key(policy, run)
         except InvalidRequest as e:
             raise ValueError(e.message) from None
         if takes_run_folder(policy):
+            from ultrahit.policies.learned_run import default_run_dir  # torch: only for a learned policy
             inst, k = pool.take(policy, run)  # RunFolderError (a ValueError) when it cannot load
             pool.give_back(k, inst)
             where = k[1] or str(default_run_dir())
             return AutonomyChoice(policy, where, f"--policy {policy}: model loaded from {where}", "operator", True)
         return AutonomyChoice(policy, None, f"--policy {policy}", "operator", False)
+    from ultrahit.policies.learned_run import default_run_dir  # torch: only for a learned policy
     try:
         inst, k = pool.take(PREFERRED, run)
     except ValueError as e:  # RunFolderError: no (usable) model, the expert scans instead

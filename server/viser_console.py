@@ -87,6 +87,14 @@ def _gate_cell(snap: dict[str, Any]) -> str:
     return html.escape(gate) + (f" · P(corrective) {100 * p:.0f}%" if p is not None else "")
 
 
+def _md(text: Any) -> str:
+    """Text shown literally in viser's Markdown (paths and messages hold _, *, $ and backticks)."""
+    out = str(text)
+    for ch in "\\`*_$[]<>|":
+        out = out.replace(ch, "\\" + ch)
+    return out
+
+
 def _pct(p: Any) -> str:
     return "— (not evaluated)" if p is None else f"{100 * float(p):.1f} %"
 
@@ -96,12 +104,12 @@ def decision_markdown(snap: dict[str, Any]) -> str:
     stage, the stop probability, the gate's choice and probability and the corrector's top
     actions; for another, what its decision carries."""
     a = snap.get("autonomy") or {}
-    lines = [f"Default policy: **{a['policy']}** — {a['reason']}"] if a else []
+    lines = [f"Default policy: **{_md(a['policy'])}** — {_md(a['reason'])}"] if a else []
     d = snap.get("decision")
     if not d:
         return "\n\n".join(lines)
     head = f"**Decision:** `{d['action']}`" + (f" · {d['gate']}" if d.get("gate") else "") + \
-           (f" — {d['note']}" if d.get("note") else "")
+           (f" — {_md(d['note'])}" if d.get("note") else "")
     lines.append(head)
     if d.get("learned"):
         gp = d.get("gate_prob")
@@ -116,7 +124,7 @@ def decision_markdown(snap: dict[str, Any]) -> str:
                                   + (f", answered in {wait:.1f} ms" if wait is not None else "")))
         lines.append("\n".join(["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]))
     elif d.get("extras"):
-        lines.append("Carries: " + ", ".join(f"{k} = {v}" for k, v in d["extras"].items()))
+        lines.append("Carries: " + ", ".join(f"{_md(k)} = {_md(v)}" for k, v in d["extras"].items()))
     return "\n\n".join(lines)
 
 
