@@ -216,3 +216,31 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
         assert s["estop"]["source"].startswith("viser")
         assert s["scan"]["state"] == "aborted"
         page.close()
+
+
+from test_server_learned import sim_run  # noqa: E402,F401  (the tiny 256 px run, a module fixture)
+
+
+def test_operator_page_shows_the_learned_policy_live(tmp_path, sim_run):  # noqa: F811
+    """Default policy ``ultrahit`` (and why) preselected; during its scan the page shows the
+    stage, the stop probability, the gate's choice and probability and the corrector's top."""
+    with live_console(tmp_path, policy="ultrahit", run=sim_run) as srv, \
+            HeadlessChromium(width=1400, height=1500) as browser:
+        api = Api(srv, "observer")
+        page = browser.open(srv.api_url + "/")
+        _live(page)
+        page.wait_for("document.getElementById('policy').value === 'ultrahit'", timeout=20)
+        assert "loaded from" in page.wait_for("document.getElementById('autonomy').textContent", timeout=10)
+        _type(page, "#token", TOKEN)
+        page.wait_for("!document.getElementById('start-scan').disabled", timeout=5)
+        Clicks(page)("#start-scan")
+        page.wait_for("document.getElementById('d-stop').textContent.includes('%')", timeout=60)
+        page.wait_for("document.getElementById('d-top').textContent.includes('%')", timeout=30)
+        gate = page.evaluate("document.getElementById('d-gate').textContent")
+        assert "P(corrective)" in gate and ("routine" in gate or "corrective" in gate)
+        assert page.evaluate("document.querySelector('#decision tr.other').classList.contains('hidden')")
+        assert (fresh_state(api)["scan"] or {}).get("policy") == "ultrahit"
+        _shot(page, tmp_path, "operator_learned.png")
+        if not page.evaluate("document.getElementById('abort-scan').disabled"):
+            Clicks(page)("#abort-scan")
+        page.close()
