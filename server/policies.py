@@ -148,8 +148,8 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
             inst, k = pool.take(policy, run)  # RunFolderError (a ValueError) when it cannot load
             pool.give_back(k, inst)
             where = k[1] or str(default_run_dir())
-            return AutonomyChoice(policy, where, f"--policy {policy}: model loaded from {where}", "operator", True)
-        return AutonomyChoice(policy, None, f"--policy {policy}", "operator", False)
+            return AutonomyChoice(policy, where, f"named by --policy; model loaded from {where}", "operator", True)
+        return AutonomyChoice(policy, None, "named by --policy", "operator", False)
     from ultrahit.policies.learned_run import default_run_dir  # torch: only for a learned policy
     try:
         inst, k = pool.take(PREFERRED, run)

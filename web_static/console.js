@@ -241,7 +241,7 @@ function render(s) {
 // --- the default autonomous policy and the policy's last decision -------------------------------
 function renderAutonomy(a) {
   if (!a) return;
-  $("autonomy").textContent = `Default policy: ${a.policy} (${a.chosen_by === "operator" ? "--policy" : "chosen by the console"}) — ${a.reason}`;
+  $("autonomy").textContent = `Default policy: ${a.policy} — ${a.reason}`;
 }
 const pbar = (p, cls) => (p === null || p === undefined) ? "— (not evaluated)" :
   `<span class="bar ${cls || ""}" style="width:${Math.round(80 * p)}px"></span>${(100 * p).toFixed(1)}%`;
