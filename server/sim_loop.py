@@ -74,11 +74,17 @@ class SimulationLoop:
         self.scan: ScanRun | None = None
         self.worker: PolicyWorker | None = None
         self.scans: dict[str, dict[str, Any]] = {}  # scan id -> public state (finished ones kept)
+        #: The default autonomous policy and why (:class:`server.policies.AutonomyChoice`).
+        self.autonomy: dict[str, Any] | None = None
         self.watchdog_hold: str | None = None
         self.last_action: str | None = None
         self.last_result: dict[str, Any] | None = None  # teleop episode summary when it ends
         self.message = "starting"
         self.dropped_ticks = 0
+        #: Ticks that ran more than ``config.late_tick_s`` after they fell due, since start,
+        #: and the largest lag of a tick (seconds) since the current scan started.
+        self.late_ticks = 0
+        self.max_tick_lag_s = 0.0
         self._frame: tuple[int, np.ndarray | None] = (0, None)
         self._frame_labels: np.ndarray | None = None
         self.snapshot: dict[str, Any] = {"seq": 0, "message": "starting"}
@@ -175,6 +181,12 @@ class SimulationLoop:
             now = time.perf_counter()
             self._alive_at = now
             due = int((now - self._t0) / dt) - done
+            if due > 0:  # how late the oldest tick due now runs (a tick may wait one batch by design)
+                lag = now - (self._t0 + (done + 1) * dt)
+                if lag > self.max_tick_lag_s:
+                    self.max_tick_lag_s = lag
+                if lag > cfg.late_tick_s:
+                    self.late_ticks += min(due, int((now - cfg.late_tick_s - self._t0) / dt) - done)
             if due * dt > cfg.max_lag_s:  # overloaded: drop the debt rather than fast-forward
                 skip = due - batch
                 self.dropped_ticks += skip
@@ -420,7 +432,8 @@ class SimulationLoop:
                 "stage": int(b.env.stage) if b.env else None, "episode_done": b.episode_done}
 
     def _cmd_start_scan(self, run: ScanRun, spec: EpisodeSpec, prepared: Any, policy: Any,
-                        context_extra: dict[str, Any]) -> dict[str, Any]:
+                        context_extra: dict[str, Any],
+                        on_exit: Callable[[Any], None] | None = None) -> dict[str, Any]:
         self._cmd_check_motion()
         if self.mode != "autonomous":
             raise Conflict("switch the console to autonomous mode to start a scan")
@@ -430,7 +443,8 @@ class SimulationLoop:
         ctx = {"anatomy": self.backend.anatomy, "seed": int(spec.seed), "subject_id": spec.subject.subject_id,
                "start": spec.start_label, **context_extra}
         self.scan = run
-        self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post)
+        self.max_tick_lag_s = 0.0
+        self.worker = PolicyWorker(policy, ctx, run.scan_id, self.post, on_exit)
         self.scans[run.scan_id] = run.public()
         self._ask_policy()
         self.message = f"scan {run.scan_id} running: {run.policy_name} on {public_subject_id(spec.subject.subject_id)}"
@@ -443,7 +457,7 @@ class SimulationLoop:
         self._end_scan("operator abort")
         return run.public()
 
-    def _cmd_policy_decision(self, scan_id: str, decision: Decision) -> None:
+    def _cmd_policy_decision(self, scan_id: str, decision: Decision, wait_ms: float | None = None) -> None:
         run = self.scan
         if run is None or run.scan_id != scan_id or run.state != "running" or self.estop["latched"]:
             return  # a late answer for a scan that has ended
@@ -451,7 +465,7 @@ class SimulationLoop:
         b = self.backend
         try:
             stage = int(b.last_obs["stage"])
-            run.note_decision(decision, stage)
+            run.note_decision(decision, stage, wait_ms)
             res = self._begin(decision.action, decision)
         except (ValueError, RuntimeError) as e:
             self._end_scan(f"policy error: {e}")
