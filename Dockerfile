@@ -25,6 +25,8 @@ COPY ultrahit ultrahit
 COPY server server
 COPY web_static web_static
 COPY docs docs
+# The shipped default model (the console's autonomous policy `ultrahit` loads it).
+COPY models models
 # The 1 kHz loop's kernels are compiled by numba on first use (~6 s); one smoke-test scan at
 # build time compiles them into the image's cache.
 ENV NUMBA_CACHE_DIR=/app/.numba_cache
