@@ -21,7 +21,8 @@ from safetensors.torch import load_file, save_file
 KEEP_FILES = ("run.json", "README.md", "curves.png")
 
 
-def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True) -> int:
+def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
+         held_back: str | None = None) -> int:
     """Write the shipped layout to ``out`` (must not exist); returns its size in bytes."""
     if not (run / "run.json").is_file():
         raise SystemExit(f"ship_model: {run} is not a run folder (no run.json); train one with `ultrahit train`")
@@ -48,8 +49,10 @@ def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True)
             shutil.copy2(run / f, tmp / f)
     if (run / "offline").is_dir():
         shutil.copytree(run / "offline", tmp / "offline", ignore=shutil.ignore_patterns("*.json"))
-    (tmp / "SHIPPED.json").write_text(json.dumps({"source_run": str(run), "models": names, "fp16": fp16},
-                                                 indent=2) + "\n")
+    meta = {"source_run": str(run), "models": names, "fp16": fp16, "console_default": held_back is None}
+    if held_back:
+        meta["console_default_reason"] = held_back
+    (tmp / "SHIPPED.json").write_text(json.dumps(meta, indent=2) + "\n")
     tmp.rename(out)
     return sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
 
@@ -61,12 +64,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lengths", default="5", help="window lengths T of gate/corrector to ship, comma-separated")
     ap.add_argument("--fp16", action="store_true", help="store weights as fp16 (half the size)")
     ap.add_argument("--no-e2e", action="store_true", help="leave out the E2E baseline")
+    ap.add_argument("--not-console-default", metavar="REASON", default=None,
+                    help="ship it selectable, but keep the console's default policy (the expert), "
+                         "saying why (e.g. its closed-loop Final-ICA)")
     a = ap.parse_args(argv)
     try:
         lengths = [int(t) for t in a.lengths.split(",") if t]
     except ValueError:
         raise SystemExit(f"ship_model: --lengths must be integers separated by commas, got {a.lengths!r}") from None
-    size = ship(a.run, a.out, lengths, a.fp16, e2e=not a.no_e2e)
+    size = ship(a.run, a.out, lengths, a.fp16, e2e=not a.no_e2e, held_back=a.not_console_default)
     print(f"{a.out}: {size / 1e6:.1f} MB")
     return 0
 

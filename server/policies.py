@@ -3,7 +3,9 @@
 ``ultrahit serve --policy NAME [--run DIR]`` names the default autonomous policy. Without
 ``--policy`` the console prefers the learned ``ultrahit`` policy when its model folder (the
 shipped ``models/ultrahit-cpu/``, ``$ULTRAHIT_MODEL`` or ``--run``) loads, else the privileged
-``expert``; :class:`AutonomyChoice` says which one it chose and why (logged, in the state
+``expert``. A model whose ``SHIPPED.json`` says ``"console_default": false`` (shipped below the
+closed-loop bar) loads and stays selectable, but the default is then the ``expert``.
+:class:`AutonomyChoice` says which one it chose and why (logged, in the state
 snapshot, on both pages).
 
 Loading a learned run folder takes a second or more, so :class:`PolicyPool` keeps the loaded
@@ -15,6 +17,7 @@ the REST API answers with 422 and the CLI with exit status 2.
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -157,4 +160,24 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
         return AutonomyChoice(FALLBACK, None, f"{PREFERRED} unavailable, using {FALLBACK}: {e}", "console", False)
     pool.give_back(k, inst)
     where = k[1] or str(default_run_dir())
+    held_back = _held_back(Path(where))
+    if held_back:  # loads, but its own card says it does not scan well enough to be the default
+        return AutonomyChoice(FALLBACK, None, f"{PREFERRED} model at {where} is not the console default "
+                              f"({held_back}); using {FALLBACK} (choose {PREFERRED} in the policy list, "
+                              f"or `ultrahit serve --policy {PREFERRED}`)", "console", False)
     return AutonomyChoice(PREFERRED, where, f"trained model loaded from {where}", "console", True)
+
+
+def _held_back(run: Path) -> str | None:
+    """The reason a shipped model folder gives for not being the console's default, if any.
+
+    ``scripts/ship_model.py --not-console-default REASON`` writes it into ``SHIPPED.json``: a
+    model below the closed-loop bar still ships (it is measured and selectable), but a
+    sonographer's one-click scan keeps the policy that scans."""
+    try:
+        meta = json.loads((run / "SHIPPED.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if isinstance(meta, dict) and meta.get("console_default") is False:
+        return str(meta.get("console_default_reason") or "held back by its card")
+    return None

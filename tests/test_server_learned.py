@@ -60,6 +60,21 @@ def test_default_policy_is_ultrahit_when_the_model_loads(sim_run, monkeypatch):
     assert str(sim_run.resolve()) in c.reason
 
 
+def test_a_model_shipped_below_the_bar_loads_but_is_not_the_default(sim_run, tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    held = tmp_path / "held"
+    shutil.copytree(sim_run, held)
+    (held / "SHIPPED.json").write_text(json.dumps({"console_default": False,
+                                                   "console_default_reason": "12 % Final-ICA"}))
+    monkeypatch.setenv(DEFAULT_RUN_ENV, str(held))
+    c = choose_default(PolicyPool(), None, None)
+    assert (c.policy, c.learned) == ("expert", False)
+    assert "12 % Final-ICA" in c.reason and "--policy ultrahit" in c.reason
+    assert choose_default(PolicyPool(), "ultrahit", None).policy == "ultrahit"  # still selectable
+
+
 def test_default_policy_falls_back_to_expert_with_the_reason(tmp_path, monkeypatch):
     monkeypatch.setenv(DEFAULT_RUN_ENV, str(tmp_path / "no-model"))
     c = choose_default(PolicyPool(), None, None)
