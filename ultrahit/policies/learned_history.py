@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from ..models.frames import resize_levels
 
 __all__ = ["FeatureHistory", "preprocess"]
 
@@ -34,10 +35,7 @@ def preprocess(image: np.ndarray, img_size: int) -> torch.Tensor:
         img = img[..., 0]
     if img.ndim != 2:
         raise ValueError(f"expected a grey image [H, W] or [H, W, 1], got shape {list(np.shape(image))}")
-    x = torch.from_numpy(np.ascontiguousarray(img)).float()[None, None]
-    if img.shape != (img_size, img_size):
-        x = F.interpolate(x, size=(img_size, img_size), mode="area")
-    return x.round_().clamp_(0, 255).div_(255.0)
+    return resize_levels(img[None], img_size).div_(255.0)
 
 
 @dataclass

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..data import DatasetReader, SequenceConfig, SequenceSampler
 from ..data.frame_cache import load_frames
 from ..data.schema import ACTION_KEY, ULTRASOUND_IMAGE_KEY
+from ..models.frames import resize_levels
 
 REQUIRED_FEATURES = (ULTRASOUND_IMAGE_KEY, ACTION_KEY, "label.stage", "label.gate", "label.stop",
                      "label.distances", "label.view_scores")
@@ -80,10 +80,7 @@ class FrameTable:
         raw = load_frames(reader, ULTRASOUND_IMAGE_KEY, "memory", None, decode_threads)
         frames = np.empty((len(raw), img_size, img_size), dtype=np.uint8)
         for lo in range(0, len(raw), 512):
-            x = torch.from_numpy(np.ascontiguousarray(raw[lo:lo + 512, :, :, 0])).float()[:, None]
-            if h != img_size:
-                x = F.interpolate(x, size=(img_size, img_size), mode="area")
-            frames[lo:lo + 512] = x[:, 0].round().clamp(0, 255).to(torch.uint8).numpy()
+            frames[lo:lo + 512] = resize_levels(raw[lo:lo + 512, :, :, 0], img_size)[:, 0].to(torch.uint8).numpy()
         n = reader.total_frames_all
         split = np.empty(n, dtype=object)
         subject = np.empty(n, dtype=object)
