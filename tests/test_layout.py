@@ -41,7 +41,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ultrahit.env",),
     ("ultrahit.robot.backend",),
     ("ultrahit.policies",),
-    ("ultrahit.evaluation", "ultrahit.generation"),
+    ("ultrahit.evaluation", "ultrahit.generation", "ultrahit.training.dagger", "ultrahit.training.dagger_rollout",
+     "ultrahit.training.dagger_report"),
     ("server",),
     ("ultrahit.cli", "ultrahit.__main__"),
 )

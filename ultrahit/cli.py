@@ -528,6 +528,18 @@ def _run_evaluate_offline(args: argparse.Namespace) -> int:
     return run_evaluate(args)
 
 
+def _build_dagger(p: argparse.ArgumentParser) -> None:
+    from .training.cli import build_dagger
+    build_dagger(p)
+
+
+@command("dagger", "DAgger: roll the learned policy out, let the privileged expert label its states, retrain; "
+                   "per-round closed-loop figures and learning curve (resumable)")(_build_dagger)
+def _run_dagger(args: argparse.Namespace) -> int:
+    from .training.cli import run_dagger_cli
+    return run_dagger_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ultrahit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -15,16 +15,17 @@ from .layout import DatasetFormatError
 from .meta import DEFAULT_TASK, EpisodeMeta
 from .reader import DatasetReader
 from .schema import (
-    DEFAULT_SCHEMA, NO_ACTION, NUM_ACTIONS, ULTRASOUND_IMAGE_KEY, DatasetSchema, Feature, SchemaError,
-    ultrasound_schema,
+    DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, NUM_ACTIONS, ULTRASOUND_IMAGE_KEY, DatasetSchema, Feature,
+    SchemaError, rollout_schema, ultrasound_schema,
 )
 from .sequences import SequenceConfig, SequenceSampler
 from .ultrabot_csv import export_ultrabot_csv, import_ultrabot_csv
 from .writer import DatasetLockedError, DatasetWriter, IncompleteEpisodeError, WriterConfig
 
 __all__ = [
-    "DEFAULT_SCHEMA", "DEFAULT_TASK", "NO_ACTION", "NUM_ACTIONS", "ULTRASOUND_IMAGE_KEY",
+    "DEFAULT_SCHEMA", "DEFAULT_TASK", "LABEL_ACTION_KEY", "NO_ACTION", "NUM_ACTIONS", "ULTRASOUND_IMAGE_KEY",
     "DatasetFormatError", "DatasetLockedError", "DatasetReader", "DatasetSchema", "DatasetWriter",
     "EpisodeMeta", "Feature", "IncompleteEpisodeError", "SchemaError", "SequenceConfig",
-    "SequenceSampler", "WriterConfig", "export_ultrabot_csv", "import_ultrabot_csv", "ultrasound_schema",
+    "SequenceSampler", "WriterConfig", "export_ultrabot_csv", "import_ultrabot_csv", "rollout_schema",
+    "ultrasound_schema",
 ]

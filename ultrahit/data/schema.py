@@ -347,3 +347,20 @@ def ultrasound_schema(image_height: int = 256, image_width: int = 256) -> Datase
 
 
 DEFAULT_SCHEMA = ultrasound_schema()
+
+#: The expert's action label where it differs from the executed ``action`` (policy rollouts).
+LABEL_ACTION_KEY = "label.action"
+
+
+def rollout_schema(image_height: int = 256, image_width: int = 256) -> DatasetSchema:
+    """The default schema plus ``label.action`` (``int64 [1]``, 0..11 or -1 on a stop label).
+
+    In a policy rollout (DAgger) the executed ``action`` is the policy's (or, with the mixture,
+    the expert's) and the labels ``label.gate`` / ``label.stop`` / ``label.action`` are what the
+    privileged expert would have done at that frame. Training reads the action history from
+    ``action`` (what happened) and the target from ``label.action``; an expert demonstration
+    copied into such a dataset has ``label.action == action``.
+    """
+    return ultrasound_schema(image_height, image_width).extended({
+        LABEL_ACTION_KEY: Feature("int64", (1,), ("expert_action_index",), value_range=(NO_ACTION, NUM_ACTIONS - 1)),
+    })

@@ -56,6 +56,13 @@ class ExpertConfig:
     max_stage2_steps: int = 150
     seed: int = 0
 
+    @classmethod
+    def labelling(cls, **overrides: Any) -> "ExpertConfig":
+        """The deterministic labelling mode DAgger asks at states the learned policy visited:
+        exact error estimates, no hesitation, no overshoot, so a label depends only on the
+        state (the same state always gets the same action) and carries no follow-up plan."""
+        return cls(**{"noise": 0.0, "p_hesitate": 0.0, "p_overshoot": 0.0, **overrides})
+
 
 def _argmax_abs(errs: dict[str, float]) -> tuple[str, float]:
     k = max(errs, key=lambda n: abs(errs[n]))

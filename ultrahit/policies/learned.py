@@ -112,6 +112,7 @@ class _LearnedBase:
             raise ValueError(f"context['stage'] must be 1 or 2, got {stage!r}")
         self.stage, self.finished, self.decisions = stage, False, 0
         self.history.reset()
+        self._last = None
 
     def _push(self, obs: dict[str, Any]) -> None:
         img = obs.get("image") if isinstance(obs, dict) else None
@@ -135,12 +136,33 @@ class _LearnedBase:
     def _decision(self, action: str, gate: int | None, note: str, t0: float, **extras: Any) -> Decision:
         self.decisions += 1
         extras.update(stage=self.stage, T=self.models.seq_len, infer_ms=round((time.perf_counter() - t0) * 1e3, 3))
+        self._apply(action)
+        return Decision(action, gate=gate, note=note, extras=extras)
+
+    def _apply(self, action: str) -> None:
+        """Record ``action`` as taken after the newest frame (a stop also ends the stage), keeping
+        what :meth:`override_last` needs to take it back."""
+        self._last = (action, self.stage, self.finished, self.history.snapshot())
         if action == STOP:
             self.history.set_action(None)
             self._stage_done()
         else:
             self.history.set_action(get_action(action).index)
-        return Decision(action, gate=gate, note=note, extras=extras)
+
+    def override_last(self, action: str) -> None:
+        """The action executed after the last decision was ``action``, not the policy's own (mixed
+        control, e.g. DAgger's beta-mixture with the expert): rewrite the history and the stage
+        so that the next decision sees what really happened, exactly as if it had decided it."""
+        last = getattr(self, "_last", None)
+        if last is None:
+            raise RuntimeError("override_last() needs a decision first (call act())")
+        if action != STOP:
+            get_action(action)  # a clear error on an unknown name
+        if action == last[0]:
+            return
+        _, self.stage, self.finished, snap = last
+        self.history.restore(snap)
+        self._apply(action)
 
     def act(self, obs: dict[str, Any], info: dict[str, Any] | None = None) -> Decision:  # noqa: ARG002
         """One decision from ``obs["image"]`` alone (``info`` is never read)."""

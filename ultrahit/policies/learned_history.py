@@ -76,6 +76,17 @@ class FeatureHistory:
     def __len__(self) -> int:
         return self._seen
 
+    def snapshot(self) -> tuple[list[_Frame], int, int | None]:
+        """The window as it is now (frames are shared, their actions copied): for :meth:`restore`."""
+        return list(self._frames), self._seen, (self._frames[-1].action if self._frames else None)
+
+    def restore(self, snap: tuple[list[_Frame], int, int | None]) -> None:
+        """Go back to a :meth:`snapshot` (cached features are kept)."""
+        frames, self._seen, last_action = snap
+        self._frames = deque(frames, maxlen=self.length)
+        if self._frames:
+            self._frames[-1].action = last_action
+
     def push(self, image: np.ndarray) -> None:
         """Add the newest frame (preprocessed once per input size, not yet encoded)."""
         imgs = {s: preprocess(image, s).to(self.device, self.dtype) for s in self.sizes}

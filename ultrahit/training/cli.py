@@ -67,3 +67,31 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(str(e)) from None
     print(res["markdown"])
     return 0
+
+
+def build_dagger(p: argparse.ArgumentParser) -> None:
+    from .dagger import DAGGER_PRESETS
+    p.add_argument("--run", required=True, help="behaviour-cloned run folder to start from (`ultrahit train --out`)")
+    p.add_argument("--out", default=None, help="DAgger folder (default: RUN-dagger); continued when it exists")
+    p.add_argument("--rounds", type=int, default=None, help="DAgger rounds (default: the preset's)")
+    p.add_argument("--preset", default="cpu", choices=list(DAGGER_PRESETS),
+                   help="cpu (this machine), paper (GPU-sized), tiny (tests)")
+    p.add_argument("--data", default=None, help="the run's expert dataset (default: the one named in its run.json)")
+    p.add_argument("--train-subjects", type=int, default=None, help="train subjects rolled out per round")
+    p.add_argument("--val-subjects", type=int, default=None, help="val subjects of the closed-loop check per round")
+    p.add_argument("--beta0", type=float, default=None, help="mixture schedule beta_k = beta0**k (default 0.5)")
+    p.add_argument("--workers", type=int, default=None, help="rollout / evaluation processes")
+
+
+def run_dagger_cli(args: argparse.Namespace) -> int:
+    from .dagger import get_dagger_preset, run_dagger
+    cfg = get_dagger_preset(args.preset, rounds=args.rounds, train_subjects=args.train_subjects,
+                            val_subjects=args.val_subjects, beta0=args.beta0, workers=args.workers)
+    run = Path(args.run)
+    out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
+    cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    state = run_dagger(run, out, cfg, args.data, command=cmd)
+    from .dagger_report import round_table
+    print(round_table(state))
+    print(f"\nlearning curve: {out / 'learning_curve.png'}")
+    return 0

@@ -18,7 +18,7 @@ import torch
 
 from ..data import DatasetReader, SequenceConfig, SequenceSampler
 from ..data.frame_cache import load_frames
-from ..data.schema import ACTION_KEY, ULTRASOUND_IMAGE_KEY
+from ..data.schema import ACTION_KEY, LABEL_ACTION_KEY, ULTRASOUND_IMAGE_KEY
 from ..models.frames import resize_levels
 
 REQUIRED_FEATURES = (ULTRASOUND_IMAGE_KEY, ACTION_KEY, "label.stage", "label.gate", "label.stop",
@@ -51,11 +51,18 @@ class FrameTable:
     stage: np.ndarray
     gate: np.ndarray
     stop: np.ndarray
-    action: np.ndarray
+    action: np.ndarray  # executed action (the history the sequence models read)
     distances: np.ndarray  # float32 [N, 6]
     view_scores: np.ndarray  # float32 [N, 2]
     reader: DatasetReader
     fingerprint: str
+    label_action: np.ndarray | None = None  # expert's action where it differs (policy rollouts)
+
+    @property
+    def target_action(self) -> np.ndarray:
+        """The action to learn: ``label.action`` where the dataset has it (DAgger rollouts), else
+        the executed ``action`` (expert demonstrations, where the two are the same)."""
+        return self.action if self.label_action is None else self.label_action
 
     @classmethod
     def load(cls, root: str | Path, img_size: int, expected_source_size: tuple[int, int] | None = None,
@@ -88,14 +95,15 @@ class FrameTable:
             split[r["dataset_from_index"]:r["dataset_to_index"]] = r["split"]
             subject[r["dataset_from_index"]:r["dataset_to_index"]] = r["subject_id"]
         col = reader.column
+        label_action = col(LABEL_ACTION_KEY).astype(np.int64) if LABEL_ACTION_KEY in feats else None
         return cls(root, frames, (h, w), split, subject, col("label.stage").astype(np.int64),
                    col("label.gate").astype(np.int64), col("label.stop").astype(np.int64),
                    col(ACTION_KEY).astype(np.int64), col("label.distances").astype(np.float32),
-                   col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root))
+                   col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root), label_action)
 
-    def indices(self, split: str, stage: int | None = None) -> np.ndarray:
-        """Global indices of the frames of a split (and stage); an empty split is an error."""
-        m = self.split == split
+    def indices(self, split: str | tuple[str, ...], stage: int | None = None) -> np.ndarray:
+        """Global indices of the frames of a split or splits (and stage); an empty one is an error."""
+        m = np.isin(self.split, list(_splits(split)))
         if stage is not None:
             m &= self.stage == stage
         idx = np.flatnonzero(m)
@@ -130,10 +138,15 @@ class WindowSet:
         return WindowSet(self.window[keep], self.action_history[keep], self.step[keep], self.prev_action[keep])
 
 
-def windows(table: FrameTable, split: str, stage: int, length: int, pad_action: int = 12) -> WindowSet:
-    """History windows of length ``length`` for every frame of ``split`` in ``stage``."""
+def _splits(split: str | tuple[str, ...]) -> tuple[str, ...]:
+    return (split,) if isinstance(split, str) else tuple(split)
+
+
+def windows(table: FrameTable, split: str | tuple[str, ...], stage: int, length: int,
+            pad_action: int = 12) -> WindowSet:
+    """History windows of length ``length`` for every frame of ``split`` (one or several) in ``stage``."""
     table.indices(split, stage)  # clear error on an empty split
-    cfg = SequenceConfig(length=length, image_keys=(), state_key=None, stages=(stage,), splits=(split,),
+    cfg = SequenceConfig(length=length, image_keys=(), state_key=None, stages=(stage,), splits=_splits(split),
                          restart_at_stage_change=True, pad_action=pad_action)
     sampler = SequenceSampler(table.reader, cfg)
     n = len(sampler)

@@ -238,10 +238,11 @@ def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int)
     """(windows, targets): gate on every frame of the stage; corrector on corrective frames."""
     ws = windows(table, split, stage, T)
     if task == "corrector":
-        ws = ws.subset((table.gate[ws.step] == 1) & (table.action[ws.step] >= 0))
+        target = table.target_action
+        ws = ws.subset((table.gate[ws.step] == 1) & (target[ws.step] >= 0))
         if len(ws) == 0:
             raise ValueError(f"no corrective frames in split {split!r}, stage {stage}: the corrector cannot train")
-        return ws, table.action[ws.step]
+        return ws, target[ws.step]
     return ws, table.gate[ws.step]
 
 
@@ -264,11 +265,18 @@ def predict_policy(model: CausalTransformerPolicy, table: FrameTable, ws: Window
 def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, T: int, out: Path,
                  device: torch.device, resume: bool, train_config: dict[str, Any],
                  feats: torch.Tensor | None, log: Callable[[str], None] = print,
-                 on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """One gate or corrector (``task``) for one stage and window length."""
+                 on_step: Callable[[int, int], None] | None = None,
+                 init_from: Path | None = None) -> dict[str, Any]:
+    """One gate or corrector (``task``) for one stage and window length.
+
+    ``init_from``: a ``pretrained_model`` folder of the same configuration to start from (a
+    DAgger round fine-tunes the previous round's model) instead of fresh weights."""
     cfg = policy_config(preset, task, stage, T)
     torch.manual_seed(0)
     model = CausalTransformerPolicy(cfg)
+    if init_from is not None:
+        prev = load_pretrained(init_from, expected_type=CausalTransformerPolicy.model_type, expected_config=cfg)
+        model.load_state_dict(prev.state_dict())
     if preset.frozen_shared_encoder:
         shared = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
         model.encoder.load_state_dict(shared.encoder.state_dict())
@@ -307,7 +315,7 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
 
 def e2e_targets(table: FrameTable, idx: np.ndarray) -> np.ndarray:
     """The 13-way target: the action, or E2E_STOP_CLASS on stop frames."""
-    a = table.action[idx]
+    a = table.target_action[idx]
     return np.where((table.stop[idx] == 1) | (a < 0), E2E_STOP_CLASS, a)
 
 
