@@ -55,6 +55,13 @@ class LearnedPolicyConfig:
         evaluate_all: run every head at every decision (the gate and corrector even when the
             Stop Model stops, the corrector even on routine steps) so the console can always
             show them; the decision is the same, only slower.
+        force_band_n: contact-force guard. When the probe's axial force read by the wrist F/T
+            sensor (``-obs["force_torque"][2]``, a sensor the real robot has) leaves this band,
+            the policy presses (``down``) or eases (``up``) one step before anything else,
+            which is what the expert's demonstrations do. The B-mode image barely shows the
+            force, so a model that must infer it from the image answers such states at random
+            (measured: up/down oscillations until the timeout). ``None``: the paper's
+            image-only policy.
     """
 
     run: str | os.PathLike[str] | None = None
@@ -66,8 +73,13 @@ class LearnedPolicyConfig:
     gate_threshold: float = 0.5
     top_k: int = 3
     evaluate_all: bool = False
+    force_band_n: tuple[float, float] | None = (2.0, 6.5)
 
     def __post_init__(self) -> None:
+        if self.force_band_n is not None:
+            lo, hi = self.force_band_n
+            if not 0.0 <= lo < hi <= 12.0:
+                raise ValueError(f"force_band_n must be (low, high) N with 0 <= low < high <= 12, got {self.force_band_n!r}")
         for name in ("stop_threshold", "gate_threshold"):
             v = getattr(self, name)
             if not 0.0 < v <= 1.0:
@@ -171,8 +183,24 @@ class _LearnedBase:
             return Decision(STOP, gate=None, note="scan complete",
                             extras={"stage": self.stage, "T": self.models.seq_len, "infer_ms": 0.0})
         self._push(obs)
+        guard = self._force_guard(obs)
+        if guard is not None:
+            return self._decision(guard, 1, "force guard", t0, stop_prob=None, gate_prob=None, corrector_top=None,
+                                  force_guard=True)
         with torch.inference_mode():
             return self._decide(t0)
+
+    def _force_guard(self, obs: dict[str, Any]) -> str | None:
+        """``down`` / ``up`` when the F/T sensor's axial force is outside ``force_band_n``."""
+        band, ft = self.config.force_band_n, obs.get("force_torque")
+        if band is None or ft is None:
+            return None
+        force = -float(np.asarray(ft, dtype=float)[2])  # the sensor's z axis points out of the patient
+        if force < band[0]:
+            return "down"
+        if force > band[1]:
+            return "up"
+        return None
 
     def _decide(self, t0: float) -> Decision:
         raise NotImplementedError

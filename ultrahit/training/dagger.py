@@ -79,6 +79,9 @@ class DaggerConfig:
         seed: rollout and evaluation seeds.
         max_scan_time_s: scan timeout of rollouts and evaluation (``None``: the environment's,
             the paper's 180 s; the ``tiny`` preset shortens it for tests).
+        force_band_n: the runtime policy's contact-force guard band
+            (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`); frames outside it are not
+            targets of the gates and correctors.
     """
 
     name: str = "cpu"
@@ -94,6 +97,7 @@ class DaggerConfig:
     threads: int = 2
     seed: int = 0
     max_scan_time_s: float | None = None
+    force_band_n: tuple[float, float] = (2.0, 6.5)
 
     def __post_init__(self) -> None:
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
@@ -183,7 +187,7 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     finished = _jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
     stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": []}
-    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s)
+    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.force_band_n)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})",
                unit="scan", disable=not progress)
     pool = None
@@ -266,19 +270,25 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
                 seq_len: int, cfg: DaggerConfig, device: torch.device, log: Callable[[str], None]) -> dict[str, Any]:
     """The round's run folder: Stop Model head refit, gates and correctors fine-tuned."""
     heads = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in (1, 2)]
-    _copy_models(prev_dir, round_dir, ["stop"])
+    # The E2E baseline is not part of the hierarchy DAgger trains; it travels along unchanged
+    # so that a round folder is a complete run (the shipped model carries it).
+    _copy_models(prev_dir, round_dir, ["stop"] + (["e2e"] if (prev_dir / "e2e" / "pretrained_model").is_dir() else []))
     base_json = json.loads((base_run / "run.json").read_text())
     method = (base_json.get("models", {}).get("stop", {}).get("imbalance", {}) or {}).get("chosen", "dense")
     stop_res, feats = refit_stop(table, round_dir, device, "dense" if method == "trained_head" else method, log)
     tuned = replace(preset, policy_epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr)
     train_cfg = {"preset": preset.name, "dataset": str(table.root), "dataset_fingerprint": table.fingerprint,
                  "source_size": list(table.source_size), "img_size": preset.img_size, "dagger_round": round_dir.name}
-    out: dict[str, Any] = {"stop": stop_res}
+    # Outside the force band the runtime's force guard acts, not the heads: those frames'
+    # up/down labels follow a force the image does not show, so they are no targets.
+    keep = table.in_force_band(cfg.force_band_n)
+    out: dict[str, Any] = {"stop": stop_res, "targets_kept": float(keep.mean())}
     for name in heads:
         task, s, _ = name.split("_")
         resume = (round_dir / name / "training_state" / "latest.json").exists()
-        res = train_policy(table, tuned, task, int(s[1:]), seq_len, round_dir, device, resume, train_cfg, feats, log,
-                           init_from=prev_dir / name / "pretrained_model")
+        res = train_policy(table, tuned, task, int(s[1:]), seq_len, round_dir, device, resume,
+                           {**train_cfg, "targets": f"frames with contact force in {list(cfg.force_band_n)} N"},
+                           feats, log, init_from=prev_dir / name / "pretrained_model", keep=keep)
         out[name] = res["best"]
     return out
 
@@ -306,7 +316,8 @@ def evaluate_round(run_dir: Path, cfg: DaggerConfig, pop: Population, report: Pa
     results = []
     for start, motion in CONDITIONS:
         results += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
-                              seed=cfg.seed + 7919, progress=progress, policy_kwargs={"run": str(run_dir), "device": "cpu"},
+                              seed=cfg.seed + 7919, progress=progress, policy_kwargs={"run": str(run_dir), "device": "cpu",
+                                                                             "force_band_n": tuple(cfg.force_band_n)},
                               workers=cfg.workers, env=env)
     by: dict[str, Any] = {}
     for start, motion in CONDITIONS + (("all", "all"),):
@@ -332,7 +343,7 @@ def _load_state(out: Path, cfg: DaggerConfig, base_run: Path, data: Path) -> dic
     path = out / STATE
     if path.is_file():
         st = json.loads(path.read_text())
-        if st["config"]["recipe"] != cfg.recipe() or Path(st["base_run"]) != base_run.resolve():
+        if st["config"]["recipe"] != json.loads(json.dumps(cfg.recipe())) or Path(st["base_run"]) != base_run.resolve():
             raise ValueError(f"{out} holds a DAgger run with another base run or configuration "
                              f"({st['base_run']}, preset {st['config']['name']}); use another --out")
         return st

@@ -46,7 +46,7 @@ def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
     cfg = state["config"]
     ro = r["rollouts"]
     models = "\n".join(f"| {n} | " + " | ".join(f"{m.get(x, float('nan')):.3f}" for x in ("accuracy", "f1")) + " |"
-                       for n, m in r["models"].items() if n != "stop")
+                       for n, m in r["models"].items() if isinstance(m, dict) and n != "stop")
     st = r["models"]["stop"]
     text = f"""# DAgger round {k}
 

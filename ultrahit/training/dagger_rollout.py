@@ -114,14 +114,14 @@ _POLICIES: dict[str, Any] = {}
 def _worker_rollout(args: tuple[RolloutJob, str, int, int]) -> dict[str, Any]:
     """One rollout in a worker process (env and policy built once per worker and run folder)."""
     global _ENV
-    job, run_dir, pop_seed, pop_size, max_time = args
+    job, run_dir, pop_seed, pop_size, max_time, band = args
     from ..env import EnvConfig
     from ..policies import make_policy
     try:
         if _ENV is None or _ENV.config.max_scan_time_s != (max_time or EnvConfig().max_scan_time_s):
             _ENV = ScanEnv(EnvConfig(max_scan_time_s=max_time) if max_time else None)
         if run_dir not in _POLICIES:
-            _POLICIES[run_dir] = make_policy("ultrahit", run=run_dir, device="cpu")
+            _POLICIES[run_dir] = make_policy("ultrahit", run=run_dir, device="cpu", force_band_n=band)
         return run_rollout(_ENV, _POLICIES[run_dir], job, Population(seed=pop_seed, size=pop_size))
     except (ValueError, RuntimeError) as e:
         # One unreachable start pose must not end a round: report it and go on.
@@ -129,6 +129,8 @@ def _worker_rollout(args: tuple[RolloutJob, str, int, int]) -> dict[str, Any]:
 
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
-                 max_scan_time_s: float | None = None) -> list[tuple]:
+                 max_scan_time_s: float | None = None,
+                 force_band_n: tuple[float, float] | None = (2.0, 6.5)) -> list[tuple]:
     """Picklable worker arguments of :func:`_worker_rollout`."""
-    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s) for j in jobs]
+    band = None if force_band_n is None else tuple(force_band_n)
+    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, band) for j in jobs]

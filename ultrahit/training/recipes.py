@@ -234,9 +234,13 @@ def policy_config(preset: TrainPreset, task: str, stage: int, T: int) -> PolicyC
                         encoder_ref="../../stop/pretrained_model" if preset.frozen_shared_encoder else None)
 
 
-def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int) -> tuple[WindowSet, np.ndarray]:
-    """(windows, targets): gate on every frame of the stage; corrector on corrective frames."""
+def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int,
+                   keep: np.ndarray | None = None) -> tuple[WindowSet, np.ndarray]:
+    """(windows, targets): gate on every frame of the stage; corrector on corrective frames;
+    ``keep`` (bool per frame) leaves out the frames it is False on as targets."""
     ws = windows(table, split, stage, T)
+    if keep is not None:
+        ws = ws.subset(keep[ws.step])
     if task == "corrector":
         target = table.target_action
         ws = ws.subset((table.gate[ws.step] == 1) & (target[ws.step] >= 0))
@@ -266,11 +270,12 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
                  device: torch.device, resume: bool, train_config: dict[str, Any],
                  feats: torch.Tensor | None, log: Callable[[str], None] = print,
                  on_step: Callable[[int, int], None] | None = None,
-                 init_from: Path | None = None) -> dict[str, Any]:
+                 init_from: Path | None = None, keep: np.ndarray | None = None) -> dict[str, Any]:
     """One gate or corrector (``task``) for one stage and window length.
 
     ``init_from``: a ``pretrained_model`` folder of the same configuration to start from (a
-    DAgger round fine-tunes the previous round's model) instead of fresh weights."""
+    DAgger round fine-tunes the previous round's model) instead of fresh weights. ``keep``: the
+    frames that may be targets (DAgger leaves out those the runtime's force guard answers)."""
     cfg = policy_config(preset, task, stage, T)
     torch.manual_seed(0)
     model = CausalTransformerPolicy(cfg)
@@ -283,8 +288,8 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
         model.encoder.requires_grad_(False)
         if feats is None:
             raise ValueError("frozen_shared_encoder needs the cached features of the shared encoder")
-    tr_ws, tr_y = policy_samples(table, task, "train", stage, T)
-    va_ws, va_y = policy_samples(table, task, "val", stage, T)
+    tr_ws, tr_y = policy_samples(table, task, "train", stage, T, keep)
+    va_ws, va_y = policy_samples(table, task, "val", stage, T, keep)
     ncls = cfg.num_classes
 
     def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
