@@ -115,6 +115,23 @@ def test_the_policy_tracks_the_stage_from_its_own_stops(run):
     assert policy.stage == 2
 
 
+@pytest.mark.parametrize("cls", [UltraHiTPolicy, E2ESinglePolicy])
+def test_the_force_guard_presses_or_eases_from_the_ft_sensor_before_the_learned_heads(cls, run):
+    img = np.zeros((256, 256), np.uint8)
+    policy = cls(run=run, stop_threshold=1e-9) if cls is UltraHiTPolicy else cls(run=run)
+    ft = lambda fz: np.array([0, 0, fz, 0, 0, 0], np.float32)  # noqa: E731  (sensor z out of the patient)
+    d = policy.act({"image": img, "force_torque": ft(-9.0)})
+    assert (d.action, d.note, d.gate, d.extras["force_guard"]) == ("up", "force guard", 1, True)
+    assert policy.act({"image": img, "force_torque": ft(-0.5)}).action == "down"
+    assert policy.stage == 1 and len(policy.history) == 2  # the guarded frames stay in the history
+    if cls is UltraHiTPolicy:
+        assert policy.act({"image": img, "force_torque": ft(-4.0)}).action == "stop"  # in band: the models decide
+        off = cls(run=run, stop_threshold=1e-9, force_band_n=None)  # the paper's image-only policy
+        assert off.act({"image": img, "force_torque": ft(-9.0)}).action == "stop"
+    with pytest.raises(ValueError, match="force_band_n"):
+        cls(run=run, force_band_n=(5.0, 2.0))
+
+
 # ----------------------------------------------------------------------------- cache
 
 def test_cached_features_give_the_logits_of_re_encoding_the_window(run):

@@ -58,13 +58,23 @@ class FrameTable:
     fingerprint: str
     label_action: np.ndarray | None = None  # expert's action where it differs (policy rollouts)
     contact_force: np.ndarray | None = None  # axial F/T force (N) from observation.state
+    state: np.ndarray | None = None  # observation.state [N, 13]
 
     def in_force_band(self, band: tuple[float, float]) -> np.ndarray:
         """Frames whose recorded contact force is inside ``band`` (all, if the state is absent):
         outside it the runtime's force guard acts, not the learned heads."""
         if self.contact_force is None:
             return np.ones(len(self.frames), dtype=bool)
-        return (self.contact_force >= band[0]) & (self.contact_force <= band[1])
+        inside = (self.contact_force >= band[0]) & (self.contact_force <= band[1])
+        return inside | self.state_missing
+
+    @property
+    def state_missing(self) -> np.ndarray:
+        """Frames whose ``observation.state`` is all zeros: nothing was recorded (a pose always
+        has a unit quaternion), as in imported or synthetic datasets."""
+        if self.state is None:
+            return np.ones(len(self.frames), dtype=bool)
+        return ~np.any(self.state != 0, axis=1)
 
     @property
     def target_action(self) -> np.ndarray:
@@ -105,12 +115,13 @@ class FrameTable:
         col = reader.column
         label_action = col(LABEL_ACTION_KEY).astype(np.int64) if LABEL_ACTION_KEY in feats else None
         # observation.state holds the F/T force at 7..9; the sensor's z points out of the patient.
-        force = -col("observation.state")[:, 9].astype(np.float32) if "observation.state" in feats else None
+        state = col("observation.state").astype(np.float32) if "observation.state" in feats else None
+        force = None if state is None else -state[:, 9]
         return cls(root, frames, (h, w), split, subject, col("label.stage").astype(np.int64),
                    col("label.gate").astype(np.int64), col("label.stop").astype(np.int64),
                    col(ACTION_KEY).astype(np.int64), col("label.distances").astype(np.float32),
                    col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root), label_action,
-                   force)
+                   force, state)
 
     def indices(self, split: str | tuple[str, ...], stage: int | None = None) -> np.ndarray:
         """Global indices of the frames of a split or splits (and stage); an empty one is an error."""

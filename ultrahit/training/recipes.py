@@ -241,6 +241,8 @@ def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int,
     ws = windows(table, split, stage, T)
     if keep is not None:
         ws = ws.subset(keep[ws.step])
+        if len(ws) == 0:
+            raise ValueError(f"no frames of split {split!r}, stage {stage} are left as targets")
     if task == "corrector":
         target = table.target_action
         ws = ws.subset((table.gate[ws.step] == 1) & (target[ws.step] >= 0))
