@@ -132,6 +132,29 @@ def test_the_force_guard_presses_or_eases_from_the_ft_sensor_before_the_learned_
         cls(run=run, force_band_n=(5.0, 2.0))
 
 
+def test_near_the_band_edge_a_learned_press_or_ease_is_vetoed_for_the_next_choice(run, monkeypatch):
+    """At 6.2 N (less than one step below the 6.5 N top) a corrector that wants to press gets
+    its next choice instead; at 2.3 N an ease is vetoed the same way; at 4 N both pass."""
+    from ultrahit.robot.actions import get_action
+    policy = UltraHiTPolicy(run=run, stop_threshold=1.0, gate_threshold=1e-9)
+    img = np.zeros((256, 256), np.uint8)
+
+    def wants(first, second):
+        def logits(task, reencode=False):
+            out = torch.zeros(1, 2 if task == "gate" else 12)
+            if task == "corrector":
+                out[0, get_action(first).index], out[0, get_action(second).index] = 5.0, 4.0
+            return out
+        monkeypatch.setattr(policy, "head_logits", logits)
+
+    for fz, first, second in ((-6.2, "down", "left"), (-2.3, "up", "roll+")):
+        wants(first, second)
+        d = policy.act({"image": img, "force_torque": np.array([0, 0, fz, 0, 0, 0], np.float32)})
+        assert d.action == second and "vetoed by force" in d.note
+        d = policy.act({"image": img, "force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)})
+        assert d.action == first
+
+
 # ----------------------------------------------------------------------------- cache
 
 def test_cached_features_give_the_logits_of_re_encoding_the_window(run):

@@ -36,6 +36,8 @@ from .learned_run import LoadedRun, RunFolderError, load_run
 
 __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
 
+FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simulated neck (~0.65 N)
+
 @dataclass(frozen=True)
 class LearnedPolicyConfig:
     """How a learned policy is loaded and decides.
@@ -60,8 +62,9 @@ class LearnedPolicyConfig:
             the policy presses (``down``) or eases (``up``) one step before anything else,
             which is what the expert's demonstrations do. The B-mode image barely shows the
             force, so a model that must infer it from the image answers such states at random
-            (measured: up/down oscillations until the timeout). ``None``: the paper's
-            image-only policy.
+            (measured: up/down oscillations until the timeout). Within the band, a learned
+            press (ease) less than one step below the top (above the bottom) is vetoed in favour
+            of the model's next choice. ``None``: the paper's image-only policy.
     """
 
     run: str | os.PathLike[str] | None = None
@@ -193,14 +196,32 @@ class _LearnedBase:
     def _force_guard(self, obs: dict[str, Any]) -> str | None:
         """``down`` / ``up`` when the F/T sensor's axial force is outside ``force_band_n``."""
         band, ft = self.config.force_band_n, obs.get("force_torque")
+        self._force = None
         if band is None or ft is None:
             return None
-        force = -float(np.asarray(ft, dtype=float)[2])  # the sensor's z axis points out of the patient
+        self._force = force = -float(np.asarray(ft, dtype=float)[2])  # the sensor's z points out of the patient
         if force < band[0]:
             return "down"
         if force > band[1]:
             return "up"
         return None
+
+    def _allowed(self, action: str) -> bool:
+        """False for a press (ease) that would take the force past the band's top (bottom):
+        within one step's force (FORCE_STEP_N) of the edge. Without this veto the guard and
+        a model that presses from the image alternate up/down until the timeout (measured)."""
+        band, force = self.config.force_band_n, getattr(self, "_force", None)
+        if band is None or force is None:
+            return True
+        if action == "down":
+            return force < band[1] - FORCE_STEP_N
+        if action == "up":
+            return force > band[0] + FORCE_STEP_N
+        return True
+
+    def _first_allowed(self, ranked: list[str]) -> str:
+        """The best-ranked action the force veto allows (the routine action if none is)."""
+        return next((a for a in ranked if self._allowed(a)), ROUTINE[self.stage])
 
     def _decide(self, t0: float) -> Decision:
         raise NotImplementedError
@@ -249,7 +270,10 @@ class UltraHiTPolicy(_LearnedBase):
         if stop:
             return self._decision(STOP, None, f"stop model ({p_stop:.2f})", t0, **extras)
         if corrective:
-            return self._decision(top[0][0], 1, f"corrector (gate {p_gate:.2f})", t0, **extras)
+            ranked = [ACTIONS[int(j)].name for j in probs.float().argsort(descending=True)]
+            action = self._first_allowed(ranked)
+            note = f"corrector (gate {p_gate:.2f})" + ("" if action == ranked[0] else f", {ranked[0]} vetoed by force")
+            return self._decision(action, int(action != ROUTINE[self.stage]), note, t0, **extras)
         return self._decision(ROUTINE[self.stage], 0, f"routine (gate {p_gate:.2f})", t0, **extras)
 
 
@@ -283,5 +307,5 @@ class E2ESinglePolicy(_LearnedBase):
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None, "corrector_top": top}
         if int(probs.argmax()) == E2E_STOP:
             return self._decision(STOP, None, f"e2e stop ({p_stop:.2f})", t0, **extras)
-        action = top[0][0]
+        action = self._first_allowed([ACTIONS[int(j)].name for j in probs[:E2E_STOP].float().argsort(descending=True)])
         return self._decision(action, int(action != ROUTINE[self.stage]), "e2e", t0, **extras)
