@@ -82,6 +82,8 @@ class DaggerConfig:
         force_band_n: the runtime policy's contact-force guard band
             (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`); frames outside it are not
             targets of the gates and correctors.
+        history_dropout: chance per past action of a training window to be replaced by the
+            pad token while fine-tuning (against copying the previous action).
     """
 
     name: str = "cpu"
@@ -98,6 +100,7 @@ class DaggerConfig:
     seed: int = 0
     max_scan_time_s: float | None = None
     force_band_n: tuple[float, float] = (2.0, 6.5)
+    history_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
@@ -288,7 +291,8 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
         resume = (round_dir / name / "training_state" / "latest.json").exists()
         res = train_policy(table, tuned, task, int(s[1:]), seq_len, round_dir, device, resume,
                            {**train_cfg, "targets": f"frames with contact force in {list(cfg.force_band_n)} N"},
-                           feats, log, init_from=prev_dir / name / "pretrained_model", keep=keep)
+                           feats, log, init_from=prev_dir / name / "pretrained_model", keep=keep,
+                           history_dropout=cfg.history_dropout)
         out[name] = res["best"]
     return out
 
@@ -343,7 +347,9 @@ def _load_state(out: Path, cfg: DaggerConfig, base_run: Path, data: Path) -> dic
     path = out / STATE
     if path.is_file():
         st = json.loads(path.read_text())
-        if st["config"]["recipe"] != json.loads(json.dumps(cfg.recipe())) or Path(st["base_run"]) != base_run.resolve():
+        # Fields added since the run started count with their defaults.
+        saved = {**json.loads(json.dumps(DaggerConfig().recipe())), **st["config"]["recipe"]}
+        if saved != json.loads(json.dumps(cfg.recipe())) or Path(st["base_run"]) != base_run.resolve():
             raise ValueError(f"{out} holds a DAgger run with another base run or configuration "
                              f"({st['base_run']}, preset {st['config']['name']}); use another --out")
         return st

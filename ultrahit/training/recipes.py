@@ -272,12 +272,16 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
                  device: torch.device, resume: bool, train_config: dict[str, Any],
                  feats: torch.Tensor | None, log: Callable[[str], None] = print,
                  on_step: Callable[[int, int], None] | None = None,
-                 init_from: Path | None = None, keep: np.ndarray | None = None) -> dict[str, Any]:
+                 init_from: Path | None = None, keep: np.ndarray | None = None,
+                 history_dropout: float = 0.0) -> dict[str, Any]:
     """One gate or corrector (``task``) for one stage and window length.
 
     ``init_from``: a ``pretrained_model`` folder of the same configuration to start from (a
     DAgger round fine-tunes the previous round's model) instead of fresh weights. ``keep``: the
-    frames that may be targets (DAgger leaves out those the runtime's force guard answers)."""
+    frames that may be targets (DAgger leaves out those the runtime's force guard answers).
+    ``history_dropout``: chance that each past action of a training window is replaced by the
+    pad token, so the model cannot lean on "repeat the last action" (the copycat problem of
+    policies that see their own past actions, Wen et al. 2020)."""
     cfg = policy_config(preset, task, stage, T)
     torch.manual_seed(0)
     model = CausalTransformerPolicy(cfg)
@@ -296,6 +300,9 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
 
     def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
         hist, y = _t(tr_ws.action_history[b], device), _t(tr_y[b], device)
+        if history_dropout > 0 and hist.numel():
+            hist = torch.where(torch.rand(hist.shape, device=device) < history_dropout,
+                               torch.full_like(hist, cfg.pad_action), hist)
         if feats is not None:
             logits = net(feats[_t(tr_ws.window[b], device)], hist)
         else:  # end to end: each distinct frame of the batch encoded once
