@@ -158,3 +158,5 @@ def test_bad_dagger_input_is_a_clear_error(tmp_path, capsys):
         get_dagger_preset("huge")
     with pytest.raises(ValueError, match="beta0"):
         DaggerConfig(beta0=1.5)
+    with pytest.raises(ValueError, match="history_dropout"):
+        DaggerConfig(history_dropout=1.0)

@@ -110,6 +110,8 @@ class DaggerConfig:
                 raise ValueError(f"DaggerConfig.{k} must be a positive integer, got {v!r}")
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"DaggerConfig.beta0 must be in [0, 1], got {self.beta0!r}")
+        if not 0.0 <= self.history_dropout < 1.0:
+            raise ValueError(f"DaggerConfig.history_dropout must be in [0, 1), got {self.history_dropout!r}")
         if not 0.0 < self.lr < 1.0:
             raise ValueError(f"DaggerConfig.lr must be in (0, 1), got {self.lr!r}")
 
