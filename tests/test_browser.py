@@ -129,6 +129,9 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
         wait_until(lambda: (api.state().get("scan") or {}).get("state") in ("aborted", "done"), 30, what="scan end")
         # Start recording: one click too (back to teleop).
         before = click.n
+        # The button enables once the page has seen the scan end (one state message later); a
+        # click on it before then does nothing, as for a person.
+        page.wait_for("!document.getElementById('rec-start').disabled", timeout=10)
         click("#rec-start")
         wait_until(lambda: api.state()["recording"]["active"], 20, what="recording")
         assert click.n - before == 1 and fresh_state(api)["mode"] == "teleop"
