@@ -30,3 +30,20 @@ def tiny_run(learn_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny"
     assert main(["train", "--data", str(learn_data), "--preset", "tiny", "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def sim_data(tmp_path_factory):
+    """A synthetic dataset at the simulator's 256 px (tests/training_helpers.py)."""
+    from training_helpers import sim_size_dataset
+    return sim_size_dataset(tmp_path_factory.mktemp("learned") / "ds")
+
+
+@pytest.fixture(scope="session")
+def sim_run(sim_data, tmp_path_factory):
+    """`ultrahit train --preset tiny` on 256 px frames, so the run can drive the simulated probe
+    (the learned-policy and DAgger tests share it)."""
+    from ultrahit.cli import main
+    out = tmp_path_factory.mktemp("runs") / "tiny256"
+    assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
+    return out

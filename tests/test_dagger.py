@@ -19,16 +19,12 @@ from ultrahit.training import FrameTable
 from ultrahit.training.dagger import DaggerConfig, get_dagger_preset, run_dagger
 from ultrahit.training.dagger_rollout import RolloutJob, rollout_jobs, run_rollout
 
-from test_policies_learned import synthetic_dataset
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(sim_run):
     """A tiny run trained on 256 px frames (the simulator's size), so it can drive the probe."""
-    data = synthetic_dataset(tmp_path_factory.mktemp("dagger") / "ds")
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
-    return out
+    return sim_run
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import torch
 
 from ultrahit.anatomy import Subject
 from ultrahit.cli import main
-from ultrahit.data import NO_ACTION, DatasetWriter, EpisodeMeta, ultrasound_schema
 from ultrahit.data.frame_cache import load_frames
 from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.evaluation.trials import policy_kwargs_for, run_scan
@@ -27,42 +26,14 @@ from ultrahit.training.data import windows
 LEARNED = ("ultrahit", "ultrahit-single", "e2e-single")
 
 
-def synthetic_dataset(root, size=256, episodes=None, frames_per_stage=7, seed=0):
-    """Two-stage expert-like episodes at the environment's image size (256 px), so the run
-    fits the simulator's frames; a blob marks corrective frames, a stripe the view score."""
-    rng = np.random.default_rng(seed)
-    with DatasetWriter(root, ultrasound_schema(size, size), fps=1.5) as w:
-        for split, count in (episodes or {"train": 4, "val": 2}).items():
-            for e in range(count):
-                w.start_episode(EpisodeMeta(split=split, subject_id=f"{split}-S{e // 2}"))
-                for stage in (1, 2):
-                    for t in range(frames_per_stage):
-                        last = t == frames_per_stage - 1
-                        gate = int(not last and rng.random() < 0.4)
-                        action = NO_ACTION if last else (int(rng.choice([2, 3, 6, 9])) if gate else (0, 10)[stage - 1])
-                        img = rng.integers(0, 40, (size, size, 1)).astype(np.uint8)
-                        c = size // 4 if gate else 3 * size // 4
-                        img[c - 16:c + 16, c - 16:c + 16] = 220
-                        score = t / (frames_per_stage - 1)
-                        img[:, :12] = int(255 * score)
-                        w.add_frame({"observation.images.ultrasound": img, "observation.state": np.zeros(13, np.float32),
-                                     "action": action, "label.stage": stage, "label.gate": gate, "label.stop": int(last),
-                                     "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
-                                     "label.view_scores": np.array([score * (stage == 1), score * (stage == 2)], np.float32)})
-                w.save_episode(success=True)
-    return root
+@pytest.fixture(scope="module")
+def data(sim_data):
+    return sim_data
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return synthetic_dataset(tmp_path_factory.mktemp("learned") / "ds")
-
-
-@pytest.fixture(scope="module")
-def run(data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
-    return out
+def run(sim_run):
+    return sim_run
 
 
 @pytest.fixture(scope="module")

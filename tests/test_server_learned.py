@@ -21,17 +21,6 @@ LEARNED_KEYS = ("stage", "stop_prob", "gate_prob", "corrector_top", "T", "infer_
 
 
 @pytest.fixture(scope="module")
-def sim_run(tmp_path_factory):
-    """A tiny `ultrahit train` run on synthetic frames at the simulator's 256 px."""
-    from test_policies_learned import synthetic_dataset
-    root = tmp_path_factory.mktemp("console-learned")
-    data = synthetic_dataset(root / "ds")
-    out = root / "run"
-    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
 def srv(sim_run, tmp_path_factory):
     """A console whose default policy is ``ultrahit`` on the tiny run; its scans time out after
     20 s (30 decisions) so that a scan of an untrained model stays short."""

@@ -36,6 +36,7 @@ from .learned_run import LoadedRun, RunFolderError, load_run
 
 __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
 
+FORCE_BAND_N = (2.0, 6.5)  # the expert's comfortable contact-force band (N), kept by the force guard
 FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simulated neck (~0.65 N)
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ class LearnedPolicyConfig:
     gate_threshold: float = 0.5
     top_k: int = 3
     evaluate_all: bool = False
-    force_band_n: tuple[float, float] | None = (2.0, 6.5)
+    force_band_n: tuple[float, float] | None = FORCE_BAND_N
 
     def __post_init__(self) -> None:
         if self.force_band_n is not None:

@@ -43,8 +43,10 @@ from tqdm import tqdm
 from ..anatomy import Population
 from ..data import DatasetReader, DatasetWriter, EpisodeMeta, rollout_schema
 from ..data.atomic import atomic_write_json
+from ..generation import JOB_TAG, jobs_in
 from ..models import StopModel, load_pretrained, save_pretrained
 from ..models.stop import select_stage
+from ..policies.learned import FORCE_BAND_N
 from .dagger_report import write_learning_curve, write_round_card
 from .dagger_rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
 from .data import FrameTable
@@ -55,7 +57,6 @@ from .recipes import _fit_linear, dense_stop_target, encode_all, stop_thresholds
 from .run import git_commit
 
 STATE = "dagger.json"
-JOB_TAG = "job:"
 ROLLOUT_OPERATOR = "policy-rollout"
 
 
@@ -99,7 +100,7 @@ class DaggerConfig:
     threads: int = 2
     seed: int = 0
     max_scan_time_s: float | None = None
-    force_band_n: tuple[float, float] = (2.0, 6.5)
+    force_band_n: tuple[float, float] = FORCE_BAND_N
     history_dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -141,10 +142,6 @@ def get_dagger_preset(name: str, **overrides: Any) -> DaggerConfig:
     if name not in DAGGER_PRESETS:
         raise ValueError(f"unknown DAgger preset {name!r}; choose one of {', '.join(DAGGER_PRESETS)}")
     return replace(DAGGER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
-
-
-def _jobs_in(rows: list[dict[str, Any]]) -> set[str]:
-    return {t[len(JOB_TAG):] for r in rows for t in str(r.get("notes", "")).split() if t.startswith(JOB_TAG)}
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -189,7 +186,7 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     """Roll the round's jobs out (skipping those already saved) and save them as episodes."""
     ids = pop.split("train")[: cfg.train_subjects]
     jobs = rollout_jobs(round_, ids, cfg.rollouts_per_subject, cfg.beta(round_), cfg.seed)
-    finished = _jobs_in(writer.rows)
+    finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
     stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": []}
     args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.force_band_n)

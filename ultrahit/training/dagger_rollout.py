@@ -27,6 +27,7 @@ from ..env import ScanEnv
 from ..env.recording import scan_frame
 from ..evaluation.trials import ScanTally
 from ..policies.expert import Expert, ExpertConfig
+from ..policies.learned import FORCE_BAND_N
 from ..robot.actions import STOP, get_action
 
 CONDITIONS = (("good", "still"), ("good", "moderate"), ("poor", "still"), ("poor", "moderate"))
@@ -130,7 +131,7 @@ def _worker_rollout(args: tuple[RolloutJob, str, int, int]) -> dict[str, Any]:
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
                  max_scan_time_s: float | None = None,
-                 force_band_n: tuple[float, float] | None = (2.0, 6.5)) -> list[tuple]:
+                 force_band_n: tuple[float, float] | None = FORCE_BAND_N) -> list[tuple]:
     """Picklable worker arguments of :func:`_worker_rollout`."""
     band = None if force_band_n is None else tuple(force_band_n)
     return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, band) for j in jobs]
