@@ -221,10 +221,9 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
         page.close()
 
 
-from test_server_learned import sim_run  # noqa: E402,F401  (the tiny 256 px run, a module fixture)
 
 
-def test_operator_page_shows_the_learned_policy_live(tmp_path, sim_run):  # noqa: F811
+def test_operator_page_shows_the_learned_policy_live(tmp_path, sim_run):
     """Default policy ``ultrahit`` (and why) preselected; during its scan the page shows the
     stage, the stop probability, the gate's choice and probability and the corrector's top."""
     with live_console(tmp_path, policy="ultrahit", run=sim_run) as srv, \
