@@ -221,8 +221,6 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
         page.close()
 
 
-
-
 def test_operator_page_shows_the_learned_policy_live(tmp_path, sim_run):
     """Default policy ``ultrahit`` (and why) preselected; during its scan the page shows the
     stage, the stop probability, the gate's choice and probability and the corrector's top."""
