@@ -126,6 +126,90 @@ def test_near_the_band_edge_a_learned_press_or_ease_is_vetoed_for_the_next_choic
         assert d.action == first
 
 
+def test_reversal_margin_holds_the_direction_unless_the_reversal_clearly_wins(run, monkeypatch):
+    """With ``reversal_margin`` a corrector that wants to undo the last motion (Back after
+    Forward) by less than the margin repeats that motion; by more, it reverses; off (the
+    default) it is the plain argmax; an override of the executed action counts as the last."""
+    from ultrahit.robot.actions import get_action
+    img = np.zeros((256, 256), np.uint8)
+    band = {"force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}
+
+    def policy_wanting(margin, probs):
+        policy = UltraHiTPolicy(run=run, stop_threshold=1.0, gate_threshold=1e-9, reversal_margin=margin)
+
+        def logits(task, reencode=False):
+            if task == "gate":
+                return torch.zeros(1, 2)
+            p = torch.full((1, 12), 1e-6)
+            for name, q in probs().items():
+                p[0, get_action(name).index] = q
+            return p.log()
+        monkeypatch.setattr(policy, "head_logits", logits)
+        return policy
+
+    wanted = {"forward": 0.9, "back": 0.05}
+    p = policy_wanting(0.2, lambda: wanted)
+    assert p.act({"image": img, **band}).action == "forward"
+    wanted = {"back": 0.5, "forward": 0.45}
+    d = p.act({"image": img, **band})
+    assert d.action == "forward" and "reversal margin" in d.note
+    wanted = {"back": 0.7, "forward": 0.25}
+    assert p.act({"image": img, **band}).action == "back"
+    p.override_last("forward")  # the executed action, not the policy's, is what a reversal undoes
+    wanted = {"back": 0.5, "forward": 0.45}
+    assert p.act({"image": img, **band}).action == "forward"
+    off = policy_wanting(None, lambda: wanted)
+    wanted = {"forward": 0.9, "back": 0.05}
+    off.act({"image": img, **band})
+    wanted = {"back": 0.5, "forward": 0.45}
+    assert off.act({"image": img, **band}).action == "back"
+    with pytest.raises(ValueError, match="reversal_margin"):
+        UltraHiTPolicy(run=run, reversal_margin=1.5)
+
+
+def test_loop_escape_takes_the_routine_path_when_the_corrector_dithers_on_one_axis(run, monkeypatch):
+    """A corrector alternating Pitch+/Pitch- (a tilt it cannot tell the sign of) is overruled:
+    after LOOP_WINDOW dithering motions its choices on that axis become the routine action for
+    ``loop_escape_steps`` decisions, other corrections still pass, and then it is heard again.
+    Off (``None``, the paper) it dithers until the end."""
+    from ultrahit.policies.learned import LOOP_WINDOW
+    from ultrahit.robot.actions import get_action
+    img = np.zeros((256, 256), np.uint8)
+    band = {"force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}
+
+    def dithering(steps):
+        policy = UltraHiTPolicy(run=run, stop_threshold=1.0, gate_threshold=1e-9, loop_escape_steps=steps)
+        want = {"next": "pitch+"}
+
+        def logits(task, reencode=False):
+            out = torch.zeros(1, 2 if task == "gate" else 12)
+            if task == "corrector":
+                out[0, get_action(want["next"]).index] = 5.0
+            return out
+        monkeypatch.setattr(policy, "head_logits", logits)
+        return policy, want
+
+    policy, want = dithering(3)
+    taken = []
+    for i in range(LOOP_WINDOW):
+        want["next"] = "pitch+" if i % 2 == 0 else "pitch-"
+        taken.append(policy.act({"image": img, **band}).action)
+    assert taken == ["pitch+", "pitch-"] * (LOOP_WINDOW // 2)
+    d = policy.act({"image": img, **band})
+    assert d.action == "forward" and "loop escape" in d.note and d.extras["loop_escape"]
+    want["next"] = "left"
+    assert policy.act({"image": img, **band}).action == "left"  # another axis is not suppressed
+    want["next"] = "pitch-"
+    assert policy.act({"image": img, **band}).action == "forward"
+    assert policy.act({"image": img, **band}).action == "pitch-"  # 3 decisions later: heard again
+    off, want = dithering(None)
+    for i in range(3 * LOOP_WINDOW):
+        want["next"] = "pitch+" if i % 2 == 0 else "pitch-"
+        assert off.act({"image": img, **band}).action == want["next"]
+    with pytest.raises(ValueError, match="loop_escape_steps"):
+        UltraHiTPolicy(run=run, loop_escape_steps=0)
+
+
 # ----------------------------------------------------------------------------- cache
 
 def test_cached_features_give_the_logits_of_re_encoding_the_window(run):

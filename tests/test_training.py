@@ -93,3 +93,21 @@ def test_resume_with_another_model_config_is_refused(data, tmp_path, capsys):
     (tmp_path / "r" / "run.json").unlink()  # even without the run summary, the checkpoint is checked
     with pytest.raises(ValueError, match="another stop_model configuration"):
         train_run(data, other, tmp_path / "r", "stop", resume=True, log=lambda s: None)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_frame_table_resizes_while_decoding_to_the_same_frames(data, threads):
+    """FrameTable.load streams the PNGs group by group (a large DAgger aggregate never sits in
+    memory at full size); the frames must equal decoding everything first, then resizing."""
+    from ultrahit.data.frame_cache import iter_decoded, load_frames
+    from ultrahit.models.frames import resize_levels
+    table = FrameTable.load(data, 32, decode_threads=threads)
+    raw = load_frames(table.reader, "observation.images.ultrasound", "memory", None, 1)
+    want = resize_levels(raw[..., 0], 32)[:, 0].to(torch.uint8).numpy()
+    assert np.array_equal(table.frames, want)
+    starts, n = [], 0
+    for start, arr in iter_decoded(table.reader, "observation.images.ultrasound", threads):
+        starts.append(start)
+        assert np.array_equal(arr, raw[start:start + len(arr)])
+        n += len(arr)
+    assert starts == sorted(starts) and n == len(raw)

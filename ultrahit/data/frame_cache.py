@@ -12,9 +12,10 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Literal
+from typing import Iterator, Literal
 
 import numpy as np
 
@@ -38,20 +39,40 @@ def fingerprint(reader: DatasetReader, key: str) -> str:
     return h.hexdigest()[:16]
 
 
-def _decode_into(out: np.ndarray, reader: DatasetReader, key: str, threads: int) -> None:
-    channels = out.shape[3]
+def iter_decoded(reader: DatasetReader, key: str, threads: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(first_global_index, uint8 [n, H, W, C])`` per parquet row group, in dataset order.
 
-    def work(item: tuple[int, list[bytes]]) -> None:
+    At most ``2 * threads`` groups are decoded ahead, so a consumer that shrinks each group
+    (a resize) never holds more than a few groups of full-size frames.
+    """
+    ft = reader.schema.features.get(key)
+    if ft is None or not ft.is_image:
+        raise KeyError(f"{key!r} is not an image feature; images: {list(reader.schema.image_keys)}")
+    channels = ft.shape[2]
+
+    def work(item: tuple[int, list[bytes]]) -> tuple[int, np.ndarray]:
         start, blobs = item
-        for i, b in enumerate(blobs):
-            out[start + i] = decode_png(b, channels)
+        return start, np.stack([decode_png(b, channels) for b in blobs]) if blobs else np.empty((0, *ft.shape), np.uint8)
 
+    groups = reader.iter_image_groups(key)
     if threads <= 1:
-        for item in reader.iter_image_groups(key):
-            work(item)
-    else:  # cv2.imdecode releases the GIL, so threads decode in parallel
-        with ThreadPoolExecutor(max_workers=threads) as pool:
-            list(pool.map(work, reader.iter_image_groups(key)))
+        yield from map(work, groups)
+        return
+    # cv2.imdecode releases the GIL, so threads decode in parallel; Executor.map would submit
+    # every group at once, hence the bounded queue.
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        pending: deque = deque()
+        for item in groups:
+            pending.append(pool.submit(work, item))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def _decode_into(out: np.ndarray, reader: DatasetReader, key: str, threads: int) -> None:
+    for start, arr in iter_decoded(reader, key, threads):
+        out[start:start + len(arr)] = arr
 
 
 def load_frames(reader: DatasetReader, key: str, mode: CacheMode = "memory",

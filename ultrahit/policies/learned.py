@@ -33,11 +33,14 @@ from ..robot.actions import ACTIONS, ROUTINE, STOP, get_action
 from .base import Decision
 from .learned_history import FeatureHistory
 from .learned_run import LoadedRun, RunFolderError, load_run
+from .rule_based import OPPOSITE
 
 __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
 
 FORCE_BAND_N = (2.0, 6.5)  # the expert's comfortable contact-force band (N), kept by the force guard
 FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simulated neck (~0.65 N)
+LOOP_WINDOW = 6  # motions inspected by the loop escape (the evaluation's motion loop is 3 reversals)
+LOOP_ESCAPE_STEPS = 6  # decisions the dithering axis stays suppressed (6 and 12 measured alike)
 
 @dataclass(frozen=True)
 class LearnedPolicyConfig:
@@ -66,6 +69,23 @@ class LearnedPolicyConfig:
             (measured: up/down oscillations until the timeout). Within the band, a learned
             press (ease) less than one step below the top (above the bottom) is vetoed in favour
             of the model's next choice. ``None``: the paper's image-only policy.
+        reversal_margin: direction-reversal hysteresis of the Adaptive Corrector. A corrective
+            action that undoes the previous motion (Back after Forward, Pitch- after Pitch+) is
+            taken only when the corrector prefers it to repeating that motion by at least this
+            probability margin; otherwise the previous motion is repeated. Without it a
+            corrector torn between the two directions (measured: Forward 0.49 / Back 0.47 where
+            the expert says Back) steps back and forth until the timeout, the dominant failure
+            of the DAgger model. ``None`` (default): the paper's plain argmax. Measured on the
+            DAgger val check it only widened the loops (12/32 vs 13/32 Final-ICA), so it is off.
+        loop_escape_steps: motion-loop escape. When the stage's last ``LOOP_WINDOW`` motions
+            all lie on one axis and reverse at least twice (Pitch+/Pitch-/Pitch+...: the
+            corrector cannot tell the sign of an error the image shows symmetrically, such as
+            a tilt in the transverse view or an off-plane offset in the longitudinal one), the
+            corrector's choices on that axis are replaced by the routine action for this many
+            decisions. ``None``: off (the paper). Measured on the DAgger round-4 model's val
+            check (32 scans): Final-ICA 16 vs 13, Pass-ICA 27 vs 22, timeouts 7 vs 15,
+            corrections 60 vs 118 per scan; routing to the corrector's best off-axis action
+            instead did worse (15, 10 timeouts).
     """
 
     run: str | os.PathLike[str] | None = None
@@ -78,6 +98,8 @@ class LearnedPolicyConfig:
     top_k: int = 3
     evaluate_all: bool = False
     force_band_n: tuple[float, float] | None = FORCE_BAND_N
+    reversal_margin: float | None = None
+    loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
 
     def __post_init__(self) -> None:
         if self.force_band_n is not None:
@@ -88,6 +110,10 @@ class LearnedPolicyConfig:
             v = getattr(self, name)
             if not 0.0 < v <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], got {v!r}")
+        if self.reversal_margin is not None and not 0.0 <= self.reversal_margin < 1.0:
+            raise ValueError(f"reversal_margin must be in [0, 1) (or None), got {self.reversal_margin!r}")
+        if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
+            raise ValueError(f"loop_escape_steps must be in 1..50 (or None), got {self.loop_escape_steps!r}")
         if not 1 <= self.top_k <= 12:
             raise ValueError(f"top_k must be in 1..12, got {self.top_k!r}")
         if self.threads is not None and self.threads < 1:
@@ -129,6 +155,8 @@ class _LearnedBase:
         self.stage, self.finished, self.decisions = stage, False, 0
         self.history.reset()
         self._last = None
+        self._motions: list[str] = []  # this stage's executed motions
+        self._escape: tuple[frozenset[str], int] | None = None  # (axis, until decision number)
 
     def _push(self, obs: dict[str, Any]) -> None:
         img = obs.get("image") if isinstance(obs, dict) else None
@@ -158,12 +186,14 @@ class _LearnedBase:
     def _apply(self, action: str) -> None:
         """Record ``action`` as taken after the newest frame (a stop also ends the stage), keeping
         what :meth:`override_last` needs to take it back."""
-        self._last = (action, self.stage, self.finished, self.history.snapshot())
+        self._last = (action, self.stage, self.finished, self.history.snapshot(), list(self._motions), self._escape)
         if action == STOP:
             self.history.set_action(None)
             self._stage_done()
+            self._motions, self._escape = [], None
         else:
             self.history.set_action(get_action(action).index)
+            self._motions.append(action)
 
     def override_last(self, action: str) -> None:
         """The action executed after the last decision was ``action``, not the policy's own (mixed
@@ -176,7 +206,7 @@ class _LearnedBase:
             get_action(action)  # a clear error on an unknown name
         if action == last[0]:
             return
-        _, self.stage, self.finished, snap = last
+        _, self.stage, self.finished, snap, self._motions, self._escape = last
         self.history.restore(snap)
         self._apply(action)
 
@@ -223,6 +253,32 @@ class _LearnedBase:
     def _first_allowed(self, ranked: list[str]) -> str:
         """The best-ranked action the force veto allows (the routine action if none is)."""
         return next((a for a in ranked if self._allowed(a)), ROUTINE[self.stage])
+
+    def _hold_direction(self, ranked: list[str], probs: torch.Tensor) -> str:
+        """The reversal hysteresis (``reversal_margin``): ``ranked[0]``, or the previous motion
+        when ``ranked[0]`` undoes it without beating it by the margin."""
+        margin, prev = self.config.reversal_margin, (self._motions[-1] if self._motions else None)
+        top = ranked[0]
+        if margin is None or prev is None or OPPOSITE.get(prev) != top:
+            return top
+        p = {ACTIONS[int(j)].name: float(q) for j, q in enumerate(probs.float())}
+        return prev if p[top] - p.get(prev, 0.0) < margin else top
+
+    def _escaping(self, action: str) -> bool:
+        """True when ``action`` lies on an axis the loop escape currently suppresses (which it
+        starts when the stage's last LOOP_WINDOW motions dither on one axis)."""
+        k = self.config.loop_escape_steps
+        if k is None:
+            return False
+        if self._escape is not None and self.decisions >= self._escape[1]:
+            self._escape = None
+        recent = self._motions[-LOOP_WINDOW:]
+        if self._escape is None and len(recent) == LOOP_WINDOW:
+            axis = {recent[0], OPPOSITE.get(recent[0], recent[0])}
+            reversals = sum(1 for a, b in zip(recent, recent[1:]) if a != b)
+            if set(recent) <= axis and reversals >= 2:
+                self._escape = (frozenset(axis), self.decisions + k)
+        return self._escape is not None and action in self._escape[0]
 
     def _decide(self, t0: float) -> Decision:
         raise NotImplementedError
@@ -272,8 +328,18 @@ class UltraHiTPolicy(_LearnedBase):
             return self._decision(STOP, None, f"stop model ({p_stop:.2f})", t0, **extras)
         if corrective:
             ranked = [ACTIONS[int(j)].name for j in probs.float().argsort(descending=True)]
+            held = self._hold_direction(ranked, probs)
+            if held != ranked[0]:
+                ranked = [held] + [a for a in ranked if a != held]
+            if self._escaping(ranked[0]):
+                return self._decision(ROUTINE[self.stage], 0, f"loop escape ({ranked[0]}; gate {p_gate:.2f})", t0,
+                                      loop_escape=True, **extras)
             action = self._first_allowed(ranked)
-            note = f"corrector (gate {p_gate:.2f})" + ("" if action == ranked[0] else f", {ranked[0]} vetoed by force")
+            note = f"corrector (gate {p_gate:.2f})"
+            if held != action:
+                note += f", {held} vetoed by force"
+            elif held != ACTIONS[int(probs.argmax())].name:
+                note += f", holds {held} (reversal margin)"
             return self._decision(action, int(action != ROUTINE[self.stage]), note, t0, **extras)
         return self._decision(ROUTINE[self.stage], 0, f"routine (gate {p_gate:.2f})", t0, **extras)
 
@@ -308,5 +374,8 @@ class E2ESinglePolicy(_LearnedBase):
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None, "corrector_top": top}
         if int(probs.argmax()) == E2E_STOP:
             return self._decision(STOP, None, f"e2e stop ({p_stop:.2f})", t0, **extras)
-        action = self._first_allowed([ACTIONS[int(j)].name for j in probs[:E2E_STOP].float().argsort(descending=True)])
+        ranked = [ACTIONS[int(j)].name for j in probs[:E2E_STOP].float().argsort(descending=True)]
+        if self._escaping(ranked[0]):
+            return self._decision(ROUTINE[self.stage], 0, f"loop escape ({ranked[0]})", t0, loop_escape=True, **extras)
+        action = self._first_allowed(ranked)
         return self._decision(action, int(action != ROUTINE[self.stage]), "e2e", t0, **extras)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ..data import DatasetReader, SequenceConfig, SequenceSampler
-from ..data.frame_cache import load_frames
+from ..data.frame_cache import iter_decoded
 from ..data.schema import ACTION_KEY, LABEL_ACTION_KEY, ULTRASOUND_IMAGE_KEY
 from ..models.frames import resize_levels
 
@@ -102,11 +102,14 @@ class FrameTable:
         if h != w or h < img_size or c != 1:
             raise TrainingDataError(f"dataset {root} has {h}x{w}x{c} images; training needs square grayscale "
                                     f"images of at least the model input size {img_size}")
-        raw = load_frames(reader, ULTRASOUND_IMAGE_KEY, "memory", None, decode_threads)
-        frames = np.empty((len(raw), img_size, img_size), dtype=np.uint8)
-        for lo in range(0, len(raw), 512):
-            frames[lo:lo + 512] = resize_levels(raw[lo:lo + 512, :, :, 0], img_size)[:, 0].to(torch.uint8).numpy()
         n = reader.total_frames_all
+        # Resized group by group as they are decoded: the full-size frames of a large aggregate
+        # (DAgger: 62k frames of 256^2 = 4 GB) are never all in memory at once.
+        frames = np.empty((n, img_size, img_size), dtype=np.uint8)
+        for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, decode_threads):
+            for a in range(0, len(raw), 512):
+                chunk = raw[a:a + 512, :, :, 0]
+                frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].to(torch.uint8).numpy()
         split = np.empty(n, dtype=object)
         subject = np.empty(n, dtype=object)
         for r in reader.all_episode_rows:
