@@ -2,6 +2,7 @@
 control keeps the learned policy's history and stage on what was executed, rollout frames carry
 the expert's labels beside the executed action, and a tiny run goes end to end and resumes."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -143,8 +144,18 @@ def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     assert state2["rounds"]["1"]["closed_loop"] == r1["closed_loop"]
     assert (out / "data" / "meta" / "info.json").read_text() == before
     # the same folder with another recipe is refused
-    with pytest.raises(ValueError, match="another base run or configuration"):
+    with pytest.raises(ValueError, match=r"made differently .*beta0 \(saved 0.5, now 0.9\)"):
         run_dagger(run, out, get_dagger_preset("tiny", beta0=0.9), progress=False, log=lambda m: None)
+    # a run saved before the loop escape existed had it off: continuing it with the escape is
+    # refused, continuing it as it was made is allowed
+    st = json.loads((out / "dagger.json").read_text())
+    del st["config"]["recipe"]["loop_escape_steps"]
+    (out / "dagger.json").write_text(json.dumps(st))
+    with pytest.raises(ValueError, match="loop_escape_steps"):
+        run_dagger(run, out, get_dagger_preset("tiny"), progress=False, log=lambda m: None)
+    legacy = run_dagger(run, out, replace(get_dagger_preset("tiny"), loop_escape_steps=None), progress=False,
+                        log=lambda m: None)
+    assert legacy["rounds"]["1"]["closed_loop"] == r1["closed_loop"]
 
 
 def test_bad_dagger_input_is_a_clear_error(tmp_path, capsys):
@@ -156,3 +167,5 @@ def test_bad_dagger_input_is_a_clear_error(tmp_path, capsys):
         DaggerConfig(beta0=1.5)
     with pytest.raises(ValueError, match="history_dropout"):
         DaggerConfig(history_dropout=1.0)
+    with pytest.raises(ValueError, match="loop_escape_steps"):
+        DaggerConfig(loop_escape_steps=0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import shlex
 import sys
 from pathlib import Path
@@ -81,12 +82,19 @@ def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-subjects", type=int, default=None, help="val subjects of the closed-loop check per round")
     p.add_argument("--beta0", type=float, default=None, help="mixture schedule beta_k = beta0**k (default 0.5)")
     p.add_argument("--workers", type=int, default=None, help="rollout / evaluation processes")
+    p.add_argument("--loop-escape-steps", type=int, default=None, metavar="N",
+                   help="the policy's motion-loop escape in rollouts and the val check: decisions a dithering "
+                        "axis is overruled (default: the policy's, 6; 0: off, as runs made before it existed)")
 
 
 def run_dagger_cli(args: argparse.Namespace) -> int:
     from .dagger import get_dagger_preset, run_dagger
     cfg = get_dagger_preset(args.preset, rounds=args.rounds, train_subjects=args.train_subjects,
                             val_subjects=args.val_subjects, beta0=args.beta0, workers=args.workers)
+    if args.loop_escape_steps is not None:
+        if args.loop_escape_steps < 0:
+            raise ValueError(f"--loop-escape-steps must be 0 (off) or a number of decisions, got {args.loop_escape_steps}")
+        cfg = replace(cfg, loop_escape_steps=args.loop_escape_steps or None)
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])

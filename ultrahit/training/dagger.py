@@ -46,7 +46,7 @@ from ..data.atomic import atomic_write_json
 from ..generation import JOB_TAG, jobs_in
 from ..models import StopModel, load_pretrained, save_pretrained
 from ..models.stop import select_stage
-from ..policies.learned import FORCE_BAND_N
+from ..policies.learned import FORCE_BAND_N, LOOP_ESCAPE_STEPS
 from .dagger_report import write_learning_curve, write_round_card
 from .dagger_rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
 from .data import FrameTable
@@ -85,6 +85,9 @@ class DaggerConfig:
             targets of the gates and correctors.
         history_dropout: chance per past action of a training window to be replaced by the
             pad token while fine-tuning (against copying the previous action).
+        loop_escape_steps: the runtime policy's motion-loop escape in rollouts and the val
+            check (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`; ``None``: off), so
+            the rollouts visit the states the deployed policy visits.
     """
 
     name: str = "cpu"
@@ -102,6 +105,7 @@ class DaggerConfig:
     max_scan_time_s: float | None = None
     force_band_n: tuple[float, float] = FORCE_BAND_N
     history_dropout: float = 0.0
+    loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
 
     def __post_init__(self) -> None:
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
@@ -113,6 +117,8 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.beta0 must be in [0, 1], got {self.beta0!r}")
         if not 0.0 <= self.history_dropout < 1.0:
             raise ValueError(f"DaggerConfig.history_dropout must be in [0, 1), got {self.history_dropout!r}")
+        if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
+            raise ValueError(f"DaggerConfig.loop_escape_steps must be in 1..50 (or None: off), got {self.loop_escape_steps!r}")
         if not 0.0 < self.lr < 1.0:
             raise ValueError(f"DaggerConfig.lr must be in (0, 1), got {self.lr!r}")
 
@@ -123,10 +129,18 @@ class DaggerConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def policy_kwargs(self) -> dict[str, Any]:
+        """The runtime options of the learned policy in rollouts and the val check."""
+        return {"force_band_n": None if self.force_band_n is None else tuple(self.force_band_n),
+                "loop_escape_steps": self.loop_escape_steps}
+
     def recipe(self) -> dict[str, Any]:
         """What changes the result (not where it runs)."""
         return {k: v for k, v in asdict(self).items() if k not in ("workers", "threads", "rounds")}
 
+
+# Recipe fields whose default differs from what runs made before the field existed did.
+LEGACY_RECIPE: dict[str, Any] = {"loop_escape_steps": None}
 
 DAGGER_PRESETS: dict[str, DaggerConfig] = {
     "cpu": DaggerConfig(),
@@ -189,7 +203,7 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
     stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": []}
-    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.force_band_n)
+    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs())
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})",
                unit="scan", disable=not progress)
     pool = None
@@ -319,8 +333,8 @@ def evaluate_round(run_dir: Path, cfg: DaggerConfig, pop: Population, report: Pa
     results = []
     for start, motion in CONDITIONS:
         results += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
-                              seed=cfg.seed + 7919, progress=progress, policy_kwargs={"run": str(run_dir), "device": "cpu",
-                                                                             "force_band_n": tuple(cfg.force_band_n)},
+                              seed=cfg.seed + 7919, progress=progress,
+                              policy_kwargs={"run": str(run_dir), "device": "cpu", **cfg.policy_kwargs()},
                               workers=cfg.workers, env=env)
     by: dict[str, Any] = {}
     for start, motion in CONDITIONS + (("all", "all"),):
@@ -346,11 +360,17 @@ def _load_state(out: Path, cfg: DaggerConfig, base_run: Path, data: Path) -> dic
     path = out / STATE
     if path.is_file():
         st = json.loads(path.read_text())
-        # Fields added since the run started count with their defaults.
-        saved = {**json.loads(json.dumps(DaggerConfig().recipe())), **st["config"]["recipe"]}
-        if saved != json.loads(json.dumps(cfg.recipe())) or Path(st["base_run"]) != base_run.resolve():
-            raise ValueError(f"{out} holds a DAgger run with another base run or configuration "
-                             f"({st['base_run']}, preset {st['config']['name']}); use another --out")
+        # Fields added since the run started count with the value that reproduces what the
+        # run did before they existed (the default, unless LEGACY says otherwise).
+        saved = {**json.loads(json.dumps(DaggerConfig().recipe())), **LEGACY_RECIPE, **st["config"]["recipe"]}
+        now = json.loads(json.dumps(cfg.recipe()))
+        diff = [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
+                if saved.get(k) != now.get(k)]
+        if Path(st["base_run"]) != base_run.resolve():
+            diff.insert(0, f"base run (saved {st['base_run']}, now {base_run.resolve()})")
+        if diff:
+            raise ValueError(f"{out} holds a DAgger run made differently (preset {st['config']['name']}): "
+                             f"{'; '.join(diff)}; use another --out, or the saved settings to continue it")
         return st
     return {"config": {**cfg.to_dict(), "recipe": cfg.recipe()}, "base_run": str(base_run.resolve()),
             "base_data": str(data.resolve()), "rounds": {}}

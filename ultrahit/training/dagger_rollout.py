@@ -27,7 +27,6 @@ from ..env import ScanEnv
 from ..env.recording import scan_frame
 from ..evaluation.trials import ScanTally
 from ..policies.expert import Expert, ExpertConfig
-from ..policies.learned import FORCE_BAND_N
 from ..robot.actions import STOP, get_action
 
 CONDITIONS = (("good", "still"), ("good", "moderate"), ("poor", "still"), ("poor", "moderate"))
@@ -112,26 +111,28 @@ _ENV: ScanEnv | None = None
 _POLICIES: dict[str, Any] = {}
 
 
-def _worker_rollout(args: tuple[RolloutJob, str, int, int]) -> dict[str, Any]:
+def _worker_rollout(args: tuple) -> dict[str, Any]:
     """One rollout in a worker process (env and policy built once per worker and run folder)."""
     global _ENV
-    job, run_dir, pop_seed, pop_size, max_time, band = args
+    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs = args
     from ..env import EnvConfig
     from ..policies import make_policy
     try:
         if _ENV is None or _ENV.config.max_scan_time_s != (max_time or EnvConfig().max_scan_time_s):
             _ENV = ScanEnv(EnvConfig(max_scan_time_s=max_time) if max_time else None)
-        if run_dir not in _POLICIES:
-            _POLICIES[run_dir] = make_policy("ultrahit", run=run_dir, device="cpu", force_band_n=band)
-        return run_rollout(_ENV, _POLICIES[run_dir], job, Population(seed=pop_seed, size=pop_size))
+        key = repr((run_dir, sorted(policy_kwargs.items())))
+        if key not in _POLICIES:
+            _POLICIES[key] = make_policy("ultrahit", run=run_dir, device="cpu", **policy_kwargs)
+        return run_rollout(_ENV, _POLICIES[key], job, Population(seed=pop_seed, size=pop_size))
     except (ValueError, RuntimeError) as e:
         # One unreachable start pose must not end a round: report it and go on.
         return {"job": job, "error": f"{type(e).__name__}: {e}"}
 
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
-                 max_scan_time_s: float | None = None,
-                 force_band_n: tuple[float, float] | None = FORCE_BAND_N) -> list[tuple]:
-    """Picklable worker arguments of :func:`_worker_rollout`."""
-    band = None if force_band_n is None else tuple(force_band_n)
-    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, band) for j in jobs]
+                 max_scan_time_s: float | None = None, policy_kwargs: dict[str, Any] | None = None) -> list[tuple]:
+    """Picklable worker arguments of :func:`_worker_rollout`; ``policy_kwargs`` are the learned
+    policy's runtime options (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`: the
+    force guard band, the loop escape), the policy's defaults where absent."""
+    kw = dict(policy_kwargs or {})
+    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw) for j in jobs]
