@@ -168,3 +168,22 @@ def test_a_run_folder_reaches_the_policy_as_run(tmp_path, monkeypatch) -> None:
     ms[0].make()
     assert seen == [tmp_path / "a"]
     assert MethodSpec("rule-based").make().name == "rule-based"
+
+
+def test_settings_record_the_learned_policies_runtime_options(tmp_path) -> None:
+    """A learned method's settings carry its decision options (force guard, loop escape,
+    thresholds), so a folder made before one of them changed is not continued with it."""
+    from ultrahit.policies import learned
+    cfg = Table1Config(methods=parse_methods(["ultrahit", "rule-based"]), subjects=_subjects(1), progress=False)
+    settings = t1.settings_of(cfg, None)
+    options = settings["methods"][0]["options"]
+    assert options["loop_escape_steps"] == learned.LOOP_ESCAPE_STEPS
+    assert options["force_band_n"] == list(learned.FORCE_BAND_N)
+    assert "options" not in settings["methods"][1]
+    out = tmp_path / "report"
+    t1.open_folder(out, settings)
+    saved = json.loads((out / "settings.json").read_text())
+    saved["methods"][0]["options"]["loop_escape_steps"] = None  # made by a policy without the escape
+    (out / "settings.json").write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="other settings.*methods"):
+        t1.open_folder(out, settings)

@@ -31,6 +31,7 @@ from ..anatomy import Subject
 from ..data.atomic import atomic_write_bytes, atomic_write_json, is_temp_file
 from ..env import ScanEnv
 from ..policies import available_policies, make_policy
+from ..policies.registry import takes_run_folder
 from .features import FeatureEncoder, load_run_encoder
 from .stats import cosine_max, scan_force_figures
 from .trials import run_scan
@@ -179,10 +180,17 @@ def make_jobs(cfg: Table1Config) -> list[ScanJob]:
             for m in cfg.methods]
 
 
+def _learned_options() -> dict[str, Any]:
+    """The learned policies' runtime decision options (force guard, loop escape, thresholds)."""
+    from ..policies.learned import LearnedPolicyConfig
+    return LearnedPolicyConfig().decision_options()
+
+
 def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, Any]:
     """Everything that decides the scans' results (not ``workers``): compared on resume."""
     return {"schema": SETTINGS_SCHEMA,
-            "methods": [{"label": m.name, "policy": m.policy, "run": str(Path(m.run).resolve()) if m.run else None}
+            "methods": [{"label": m.name, "policy": m.policy, "run": str(Path(m.run).resolve()) if m.run else None,
+                         **({"options": _learned_options()} if takes_run_folder(m.policy) else {})}
                         for m in cfg.methods],
             "cohort": cfg.cohort,
             "subjects": [[s.subject_id, s.fingerprint()] for s in cfg.subjects],

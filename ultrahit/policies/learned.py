@@ -120,6 +120,15 @@ class LearnedPolicyConfig:
             raise ValueError(f"threads must be at least 1 (or None), got {self.threads!r}")
 
 
+    def decision_options(self) -> dict[str, Any]:
+        """The fields that change what the policy decides (not where or how fast it runs): a
+        Table-I folder records them, so scans of differently configured policies never mix."""
+        return {"seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
+                "gate_threshold": self.gate_threshold,
+                "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
+                "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps}
+
+
 def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
     p, i = probs.float().topk(k)
     return [[ACTIONS[int(j)].name, round(float(q), 4)] for q, j in zip(p, i)]
