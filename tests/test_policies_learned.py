@@ -78,7 +78,7 @@ def test_learned_policies_never_read_info_and_need_only_the_image(cls, run):
 
 
 def test_the_policy_tracks_the_stage_from_its_own_stops(run):
-    policy = UltraHiTPolicy(run=run, stop_threshold=1e-9)  # stops at once: stage 1, stage 2, done
+    policy = UltraHiTPolicy(run=run, stop_threshold=1e-9, stop_threshold_s2=1e-9)  # stops at once: stage 1, stage 2, done
     img = np.zeros((256, 256), np.uint8)
     assert [policy.act({"image": img}).extras["stage"] for _ in range(3)] == [1, 2, 2]
     assert policy.finished and len(policy.history) == 0
@@ -329,3 +329,24 @@ def test_bf16_weights_decide_with_nearly_the_same_probabilities(run):
         assert abs(a["gate_prob"] - b["gate_prob"]) < 0.05 and abs(a["stop_prob"] - b["stop_prob"]) < 0.05
     with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
         UltraHiTPolicy(run=run, precision="fp16", device="cpu")
+
+
+def test_stage_two_stops_at_its_own_threshold(run, monkeypatch):
+    """``stop_threshold_s2`` (0.3 by default) applies in stage 2 only; ``None`` falls back to
+    ``stop_threshold``; out-of-range values are refused."""
+    from ultrahit.policies.learned import STOP_THRESHOLD_S2
+    img = np.zeros((256, 256), np.uint8)
+    band = {"force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}
+    for s2, want in ((STOP_THRESHOLD_S2, ["yaw+", "stop"]), (None, ["yaw+", "yaw+"])):
+        policy = UltraHiTPolicy(run=run, stop_threshold=0.5, stop_threshold_s2=s2, gate_threshold=1.0)
+        monkeypatch.setattr(policy, "stop_prob", lambda: 0.4)
+        assert policy.act({"image": img, **band}).action == "forward"  # stage 1: 0.4 < 0.5
+        policy.override_last("stop")
+        assert policy.stage == 2 and policy.stop_threshold() == (s2 or 0.5)
+        monkeypatch.setattr(policy, "stop_prob", lambda: 0.25)
+        got = [policy.act({"image": img, **band}).action]
+        monkeypatch.setattr(policy, "stop_prob", lambda: 0.4)
+        got.append(policy.act({"image": img, **band}).action)
+        assert got == want
+    with pytest.raises(ValueError, match="stop_threshold_s2"):
+        UltraHiTPolicy(run=run, stop_threshold_s2=0.0)

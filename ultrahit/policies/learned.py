@@ -40,6 +40,7 @@ __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiT
 FORCE_BAND_N = (2.0, 6.5)  # the expert's comfortable contact-force band (N), kept by the force guard
 FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simulated neck (~0.65 N)
 LOOP_WINDOW = 6  # motions inspected by the loop escape (the evaluation's motion loop is 3 reversals)
+STOP_THRESHOLD_S2 = 0.3  # the stage-2 Stop Model threshold (chosen on val closed loop)
 LOOP_ESCAPE_STEPS = 6  # decisions the dithering axis stays suppressed (6 and 12 measured alike)
 
 @dataclass(frozen=True)
@@ -56,6 +57,12 @@ class LearnedPolicyConfig:
             1 kHz simulation thread, and one decision is cheap on one core.
         precision: ``fp32``, ``bf16`` or ``fp16`` (CUDA only).
         stop_threshold: stop when the Stop Model's probability reaches it (0.5 = its argmax).
+        stop_threshold_s2: the same in stage 2 (``None``: ``stop_threshold``). The stage-2 stop
+            decides Final-ICA, and a Stop Model trained on expert scans is under-confident on
+            the good views a policy reaches its own way (measured: 0.01-0.49 on views the
+            expert stops on). Chosen on val closed loop with the DAgger round-4 model and the
+            loop escape, 96 scans: 0.3 -> 44 Final-ICA, 0.5 -> 39; 0.2 stops too early
+            (16/32 vs 19/32 at 0.3).
         gate_threshold: corrective when the gate's probability reaches it (0.5 = its argmax).
         top_k: corrector actions reported for display.
         evaluate_all: run every head at every decision (the gate and corrector even when the
@@ -94,6 +101,7 @@ class LearnedPolicyConfig:
     threads: int | None = 1
     precision: str = "fp32"
     stop_threshold: float = 0.5
+    stop_threshold_s2: float | None = STOP_THRESHOLD_S2
     gate_threshold: float = 0.5
     top_k: int = 3
     evaluate_all: bool = False
@@ -106,8 +114,10 @@ class LearnedPolicyConfig:
             lo, hi = self.force_band_n
             if not 0.0 <= lo < hi <= 12.0:
                 raise ValueError(f"force_band_n must be (low, high) N with 0 <= low < high <= 12, got {self.force_band_n!r}")
-        for name in ("stop_threshold", "gate_threshold"):
+        for name in ("stop_threshold", "stop_threshold_s2", "gate_threshold"):
             v = getattr(self, name)
+            if v is None and name == "stop_threshold_s2":
+                continue
             if not 0.0 < v <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], got {v!r}")
         if self.reversal_margin is not None and not 0.0 <= self.reversal_margin < 1.0:
@@ -124,6 +134,7 @@ class LearnedPolicyConfig:
         """The fields that change what the policy decides (not where or how fast it runs): a
         Table-I folder records them, so scans of differently configured policies never mix."""
         return {"seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
+                "stop_threshold_s2": self.stop_threshold_s2,
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
                 "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps}
@@ -299,6 +310,11 @@ class UltraHiTPolicy(_LearnedBase):
     name = "ultrahit"
     description = "UltraHiT (learned): Stop Model, Corrective Gate, routine path or Adaptive Corrector; T from the run"
 
+    def stop_threshold(self) -> float:
+        """The Stop Model's threshold in the current stage."""
+        c = self.config
+        return c.stop_threshold if self.stage == 1 or c.stop_threshold_s2 is None else c.stop_threshold_s2
+
     def _stage_tensor(self) -> torch.Tensor:
         return torch.tensor([self.stage], device=self.models.device)
 
@@ -323,7 +339,7 @@ class UltraHiTPolicy(_LearnedBase):
     def _decide(self, t0: float) -> Decision:
         c = self.config
         p_stop = self.stop_prob()
-        stop = p_stop >= c.stop_threshold
+        stop = p_stop >= self.stop_threshold()
         p_gate = top = None
         if not stop or c.evaluate_all:
             p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])
