@@ -129,7 +129,6 @@ class LearnedPolicyConfig:
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be at least 1 (or None), got {self.threads!r}")
 
-
     def decision_options(self) -> dict[str, Any]:
         """The fields that change what the policy decides (not where or how fast it runs): a
         Table-I folder records them, so scans of differently configured policies never mix."""
@@ -175,7 +174,7 @@ class _LearnedBase:
         self.stage, self.finished, self.decisions = stage, False, 0
         self.history.reset()
         self._last = None
-        self._motions: list[str] = []  # this stage's executed motions
+        self._motions: list[str] = []  # this stage's last LOOP_WINDOW executed motions
         self._escape: tuple[frozenset[str], int] | None = None  # (axis, until decision number)
 
     def _push(self, obs: dict[str, Any]) -> None:
@@ -206,14 +205,14 @@ class _LearnedBase:
     def _apply(self, action: str) -> None:
         """Record ``action`` as taken after the newest frame (a stop also ends the stage), keeping
         what :meth:`override_last` needs to take it back."""
-        self._last = (action, self.stage, self.finished, self.history.snapshot(), list(self._motions), self._escape)
+        self._last = (action, self.stage, self.finished, self.history.snapshot(), self._motions, self._escape)
         if action == STOP:
             self.history.set_action(None)
             self._stage_done()
             self._motions, self._escape = [], None
         else:
             self.history.set_action(get_action(action).index)
-            self._motions.append(action)
+            self._motions = (self._motions + [action])[-LOOP_WINDOW:]
 
     def override_last(self, action: str) -> None:
         """The action executed after the last decision was ``action``, not the policy's own (mixed
@@ -292,7 +291,7 @@ class _LearnedBase:
             return False
         if self._escape is not None and self.decisions >= self._escape[1]:
             self._escape = None
-        recent = self._motions[-LOOP_WINDOW:]
+        recent = self._motions
         if self._escape is None and len(recent) == LOOP_WINDOW:
             axis = {recent[0], OPPOSITE.get(recent[0], recent[0])}
             reversals = sum(1 for a, b in zip(recent, recent[1:]) if a != b)

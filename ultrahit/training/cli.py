@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from .presets import PRESETS

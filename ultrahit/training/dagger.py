@@ -46,7 +46,7 @@ from ..data.atomic import atomic_write_json
 from ..generation import JOB_TAG, jobs_in
 from ..models import StopModel, load_pretrained, save_pretrained
 from ..models.stop import select_stage
-from ..policies.learned import FORCE_BAND_N, LOOP_ESCAPE_STEPS
+from ..policies.learned import FORCE_BAND_N, LOOP_ESCAPE_STEPS, LearnedPolicyConfig
 from .dagger_report import write_learning_curve, write_round_card
 from .dagger_rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
 from .data import FrameTable
@@ -117,8 +117,7 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.beta0 must be in [0, 1], got {self.beta0!r}")
         if not 0.0 <= self.history_dropout < 1.0:
             raise ValueError(f"DaggerConfig.history_dropout must be in [0, 1), got {self.history_dropout!r}")
-        if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
-            raise ValueError(f"DaggerConfig.loop_escape_steps must be in 1..50 (or None: off), got {self.loop_escape_steps!r}")
+        LearnedPolicyConfig(**self.policy_kwargs())  # the policy's own checks of its runtime options
         if not 0.0 < self.lr < 1.0:
             raise ValueError(f"DaggerConfig.lr must be in (0, 1), got {self.lr!r}")
 
