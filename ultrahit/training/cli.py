@@ -85,6 +85,9 @@ def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-escape-steps", type=int, default=None, metavar="N",
                    help="the policy's motion-loop escape in rollouts and the val check: decisions a dithering "
                         "axis is overruled (default: the policy's, 6; 0: off, as runs made before it existed)")
+    p.add_argument("--stop-threshold-s2", type=float, default=None, metavar="P",
+                   help="the policy's stage-2 Stop Model threshold in rollouts and the val check (default: the "
+                        "policy's, 0.3; 0: stage 1's 0.5, as runs made before it existed)")
 
 
 def run_dagger_cli(args: argparse.Namespace) -> int:
@@ -95,6 +98,10 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
         if args.loop_escape_steps < 0:
             raise ValueError(f"--loop-escape-steps must be 0 (off) or a number of decisions, got {args.loop_escape_steps}")
         cfg = replace(cfg, loop_escape_steps=args.loop_escape_steps or None)
+    if args.stop_threshold_s2 is not None:
+        if not 0.0 <= args.stop_threshold_s2 <= 1.0:
+            raise ValueError(f"--stop-threshold-s2 must be 0 (stage 1's) or a probability in (0, 1], got {args.stop_threshold_s2}")
+        cfg = replace(cfg, stop_threshold_s2=args.stop_threshold_s2 or None)
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -46,7 +46,7 @@ from ..data.atomic import atomic_write_json
 from ..generation import JOB_TAG, jobs_in
 from ..models import StopModel, load_pretrained, save_pretrained
 from ..models.stop import select_stage
-from ..policies.learned import FORCE_BAND_N, LOOP_ESCAPE_STEPS, LearnedPolicyConfig
+from ..policies.learned import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
 from .dagger_report import write_learning_curve, write_round_card
 from .dagger_rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
 from .data import FrameTable
@@ -88,6 +88,8 @@ class DaggerConfig:
         loop_escape_steps: the runtime policy's motion-loop escape in rollouts and the val
             check (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`; ``None``: off), so
             the rollouts visit the states the deployed policy visits.
+        stop_threshold_s2: the runtime policy's stage-2 Stop Model threshold in rollouts and
+            the val check (``None``: stage 1's, 0.5), for the same reason.
     """
 
     name: str = "cpu"
@@ -106,6 +108,7 @@ class DaggerConfig:
     force_band_n: tuple[float, float] = FORCE_BAND_N
     history_dropout: float = 0.0
     loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
+    stop_threshold_s2: float | None = STOP_THRESHOLD_S2
 
     def __post_init__(self) -> None:
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
@@ -131,7 +134,7 @@ class DaggerConfig:
     def policy_kwargs(self) -> dict[str, Any]:
         """The runtime options of the learned policy in rollouts and the val check."""
         return {"force_band_n": None if self.force_band_n is None else tuple(self.force_band_n),
-                "loop_escape_steps": self.loop_escape_steps}
+                "loop_escape_steps": self.loop_escape_steps, "stop_threshold_s2": self.stop_threshold_s2}
 
     def recipe(self) -> dict[str, Any]:
         """What changes the result (not where it runs)."""
@@ -139,7 +142,7 @@ class DaggerConfig:
 
 
 # Recipe fields whose default differs from what runs made before the field existed did.
-LEGACY_RECIPE: dict[str, Any] = {"loop_escape_steps": None}
+LEGACY_RECIPE: dict[str, Any] = {"loop_escape_steps": None, "stop_threshold_s2": None}
 
 DAGGER_PRESETS: dict[str, DaggerConfig] = {
     "cpu": DaggerConfig(),
