@@ -1,0 +1,58 @@
+"""Closed loop of the ``ultrahit`` policy on val subjects under runtime options: the check that
+chose the loop escape and the stage-2 stop threshold (never test subjects).
+
+Same scans as a DAgger round's val check (seed 7919, every start x motion condition), on val
+subjects ``--offset`` .. ``--offset + --subjects - 1``; prints one JSON line (Final-ICA,
+Pass-ICA, failure classes, scan time, corrections) and writes the per-scan records.
+
+    python scripts/val_closed_loop.py RUN --out val.json [--option loop_escape_steps=6 ...]
+        [--subjects 8] [--offset 0] [--workers 2]
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+
+import numpy as np
+
+from ultrahit.anatomy import Population
+from ultrahit.evaluation.trials import run_trials
+from ultrahit.training.dagger_rollout import CONDITIONS
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="run folder (`ultrahit train` or a DAgger round-KK)")
+    ap.add_argument("--out", required=True, help="per-scan JSON")
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=JSON",
+                    help="a LearnedPolicyConfig field, e.g. stop_threshold_s2=0.5 or loop_escape_steps=null")
+    ap.add_argument("--subjects", type=int, default=8)
+    ap.add_argument("--offset", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    kw = {}
+    for o in a.option:
+        name, sep, value = o.partition("=")
+        if not sep:
+            ap.error(f"--option must be NAME=JSON, got {o!r}")
+        kw[name] = json.loads(value)
+    pop = Population()
+    subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
+    res = []
+    for start, motion in CONDITIONS:
+        res += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
+                          seed=7919, progress=False, policy_kwargs={"run": a.run, "device": "cpu", **kw},
+                          workers=a.workers)
+    summary = {"options": kw, "n": len(res), "final": sum(r.final_ica for r in res), "pass": sum(r.pass_ica for r in res),
+               "by": {f"{s}/{m}": sum(r.final_ica for r in res if r.start == s and r.motion == m) for s, m in CONDITIONS},
+               "failures": dict(collections.Counter(r.failure for r in res if r.failure)),
+               "scan_time_s": float(np.mean([r.scan_time_s for r in res])),
+               "corrections": float(np.mean([r.corrections for r in res]))}
+    print(json.dumps(summary))
+    with open(a.out, "w") as f:
+        json.dump({"summary": summary, "scans": [r.to_dict() for r in res]}, f)
+
+
+if __name__ == "__main__":
+    main()
