@@ -95,6 +95,23 @@ def test_resume_with_another_model_config_is_refused(data, tmp_path, capsys):
         train_run(data, other, tmp_path / "r", "stop", resume=True, log=lambda s: None)
 
 
+def test_policy_epochs_is_part_of_the_run_and_a_mismatch_names_the_field(data, tmp_path, capsys):
+    """A large DAgger aggregate is trained with fewer head epochs (--policy-epochs); the second
+    call of one run must repeat it, and the refusal says which setting differs."""
+    out = tmp_path / "r"
+    common = ["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--lengths", "1"]
+    assert main(common + ["--model", "stop", "--policy-epochs", "1"]) == 0
+    assert main(common + ["--model", "gate"]) == 2
+    err = capsys.readouterr().err
+    assert "policy_epochs (saved 1, now 2)" in err and err.count("\n") == 1
+    assert main(common + ["--model", "gate", "--policy-epochs", "1"]) == 0
+    rows = [json.loads(x) for x in (out / "gate_s1_T1" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1]
+    assert json.loads((out / "run.json").read_text())["preset"]["policy_epochs"] == 1
+    assert main(common + ["--model", "gate", "--policy-epochs", "0"]) == 2
+    assert "--policy-epochs must be a positive integer" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("threads", [1, 3])
 def test_frame_table_resizes_while_decoding_to_the_same_frames(data, threads):
     """FrameTable.load streams the PNGs group by group (a large DAgger aggregate never sits in

@@ -22,6 +22,9 @@ def build_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lengths", default=None,
                    help="window lengths T to train, comma-separated (default: the preset's, 1,3,5,7 for the ablation)")
     p.add_argument("--epochs-scale", type=float, default=1.0, help="multiply every epoch count (>= 1 epoch)")
+    p.add_argument("--policy-epochs", type=int, default=None, metavar="N",
+                   help="epochs of the gates and correctors (default: the preset's; e.g. fewer on a large "
+                        "DAgger aggregate); part of the run's preset, so give it on every call for one run")
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -43,6 +46,10 @@ def run_train(args: argparse.Namespace) -> int:
         sc = lambda n: max(1, round(n * args.epochs_scale))  # noqa: E731
         preset = replace(preset, policy_epochs=sc(preset.policy_epochs), cnn_epochs=sc(preset.cnn_epochs),
                          e2e_epochs=sc(preset.e2e_epochs))
+    if args.policy_epochs is not None:
+        if args.policy_epochs < 1:
+            raise ValueError(f"--policy-epochs must be a positive integer, got {args.policy_epochs}")
+        preset = replace(preset, policy_epochs=args.policy_epochs)
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith(("ultrahit", "__main__.py")) \
         else None
     try:
@@ -104,6 +111,10 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
         cfg = replace(cfg, stop_threshold_s2=args.stop_threshold_s2 or None)
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
+    if args.policy_epochs is not None:
+        if args.policy_epochs < 1:
+            raise ValueError(f"--policy-epochs must be a positive integer, got {args.policy_epochs}")
+        preset = replace(preset, policy_epochs=args.policy_epochs)
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     state = run_dagger(run, out, cfg, args.data, command=cmd)
     from .dagger_report import round_table

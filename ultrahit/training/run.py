@@ -60,9 +60,14 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     out.mkdir(parents=True, exist_ok=True)
     run_json = out / "run.json"
     prev = json.loads(run_json.read_text()) if run_json.is_file() else None
-    if prev and {k: v for k, v in prev["preset"].items() if k not in ("device", "threads")} != \
-            {**preset.recipe(), "lengths": list(preset.lengths)}:
-        raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}); use another --out")
+    if prev:
+        saved = {k: v for k, v in prev["preset"].items() if k not in ("device", "threads")}
+        now = {**preset.recipe(), "lengths": list(preset.lengths)}
+        diff = [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
+                if saved.get(k) != now.get(k)]
+        if diff:
+            raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}): {', '.join(diff)}; "
+                             f"give the same options (--lengths, --epochs-scale, --policy-epochs) or use another --out")
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None)
