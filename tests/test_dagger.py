@@ -143,6 +143,17 @@ def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     state2 = run_dagger(run, out, get_dagger_preset("tiny"), progress=False, log=lambda m: None)
     assert state2["rounds"]["1"]["closed_loop"] == r1["closed_loop"]
     assert (out / "data" / "meta" / "info.json").read_text() == before
+    # a run retrained on this aggregate starts its own DAgger with the aggregate as base data:
+    # the copied rollouts keep their ids only as base-job tags, so its round 1 is not "done"
+    from ultrahit.generation import jobs_in
+    from ultrahit.training.dagger import open_aggregate
+    assert jobs_in(r.all_episode_rows) == {"r01-" + r.all_episode_rows[-1]["subject_id"] + "-0"}
+    w2 = open_aggregate(tmp_path / "agg2", out / "data", progress=False)
+    try:
+        assert len(w2.rows) == 7 and jobs_in(w2.rows) == set()
+        assert any("base-job:r01-" in str(e["notes"]) for e in w2.rows)
+    finally:
+        w2.close()
     # the same folder with another recipe is refused
     with pytest.raises(ValueError, match=r"made differently .*beta0 \(saved 0.5, now 0.9\)"):
         run_dagger(run, out, get_dagger_preset("tiny", beta0=0.9), progress=False, log=lambda m: None)

@@ -111,10 +111,6 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
         cfg = replace(cfg, stop_threshold_s2=args.stop_threshold_s2 or None)
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
-    if args.policy_epochs is not None:
-        if args.policy_epochs < 1:
-            raise ValueError(f"--policy-epochs must be a positive integer, got {args.policy_epochs}")
-        preset = replace(preset, policy_epochs=args.policy_epochs)
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     state = run_dagger(run, out, cfg, args.data, command=cmd)
     from .dagger_report import round_table

@@ -162,6 +162,13 @@ def get_dagger_preset(name: str, **overrides: Any) -> DaggerConfig:
 
 # ----------------------------------------------------------------------------- dataset
 
+def _base_notes(notes: str) -> str:
+    """A copied episode's notes with its job tags renamed (``job:X`` -> ``base-job:X``): when the
+    base data is itself a DAgger aggregate (a run retrained on it), its rollouts' job ids are the
+    new run's, and would otherwise count as this run's rollouts already done."""
+    return " ".join("base-" + t if t.startswith(JOB_TAG) else t for t in str(notes).split())
+
+
 def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> DatasetWriter:
     """The DAgger dataset at ``root``, created as a copy of the expert demonstrations (each
     episode once, resumable: episodes copied before a kill are kept) in the rollout schema."""
@@ -182,7 +189,7 @@ def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> Datase
                 subject_id=row["subject_id"], subject_json=row.get("subject_json", ""),
                 start_condition=row.get("start_condition", "good"), motion_json=row.get("motion_json", "[]"),
                 operator=row.get("operator", "expert-sim"), split=row["split"],
-                notes=f"{row.get('notes', '')} base-episode:{ep}".strip()))
+                notes=f"{_base_notes(row.get('notes', ''))} base-episode:{ep}".strip()))
             for i in range(int(row["length"])):
                 frame = {k: (v[i][:, :, None] if v.ndim == 3 else v[i]) if k == "observation.images.ultrasound"
                          else np.atleast_1d(v[i]) for k, v in fr.items() if k in base.schema.features}
