@@ -206,6 +206,9 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     dev = pick_device(device)
+    # Weights decayed by training into float32 subnormals (and activations that reach them)
+    # cost microcode on the CPU; flushing them to zero changes nothing a decision depends on.
+    torch.set_flush_denormal(True)
     if precision == "fp16" and dev.type != "cuda":
         raise ValueError("precision fp16 needs a CUDA device (on a CPU use fp32 or bf16)")
     root = resolve_run(run)
