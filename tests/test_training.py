@@ -108,6 +108,9 @@ def test_policy_epochs_is_part_of_the_run_and_a_mismatch_names_the_field(data, t
     rows = [json.loads(x) for x in (out / "gate_s1_T1" / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1]
     assert json.loads((out / "run.json").read_text())["preset"]["policy_epochs"] == 1
+    # training ran with float32 subnormals flushed (weight-decayed weights would otherwise make
+    # every CPU step several times slower)
+    assert (torch.tensor([1e-40]) * 1.0).item() == 0.0
     assert main(common + ["--model", "gate", "--policy-epochs", "0"]) == 2
     assert "--policy-epochs must be a positive integer" in capsys.readouterr().err
 
