@@ -17,7 +17,7 @@ import json
 import numpy as np
 
 from ultrahit.anatomy import Population
-from ultrahit.evaluation.trials import run_trials
+from ultrahit.training.dagger import val_scans
 from ultrahit.training.dagger_rollout import CONDITIONS
 
 
@@ -39,11 +39,7 @@ def main() -> None:
         kw[name] = json.loads(value)
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
-    res = []
-    for start, motion in CONDITIONS:
-        res += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
-                          seed=7919, progress=False, policy_kwargs={"run": a.run, "device": "cpu", **kw},
-                          workers=a.workers)
+    res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False)
     summary = {"options": kw, "n": len(res), "final": sum(r.final_ica for r in res), "pass": sum(r.pass_ica for r in res),
                "by": {f"{s}/{m}": sum(r.final_ica for r in res if r.start == s and r.motion == m) for s, m in CONDITIONS},
                "failures": dict(collections.Counter(r.failure for r in res if r.failure)),

@@ -55,6 +55,7 @@ from .metrics import binary_metrics
 from .presets import TrainPreset
 from .recipes import _fit_linear, dense_stop_target, encode_all, stop_thresholds, train_policy
 from .run import git_commit
+from .state import setting_changes
 
 STATE = "dagger.json"
 ROLLOUT_OPERATOR = "policy-rollout"
@@ -328,23 +329,32 @@ def _round_run_json(base_run: Path, round_dir: Path, table: FrameTable, models: 
 
 # ----------------------------------------------------------------------------- evaluation
 
+def val_scans(run_dir: str | Path, subjects: list, policy_options: dict[str, Any], seed: int = 0,
+              workers: int = 1, progress: bool = True, env: Any = None) -> list:
+    """The round check's scans: the ``ultrahit`` policy of ``run_dir`` with ``policy_options``
+    on each subject under every start x motion condition, one scan each (seed ``seed + 7919``),
+    in condition order. ``scripts/val_closed_loop.py`` runs the same scans under other options."""
+    from ..evaluation.trials import run_trials
+    results = []
+    for start, motion in CONDITIONS:
+        results += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
+                              seed=seed + 7919, progress=progress,
+                              policy_kwargs={"run": str(run_dir), "device": "cpu", **policy_options},
+                              workers=workers, env=env)
+    return results
+
+
 def evaluate_round(run_dir: Path, cfg: DaggerConfig, pop: Population, report: Path,
                    progress: bool = True) -> dict[str, Any]:
     """Closed loop on the first ``val_subjects`` val subjects, every condition, one scan each;
     the per-scan records go to ``report`` (JSON)."""
     from ..evaluation.stats import wilson_interval
-    from ..evaluation.trials import run_trials
     subjects = [pop.subject(s) for s in pop.split("val")[: cfg.val_subjects]]
     from ..env import EnvConfig, ScanEnv
     if cfg.max_scan_time_s is not None and cfg.workers > 1:
         raise ValueError("max_scan_time_s needs workers = 1 (the trial workers build the default environment)")
     env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
-    results = []
-    for start, motion in CONDITIONS:
-        results += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
-                              seed=cfg.seed + 7919, progress=progress,
-                              policy_kwargs={"run": str(run_dir), "device": "cpu", **cfg.policy_kwargs()},
-                              workers=cfg.workers, env=env)
+    results = val_scans(run_dir, subjects, cfg.policy_kwargs(), cfg.seed, cfg.workers, progress, env)
     by: dict[str, Any] = {}
     for start, motion in CONDITIONS + (("all", "all"),):
         rs = [r for r in results if (start == "all" or (r.start == start and r.motion == motion))]
@@ -373,8 +383,7 @@ def _load_state(out: Path, cfg: DaggerConfig, base_run: Path, data: Path) -> dic
         # run did before they existed (the default, unless LEGACY says otherwise).
         saved = {**json.loads(json.dumps(DaggerConfig().recipe())), **LEGACY_RECIPE, **st["config"]["recipe"]}
         now = json.loads(json.dumps(cfg.recipe()))
-        diff = [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
-                if saved.get(k) != now.get(k)]
+        diff = setting_changes(saved, now)
         if Path(st["base_run"]) != base_run.resolve():
             diff.insert(0, f"base run (saved {st['base_run']}, now {base_run.resolve()})")
         if diff:

@@ -29,6 +29,7 @@ from .loop import dist_info, peak_rss_mb, pick_device
 from .presets import TrainPreset
 from .recipes import encode_all, model_dirs, train_e2e, train_policy, train_stop, policy_config
 from .report import write_card, write_curves
+from .state import setting_changes
 
 MODEL_CHOICES = ("all", "stop", "gate", "corrector", "e2e")
 
@@ -63,8 +64,7 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     if prev:
         saved = {k: v for k, v in prev["preset"].items() if k not in ("device", "threads")}
         now = {**preset.recipe(), "lengths": list(preset.lengths)}
-        diff = [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
-                if saved.get(k) != now.get(k)]
+        diff = setting_changes(saved, now)
         if diff:
             raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}): {', '.join(diff)}; "
                              f"give the same options (--lengths, --epochs-scale, --policy-epochs) or use another --out")
