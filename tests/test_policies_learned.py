@@ -350,3 +350,21 @@ def test_stage_two_stops_at_its_own_threshold(run, monkeypatch):
         assert got == want
     with pytest.raises(ValueError, match="stop_threshold_s2"):
         UltraHiTPolicy(run=run, stop_threshold_s2=0.0)
+
+
+def test_stage_two_can_require_its_stop_on_consecutive_decisions(run, monkeypatch):
+    """``stop_consecutive_s2 = 2``: one decision at the threshold is not a stop, two in a row
+    are; a force-guard decision in between neither counts nor breaks the run; stage 1 is unchanged."""
+    img = np.zeros((256, 256), np.uint8)
+    band = {"force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}
+    light = {"force_torque": np.array([0, 0, -0.5, 0, 0, 0], np.float32)}  # below the band: the guard presses
+    policy = UltraHiTPolicy(run=run, stop_threshold_s2=0.3, stop_consecutive_s2=2, gate_threshold=1.0)
+    monkeypatch.setattr(policy, "stop_prob", lambda: 0.6)
+    assert policy.act({"image": img, **band}).action == "stop"  # stage 1 stops on one decision
+    seq = []
+    for p, obs in ((0.4, band), (0.1, band), (0.4, band), (0.4, light), (0.4, band)):
+        monkeypatch.setattr(policy, "stop_prob", lambda p=p: p)
+        seq.append(policy.act({"image": img, **obs}).action)
+    assert seq == ["yaw+", "yaw+", "yaw+", "down", "stop"]
+    with pytest.raises(ValueError, match="stop_consecutive_s2"):
+        UltraHiTPolicy(run=run, stop_consecutive_s2=0)

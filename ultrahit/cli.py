@@ -540,6 +540,18 @@ def _run_dagger(args: argparse.Namespace) -> int:
     return run_dagger_cli(args)
 
 
+def _build_stop_refit(p: argparse.ArgumentParser) -> None:
+    from .training.cli import build_stop_refit
+    build_stop_refit(p)
+
+
+@command("stop-refit", "refit the stage-2 Stop Model on the policy's own scans against the success test; the "
+                       "stop rule chosen by exact replay; writes a new run folder (resumable)")(_build_stop_refit)
+def _run_stop_refit(args: argparse.Namespace) -> int:
+    from .training.cli import run_stop_refit_cli
+    return run_stop_refit_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ultrahit", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

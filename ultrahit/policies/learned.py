@@ -63,6 +63,10 @@ class LearnedPolicyConfig:
             expert stops on). Chosen on val closed loop with the DAgger round-4 model and the
             loop escape, 96 scans: 0.3 -> 44 Final-ICA, 0.5 -> 39; 0.2 stops too early
             (16/32 vs 19/32 at 0.3).
+        stop_consecutive_s2: in stage 2, stop only once the Stop Model's probability has reached
+            its threshold on this many decisions in a row (force-guard decisions, where the Stop
+            Model is not asked, neither count nor break the run). 1: the paper's single-frame stop.
+            ``ultrahit stop-refit`` chooses it together with the refit head (its card says which).
         gate_threshold: corrective when the gate's probability reaches it (0.5 = its argmax).
         top_k: corrector actions reported for display.
         evaluate_all: run every head at every decision (the gate and corrector even when the
@@ -102,6 +106,7 @@ class LearnedPolicyConfig:
     precision: str = "fp32"
     stop_threshold: float = 0.5
     stop_threshold_s2: float | None = STOP_THRESHOLD_S2
+    stop_consecutive_s2: int = 1
     gate_threshold: float = 0.5
     top_k: int = 3
     evaluate_all: bool = False
@@ -124,6 +129,8 @@ class LearnedPolicyConfig:
             raise ValueError(f"reversal_margin must be in [0, 1) (or None), got {self.reversal_margin!r}")
         if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
             raise ValueError(f"loop_escape_steps must be in 1..50 (or None), got {self.loop_escape_steps!r}")
+        if not isinstance(self.stop_consecutive_s2, int) or not 1 <= self.stop_consecutive_s2 <= 10:
+            raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10, got {self.stop_consecutive_s2!r}")
         if not 1 <= self.top_k <= 12:
             raise ValueError(f"top_k must be in 1..12, got {self.top_k!r}")
         if self.threads is not None and self.threads < 1:
@@ -133,7 +140,7 @@ class LearnedPolicyConfig:
         """The fields that change what the policy decides (not where or how fast it runs): a
         Table-I folder records them, so scans of differently configured policies never mix."""
         return {"seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
-                "stop_threshold_s2": self.stop_threshold_s2,
+                "stop_threshold_s2": self.stop_threshold_s2, "stop_consecutive_s2": self.stop_consecutive_s2,
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
                 "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps}
@@ -176,6 +183,7 @@ class _LearnedBase:
         self._last = None
         self._motions: list[str] = []  # this stage's last LOOP_WINDOW executed motions
         self._escape: tuple[frozenset[str], int] | None = None  # (axis, until decision number)
+        self._stop_run = 0  # decisions in a row at which the Stop Model reached its threshold
 
     def _push(self, obs: dict[str, Any]) -> None:
         img = obs.get("image") if isinstance(obs, dict) else None
@@ -195,6 +203,7 @@ class _LearnedBase:
         else:
             self.finished = True
         self.history.reset()
+        self._stop_run = 0
 
     def _decision(self, action: str, gate: int | None, note: str, t0: float, **extras: Any) -> Decision:
         self.decisions += 1
@@ -338,7 +347,8 @@ class UltraHiTPolicy(_LearnedBase):
     def _decide(self, t0: float) -> Decision:
         c = self.config
         p_stop = self.stop_prob()
-        stop = p_stop >= self.stop_threshold()
+        self._stop_run = self._stop_run + 1 if p_stop >= self.stop_threshold() else 0
+        stop = self._stop_run >= (c.stop_consecutive_s2 if self.stage == 2 else 1)
         p_gate = top = None
         if not stop or c.evaluate_all:
             p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])

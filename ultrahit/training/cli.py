@@ -117,3 +117,36 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
     print(round_table(state))
     print(f"\nlearning curve: {out / 'learning_curve.png'}")
     return 0
+
+
+def build_stop_refit(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", default=None, help="run folder whose policy is rolled out (default: the shipped model)")
+    p.add_argument("--out", required=True, help="the new run folder (must not exist; its traces go to OUT.traces/, "
+                                                "kept so that a killed refit continues)")
+    p.add_argument("--train-subjects", type=int, default=None, help="train subjects rolled out (default: all)")
+    p.add_argument("--scans-per-subject", type=int, default=2, help="rollouts per train subject (default 2)")
+    p.add_argument("--val-subjects", type=int, default=8,
+                   help="val subjects of the replay report and the closed-loop check (default 8: the DAgger check's)")
+    p.add_argument("--consecutive", default="1,2,3",
+                   help="decisions in a row the stop rule may require, comma-separated (default 1,2,3)")
+    p.add_argument("--workers", type=int, default=2, help="rollout processes (default 2)")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop val check of the new run")
+
+
+def run_stop_refit_cli(args: argparse.Namespace) -> int:
+    from .stop_refit import StopRefitConfig, run_stop_refit
+    try:
+        ks = tuple(int(k) for k in args.consecutive.split(",") if k.strip())
+    except ValueError:
+        raise ValueError(f"--consecutive must be integers separated by commas, like 1,2,3; got {args.consecutive!r}") from None
+    cfg = StopRefitConfig(train_subjects=args.train_subjects, scans_per_subject=args.scans_per_subject,
+                          val_subjects=args.val_subjects, consecutive=ks, workers=args.workers,
+                          closed_loop=not args.no_closed_loop)
+    state = run_stop_refit(args.run, args.out, cfg)
+    rt = state["runtime"]
+    print(f"\n{args.out}: runtime stop_threshold_s2 = {rt['stop_threshold_s2']}, "
+          f"stop_consecutive_s2 = {rt['stop_consecutive_s2']}")
+    if "closed_loop_val" in state:
+        cl = state["closed_loop_val"]
+        print(f"closed-loop val check: Final-ICA {cl['final_ica']}/{cl['n']}, Pass-ICA {cl['pass_ica']}/{cl['n']}")
+    return 0

@@ -1,0 +1,281 @@
+"""``ultrahit stop-refit``: refit the stage-2 Stop Model on the policy's own scans, against the
+success test, with its operating point chosen by exact replay.
+
+Why: the stage-2 stop decides Final-ICA, and a Stop Model trained on expert scans (and refit on
+DAgger frames with the expert's stop labels) is under-confident on the good views the policy
+reaches its own way and fires on some views that score 0. Measured on the DAgger round-4 model's
+32 val-check scans: the policy passes the success test at some stage-2 decision in 29 of them,
+yet stops on a passing view in only 19.
+
+How (:mod:`.stop_replay` has the traces and the replay):
+
+1. roll the run's ``ultrahit`` policy out on train subjects (its runtime options, its stage-2
+   stop switched off) and record every stage-2 decision's Stop Model features and the success
+   test at that pose;
+2. fit the stage-2 logit of the Stop Model's final layer on those frozen features (logistic
+   regression, target = the success test, the environment's own Final-ICA criterion), the
+   encoder and the stage-1 logits untouched, so the gates and correctors that share the
+   encoder are unchanged;
+3. choose the rule "stop once P >= threshold for ``consecutive`` decisions" that maximises the
+   replayed Final-ICA on the train traces, and shift the logit's bias so that the rule's
+   threshold becomes the runtime's stage-2 threshold (the policy's ``stop_threshold_s2``):
+   the run then needs no other runtime option than ``stop_consecutive_s2``;
+4. report the replay on val traces (the val check's scans) beside the run's own head, write the
+   run folder with its card and a PNG, and run the closed-loop val check.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..anatomy import Population
+from ..data.atomic import atomic_write_json
+from ..models import StopModel, load_pretrained, save_pretrained
+from ..policies.learned import LearnedPolicyConfig
+from ..policies.learned_run import resolve_run
+from .run import git_commit
+from .stop_replay import ReplayResult, StopTrace, choose_rule, collect_traces, replay, threshold_grid, trace_jobs
+
+STATE = "stop_refit.json"
+
+
+@dataclass(frozen=True)
+class StopRefitConfig:
+    """How ``ultrahit stop-refit`` rolls out, fits and chooses.
+
+    Attributes:
+        train_subjects: train subjects rolled out (``None``: all of them).
+        scans_per_subject: rollouts per train subject (start x motion conditions cycled).
+        val_subjects: val subjects of the replay report and the closed-loop check (every
+            condition, the DAgger round check's scans: the first ``val_subjects``).
+        consecutive: the ``stop_consecutive_s2`` values the rule may use.
+        weight_decay: L2 penalty of the logistic regression (on standardised features).
+        epochs: passes of the logistic regression over the train decisions.
+        workers: rollout processes.
+        seed: seed of the rollout jobs and of the fit.
+        closed_loop: run the closed-loop val check of the written run.
+        max_scan_time_s: the scans' timeout (``None``: the environment's, 180 s; tests shorten it).
+    """
+
+    train_subjects: int | None = None
+    scans_per_subject: int = 2
+    val_subjects: int = 8
+    consecutive: tuple[int, ...] = (1, 2, 3)
+    weight_decay: float = 1e-3
+    epochs: int = 100
+    workers: int = 2
+    seed: int = 0
+    closed_loop: bool = True
+    max_scan_time_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.train_subjects is not None and self.train_subjects < 1:
+            raise ValueError(f"train_subjects must be at least 1 (or None: all), got {self.train_subjects}")
+        if self.scans_per_subject < 1 or self.val_subjects < 0 or self.workers < 1 or self.epochs < 1:
+            raise ValueError("scans_per_subject, workers and epochs must be >= 1 and val_subjects >= 0")
+        if not self.consecutive or any(not 1 <= k <= 10 for k in self.consecutive):
+            raise ValueError(f"consecutive must list values in 1..10, got {self.consecutive!r}")
+
+
+def _rows(traces: Sequence[StopTrace]) -> tuple[np.ndarray, np.ndarray]:
+    asked = [t for t in traces if len(t.reached)]
+    if not asked:
+        return np.zeros((0, 0), np.float32), np.zeros(0, bool)
+    return (np.concatenate([t.features[t.decided()] for t in asked]),
+            np.concatenate([t.reached[t.decided()] for t in asked]))
+
+
+def fit_logit(X: np.ndarray, y: np.ndarray, weight_decay: float, epochs: int, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Logistic regression ``P(reached) = sigmoid(w . x + b)`` on raw features; returns ``(w, b)``.
+    Features are standardised for the fit (then folded back), so one penalty suits every width."""
+    if len(y) == 0 or y.all() or not y.any():
+        raise ValueError(f"the train traces hold {int(y.sum())} passing decisions of {len(y)}: both classes "
+                         f"are needed (more train subjects, or a policy that reaches the ICA view)")
+    g = torch.Generator().manual_seed(seed)
+    mu, sd = X.mean(0), X.std(0) + 1e-6
+    Xt = torch.from_numpy(((X - mu) / sd).astype(np.float32))
+    yt = torch.from_numpy(y.astype(np.float32))
+    lin = torch.nn.Linear(X.shape[1], 1)
+    opt = torch.optim.Adam(lin.parameters(), lr=3e-3, weight_decay=weight_decay)
+    for _ in range(epochs):
+        perm = torch.randperm(len(Xt), generator=g)
+        for i in range(0, len(Xt), 512):
+            b = perm[i:i + 512]
+            loss = F.binary_cross_entropy_with_logits(lin(Xt[b])[:, 0], yt[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    w = lin.weight.detach().numpy()[0] / sd
+    return w.astype(np.float64), float(lin.bias.detach().item() - float(w @ mu))
+
+
+def _probs(traces: Sequence[StopTrace], w: np.ndarray, b: float) -> list[np.ndarray]:
+    return [1.0 / (1.0 + np.exp(-(t.features.astype(np.float64) @ w + b))) if len(t.reached) else np.zeros(0)
+            for t in traces]
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def write_head(src: Path, dst: Path, w: np.ndarray, b: float) -> None:
+    """Copy the run folder ``src`` to ``dst`` with the Stop Model's stage-2 logits replaced by
+    ``(0, w . f + b)`` (softmax over them is ``sigmoid(w . f + b)``), in the weights' own dtype."""
+    tmp = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("stop_traces", "closed_loop", "*.partial"))
+    folder = tmp / "stop" / "pretrained_model"
+    model = load_pretrained(folder, expected_type=StopModel.model_type)
+    dtype = model.head.weight.dtype
+    with torch.no_grad():
+        per = 2
+        s2 = slice(per, 2 * per)  # stage 2's two logits
+        model.head.weight[s2] = torch.from_numpy(np.stack([np.zeros_like(w), w])).to(dtype)
+        model.head.bias[s2] = torch.tensor([0.0, b], dtype=dtype)
+    tc_path = folder / "train_config.json"
+    tc = json.loads(tc_path.read_text()) if tc_path.is_file() else {}
+    save_pretrained(model, folder, {**tc, "stop_head_s2": "logistic regression on the policy's own stage-2 decisions, "
+                                                          "target = the success test (ultrahit stop-refit)"})
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists():
+        raise FileExistsError(f"{dst} already exists; choose another --out (nothing was overwritten)")
+    tmp.rename(dst)
+
+
+def replay_table(rows: dict[str, dict[str, Any]]) -> str:
+    """Markdown table of replayed Final-ICA per head and split."""
+    lines = ["| stage-2 stop | rule | split | Final-ICA (replayed) | never fired | fired on a failing view | reachable |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        for split in ("train", "val"):
+            if split in r:
+                x = r[split]
+                lines.append(f"| {name} | P >= {r['threshold']:.3f} x {r['consecutive']} | {split} | "
+                             f"{x['final_ica']}/{x['n']} | {x['never']} | {x['wrong']} | {x['reachable']} |")
+    return "\n".join(lines)
+
+
+def plot_replay(path: Path, curves: dict[str, dict[int, list[int]]], n: int, reachable: int) -> None:
+    """Replayed val Final-ICA against the threshold, per head and ``consecutive``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    grid = threshold_grid()
+    styles = {"run's own head": "--", "refit head": "-"}
+    for name, per_k in curves.items():
+        for k, ys in per_k.items():
+            ax.plot(grid, np.array(ys) / max(n, 1) * 100, styles.get(name, "-"), label=f"{name}, {k} in a row")
+    ax.axhline(reachable / max(n, 1) * 100, color="k", lw=0.8, ls=":", label="a perfect stop (reachable)")
+    ax.set_xlabel("stage-2 stop threshold (each head's own probability)")
+    ax.set_ylabel(f"replayed Final-ICA, % of {n} val scans")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig = StopRefitConfig(),
+                   population: Population | None = None, progress: bool = True,
+                   log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Roll out, fit, choose, write ``out`` (a run folder) and report; resumable (the traces are
+    kept per scan under ``out.traces/``)."""
+    src = resolve_run(run)
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose another --out (nothing was overwritten)")
+    pop = population or Population()
+    work = out.with_name(out.name + ".traces")
+    t0 = time.time()
+    train_ids = pop.split("train")[: cfg.train_subjects]
+    val_ids = pop.split("val")[: cfg.val_subjects]
+    kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s}
+    train = collect_traces(src, trace_jobs("train", train_ids, cfg.scans_per_subject, cfg.seed), work / "train",
+                           desc="train traces", **kw)
+    val = collect_traces(src, trace_jobs("val", val_ids), work / "val", desc="val traces", **kw) if val_ids else []
+    t_roll = time.time() - t0
+    X, y = _rows(train)
+    w, b = fit_logit(X, y, cfg.weight_decay, cfg.epochs, cfg.seed)
+    own = {"train": [t.stop_prob for t in train], "val": [t.stop_prob for t in val]}
+    new = {"train": _probs(train, w, b), "val": _probs(val, w, b)}
+    rows: dict[str, dict[str, Any]] = {}
+    for name, probs in (("run's own head", own), ("refit head", new)):
+        thr, k, res_tr = choose_rule(train, probs["train"], cfg.consecutive)
+        rows[name] = {"threshold": thr, "consecutive": k, "train": res_tr.to_dict()}
+        if val:
+            rows[name]["val"] = replay(val, probs["val"], thr, k).to_dict()
+    op = LearnedPolicyConfig().stop_threshold_s2 or LearnedPolicyConfig().stop_threshold
+    chosen = rows["refit head"]
+    shift = _logit(op) - _logit(chosen["threshold"])
+    write_head(src, out, w, b + shift)
+    state: dict[str, Any] = {
+        "source_run": str(src), "config": asdict(cfg), "commit": git_commit(),
+        "train": {"scans": len(train), "decisions": int(len(y)), "passing": int(y.sum())},
+        "val": {"scans": len(val)}, "rollout_s": round(t_roll, 1), "replay": rows,
+        "operating_threshold": op, "bias_shift": shift,
+        "runtime": {"stop_threshold_s2": op, "stop_consecutive_s2": chosen["consecutive"]},
+    }
+    curves = {name: {k: [replay(val, probs["val"], float(t), k).final_ica for t in threshold_grid()]
+                     for k in cfg.consecutive} for name, probs in (("run's own head", own), ("refit head", new))}
+    if val:
+        plot_replay(out / "stop_refit.png", curves, len(val), sum(bool(t.reached.any()) for t in val))
+    if cfg.closed_loop and val_ids:
+        from ..env import EnvConfig, ScanEnv
+        from .dagger import val_scans
+        env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
+        res = val_scans(out, [pop.subject(s) for s in val_ids], {"stop_consecutive_s2": chosen["consecutive"]},
+                        workers=1 if env is not None else cfg.workers, progress=progress, env=env)
+        state["closed_loop_val"] = {"n": len(res), "final_ica": int(sum(r.final_ica for r in res)),
+                                    "pass_ica": int(sum(r.pass_ica for r in res)),
+                                    "scan_time_s": float(np.mean([r.scan_time_s for r in res])),
+                                    "corrections": float(np.mean([r.corrections for r in res]))}
+    state["seconds"] = round(time.time() - t0, 1)
+    atomic_write_json(out / STATE, state)
+    (out / "STOP_REFIT.md").write_text(card(state))
+    readme = out / "README.md"
+    head = readme.read_text().rstrip() + "\n\n" if readme.is_file() else ""
+    readme.write_text(head + card(state).replace("# Stage-2", "## Stage-2", 1))
+    run_json = out / "run.json"
+    if run_json.is_file():
+        meta = json.loads(run_json.read_text())
+        meta["stop_refit"] = {k: state[k] for k in ("source_run", "commit", "runtime", "train", "replay")}
+        atomic_write_json(run_json, meta)
+    log(replay_table(rows))
+    return state
+
+
+def card(state: dict[str, Any]) -> str:
+    """The refit's model-card section (``STOP_REFIT.md`` in the run folder)."""
+    rt = state["runtime"]
+    lines = [
+        "# Stage-2 Stop Model refit on the policy's own scans (`ultrahit stop-refit`)", "",
+        f"Source run: `{state['source_run']}` (commit {state['commit']}). The encoder, the stage-1 logits, the gates "
+        "and the correctors are the source run's; only the Stop Model's stage-2 logits changed.", "",
+        f"- Train traces: {state['train']['scans']} scans of the source policy with its stage-2 stop off, "
+        f"{state['train']['decisions']} stage-2 decisions, {state['train']['passing']} on a view passing the success test "
+        f"(rollouts {state['rollout_s']:.0f} s).",
+        f"- Fit: logistic regression on the frozen features, target = the success test; the rule chosen on the train "
+        f"traces by replayed Final-ICA; the bias shifted by {state['bias_shift']:+.3f} so that the rule's threshold is "
+        f"the runtime's stage-2 threshold {state['operating_threshold']}.",
+        f"- Runtime options: `stop_threshold_s2 = {rt['stop_threshold_s2']}`, "
+        f"`stop_consecutive_s2 = {rt['stop_consecutive_s2']}`.", "",
+        "Replay (exact up to the stop: the gates and correctors never read the Stop Model):", "",
+        replay_table(state["replay"]), ""]
+    cl = state.get("closed_loop_val")
+    if cl:
+        lines += [f"Closed-loop val check ({cl['n']} scans, the DAgger round check's): Final-ICA {cl['final_ica']}/{cl['n']}, "
+                  f"Pass-ICA {cl['pass_ica']}/{cl['n']}, {cl['scan_time_s']:.1f} s per scan, "
+                  f"{cl['corrections']:.1f} corrections.", ""]
+    lines += ["![replayed val Final-ICA against the threshold](stop_refit.png)", ""]
+    return "\n".join(lines)
