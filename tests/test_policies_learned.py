@@ -2,6 +2,7 @@
 trained here by ``ultrahit train --preset tiny``: closed-loop scans with ``info=None``, the
 feature cache against re-encoding, windows padded exactly as in training, and the one-line
 errors of bad run folders."""
+import json
 import shutil
 import subprocess
 import sys
@@ -295,6 +296,21 @@ def test_an_incomplete_or_mismatched_run_folder_is_a_clear_error(run, tmp_path):
         E2ESinglePolicy(run=bad)
     with pytest.raises(ValueError, match="T = 1 variant"):
         UltraHiTSinglePolicy(run=run, seq_len=5)
+
+
+def test_a_run_recommends_its_stage2_stop_rule_and_a_bad_recommendation_is_a_clear_error(run, tmp_path):
+    """``run.json`` ``runtime.stop_consecutive_s2`` (written by ``ultrahit stop-refit``) is the
+    policy's default; the config's value wins; a value out of range names the file and the range."""
+    rec = tmp_path / "rec"
+    shutil.copytree(run, rec)
+    meta = json.loads((rec / "run.json").read_text())
+    (rec / "run.json").write_text(json.dumps({**meta, "runtime": {"stop_consecutive_s2": 3}}))
+    assert UltraHiTPolicy(run=rec).stop_consecutive_s2 == 3
+    assert UltraHiTPolicy(run=rec, stop_consecutive_s2=2).stop_consecutive_s2 == 2
+    assert UltraHiTPolicy(run=run).stop_consecutive_s2 == 1  # no recommendation: the paper's single-frame stop
+    (rec / "run.json").write_text(json.dumps({**meta, "runtime": {"stop_consecutive_s2": 0}}))
+    with pytest.raises(RunFolderError, match=r"run.json: runtime stop_consecutive_s2 must be an integer in 1..10"):
+        UltraHiTPolicy(run=rec)
 
 
 def test_an_image_of_another_size_than_the_run_was_trained_on_is_a_clear_error(run):

@@ -108,7 +108,10 @@ def test_stop_refit_writes_a_run_whose_only_change_is_the_stage2_stop_logits(tmp
     assert state["closed_loop_val"]["n"] == 4
     assert (out / "stop_refit.png").stat().st_size > 5000
     assert "stop-refit" in (out / "README.md").read_text()
-    assert json.loads((out / "run.json").read_text())["stop_refit"]["runtime"] == state["runtime"]
+    k = state["runtime"]["stop_consecutive_s2"]
+    assert json.loads((out / "run.json").read_text())["runtime"] == {"stop_consecutive_s2": k}
+    assert UltraHiTPolicy(run=out, device="cpu").stop_consecutive_s2 == k  # the run's own rule, no option needed
+    assert UltraHiTPolicy(run=out, device="cpu", stop_consecutive_s2=1).stop_consecutive_s2 == 1
     # The written head at the runtime threshold reproduces the chosen rule's replay on val.
     val = [StopTrace.load(p) for p in sorted((tmp_path / "refit.traces" / "val").glob("*.npz"))]
     with torch.no_grad():

@@ -66,7 +66,8 @@ class LearnedPolicyConfig:
         stop_consecutive_s2: in stage 2, stop only once the Stop Model's probability has reached
             its threshold on this many decisions in a row (force-guard decisions, where the Stop
             Model is not asked, neither count nor break the run). 1: the paper's single-frame stop.
-            ``ultrahit stop-refit`` chooses it together with the refit head (its card says which).
+            ``None`` (default): the run's own (``run.json`` ``runtime``, where ``ultrahit
+            stop-refit`` records the value it chose with its head), else 1.
         gate_threshold: corrective when the gate's probability reaches it (0.5 = its argmax).
         top_k: corrector actions reported for display.
         evaluate_all: run every head at every decision (the gate and corrector even when the
@@ -106,7 +107,7 @@ class LearnedPolicyConfig:
     precision: str = "fp32"
     stop_threshold: float = 0.5
     stop_threshold_s2: float | None = STOP_THRESHOLD_S2
-    stop_consecutive_s2: int = 1
+    stop_consecutive_s2: int | None = None
     gate_threshold: float = 0.5
     top_k: int = 3
     evaluate_all: bool = False
@@ -129,8 +130,9 @@ class LearnedPolicyConfig:
             raise ValueError(f"reversal_margin must be in [0, 1) (or None), got {self.reversal_margin!r}")
         if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
             raise ValueError(f"loop_escape_steps must be in 1..50 (or None), got {self.loop_escape_steps!r}")
-        if not isinstance(self.stop_consecutive_s2, int) or not 1 <= self.stop_consecutive_s2 <= 10:
-            raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10, got {self.stop_consecutive_s2!r}")
+        k = self.stop_consecutive_s2
+        if k is not None and (not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10):
+            raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10 (or None: the run's), got {k!r}")
         if not 1 <= self.top_k <= 12:
             raise ValueError(f"top_k must be in 1..12, got {self.top_k!r}")
         if self.threads is not None and self.threads < 1:
@@ -168,6 +170,8 @@ class _LearnedBase:
                                           self.config.precision)
         self.history = FeatureHistory(self.models.seq_len, self.models.encoders, self.models.device,
                                       self.models.dtype)
+        k = self.config.stop_consecutive_s2
+        self.stop_consecutive_s2: int = k if k is not None else int(self.models.runtime.get("stop_consecutive_s2", 1))
         self.reset()
 
     def _seq_len(self) -> int | None:
@@ -348,7 +352,7 @@ class UltraHiTPolicy(_LearnedBase):
         c = self.config
         p_stop = self.stop_prob()
         self._stop_run = self._stop_run + 1 if p_stop >= self.stop_threshold() else 0
-        stop = self._stop_run >= (c.stop_consecutive_s2 if self.stage == 2 else 1)
+        stop = self._stop_run >= (self.stop_consecutive_s2 if self.stage == 2 else 1)
         p_gate = top = None
         if not stop or c.evaluate_all:
             p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])

@@ -94,6 +94,9 @@ class LoadedRun:
         encoder_keys: model name -> key of the encoder it uses; models with the same key
             share one encoder module (encode once for all of them).
         encoders: key -> (encoder module, input size).
+        runtime: the run's own runtime recommendations (``run.json`` ``runtime``, written by
+            ``ultrahit stop-refit``): ``stop_consecutive_s2``, used where the policy's config
+            leaves it ``None``.
     """
 
     root: Path
@@ -107,6 +110,7 @@ class LoadedRun:
     e2e: E2EModel | None = None
     encoder_keys: dict[str, str] = field(default_factory=dict)
     encoders: dict[str, tuple[nn.Module, int]] = field(default_factory=dict)
+    runtime: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_parameters(self) -> int:
@@ -127,6 +131,23 @@ def _run_json(root: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise RunFolderError(f"{path} is not valid JSON: {e}") from None
+
+
+RUNTIME_KEYS = {"stop_consecutive_s2": (1, 10)}  # run.json "runtime" entries a policy honours, and their range
+
+
+def _runtime(root: Path, meta: dict[str, Any]) -> dict[str, Any]:
+    rt = meta.get("runtime") or {}
+    if not isinstance(rt, dict):
+        raise RunFolderError(f"{root / 'run.json'}: 'runtime' must be an object, got {rt!r}")
+    out = {}
+    for k, (lo, hi) in RUNTIME_KEYS.items():
+        if k in rt:
+            v = rt[k]
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise RunFolderError(f"{root / 'run.json'}: runtime {k} must be an integer in {lo}..{hi}, got {v!r}")
+            out[k] = v
+    return out
 
 
 def _present(root: Path) -> str:
@@ -228,7 +249,8 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
             names[f"gate_s{s}_T{T}"] = CausalTransformerPolicy.model_type
             names[f"corrector_s{s}_T{T}"] = CausalTransformerPolicy.model_type
     models = {n: _load(root, n, t) for n, t in names.items()}
-    out = LoadedRun(root, T, _source_size(root, list(names), meta), dev, PRECISIONS[precision])
+    out = LoadedRun(root, T, _source_size(root, list(names), meta), dev, PRECISIONS[precision],
+                    runtime=_runtime(root, meta))
     if kind == "e2e":
         out.e2e = models["e2e"]  # type: ignore[assignment]
         return _finish(out, models)

@@ -18,8 +18,9 @@ How (:mod:`.stop_replay` has the traces and the replay):
    encoder are unchanged;
 3. choose the rule "stop once P >= threshold for ``consecutive`` decisions" that maximises the
    replayed Final-ICA on the train traces, and shift the logit's bias so that the rule's
-   threshold becomes the runtime's stage-2 threshold (the policy's ``stop_threshold_s2``):
-   the run then needs no other runtime option than ``stop_consecutive_s2``;
+   threshold becomes the runtime's stage-2 threshold (the policy's ``stop_threshold_s2``),
+   and record the rule's ``stop_consecutive_s2`` in the run's ``run.json`` (``runtime``),
+   which the policy reads: the new run needs no runtime option at all;
 4. report the replay on val traces (the val check's scans) beside the run's own head, write the
    run folder with its card and a PNG, and run the closed-loop val check.
 """
@@ -219,6 +220,12 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     chosen = rows["refit head"]
     shift = _logit(op) - _logit(chosen["threshold"])
     write_head(src, out, w, b + shift)
+    run_json = out / "run.json"
+    meta = json.loads(run_json.read_text()) if run_json.is_file() else {}
+    meta["stop_refit"] = {"source_run": str(src), "commit": git_commit(), "replay": rows}
+    # What the policy reads: the rule's decisions in a row (its threshold is the runtime's own).
+    meta["runtime"] = {**meta.get("runtime", {}), "stop_consecutive_s2": chosen["consecutive"]}
+    atomic_write_json(run_json, meta)
     state: dict[str, Any] = {
         "source_run": str(src), "config": asdict(cfg), "commit": git_commit(),
         "train": {"scans": len(train), "decisions": int(len(y)), "passing": int(y.sum())},
@@ -234,8 +241,8 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
         from ..env import EnvConfig, ScanEnv
         from .dagger import val_scans
         env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
-        res = val_scans(out, [pop.subject(s) for s in val_ids], {"stop_consecutive_s2": chosen["consecutive"]},
-                        workers=1 if env is not None else cfg.workers, progress=progress, env=env)
+        res = val_scans(out, [pop.subject(s) for s in val_ids], {}, workers=1 if env is not None else cfg.workers,
+                        progress=progress, env=env)
         state["closed_loop_val"] = {"n": len(res), "final_ica": int(sum(r.final_ica for r in res)),
                                     "pass_ica": int(sum(r.pass_ica for r in res)),
                                     "scan_time_s": float(np.mean([r.scan_time_s for r in res])),
@@ -246,11 +253,6 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     readme = out / "README.md"
     head = readme.read_text().rstrip() + "\n\n" if readme.is_file() else ""
     readme.write_text(head + card(state).replace("# Stage-2", "## Stage-2", 1))
-    run_json = out / "run.json"
-    if run_json.is_file():
-        meta = json.loads(run_json.read_text())
-        meta["stop_refit"] = {k: state[k] for k in ("source_run", "commit", "runtime", "train", "replay")}
-        atomic_write_json(run_json, meta)
     log(replay_table(rows))
     return state
 
