@@ -18,7 +18,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
-KEEP_FILES = ("run.json", "README.md", "curves.png")
+KEEP_FILES = ("run.json", "README.md", "curves.png", "stop_refit.json", "stop_refit.png", "STOP_REFIT.md")
 
 
 def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
@@ -28,7 +28,7 @@ def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
         raise SystemExit(f"ship_model: {run} is not a run folder (no run.json); train one with `ultrahit train`")
     if out.exists():
         raise SystemExit(f"ship_model: {out} already exists; remove it first (the old model stays in git history)")
-    names = ["stop"] + (["e2e"] if e2e else [])
+    names = ["stop"] + (["stop_s2"] if (run / "stop_s2" / "pretrained_model").is_dir() else []) + (["e2e"] if e2e else [])
     names += [f"{task}_s{s}_T{T}" for T in lengths for s in (1, 2) for task in ("gate", "corrector")]
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)

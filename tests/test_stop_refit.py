@@ -122,3 +122,28 @@ def test_stop_refit_writes_a_run_whose_only_change_is_the_stage2_stop_logits(tmp
     # An existing folder is never overwritten; the traces make a second refit cheap.
     assert main(["stop-refit", "--run", str(SHIPPED), "--out", str(out), "--no-closed-loop"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+@needs_shipped
+def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_in_stage2(tmp_path):
+    cfg = StopRefitConfig(train_subjects=5, scans_per_subject=1, val_subjects=1, workers=1, epochs=20,
+                          max_scan_time_s=60.0, fine_tune_epochs=1, closed_loop=False)
+    out = tmp_path / "ft"
+    state = run_stop_refit(SHIPPED, out, cfg, progress=False, log=lambda s: None)
+    assert state["mode"] == "stage-2 Stop Model" and "stage-2 Stop Model" in state["replay"]
+    # The source Stop Model (and so the encoder the gates and correctors read) is untouched.
+    assert (out / "stop" / "pretrained_model" / "model.safetensors").read_bytes() == \
+        (SHIPPED / "stop" / "pretrained_model" / "model.safetensors").read_bytes()
+    pol = UltraHiTPolicy(run=out, device="cpu")
+    assert pol.models.stop_s2 is not None and pol.models.encoder_keys["stop_s2"] != pol.models.encoder_keys["stop"]
+    env = ScanEnv(EnvConfig(max_scan_time_s=30.0))
+    obs, _ = env.reset(Population().subject(Population().split("val")[0]), seed=0)
+    obs = {**obs, "force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}  # in the band: no force guard
+    pol.reset()
+    pol.act(obs)
+    pol.override_last("stop")  # now in stage 2
+    pol.act(obs)
+    n = pol.history.encoded_frames
+    assert n[pol.models.encoder_keys["stop_s2"]] == 1  # stage 2 asks its own Stop Model
+    tr = StopTrace.load(next((tmp_path / "ft.traces" / "val").glob("*.npz")))
+    assert tr.images is not None and tr.images.dtype == np.uint8 and tr.images.shape[1:] == (48, 48)

@@ -331,10 +331,12 @@ class UltraHiTPolicy(_LearnedBase):
         return torch.tensor([self.stage], device=self.models.device)
 
     def stop_prob(self) -> float:
-        """The Stop Model's probability that the current stage is complete (newest frame)."""
+        """The Stop Model's probability that the current stage is complete (newest frame); in
+        stage 2 the run's own stage-2 Stop Model where it has one (``stop_s2``)."""
         m = self.models
-        f = self.history.features(m.encoder_keys["stop"], newest_only=True)
-        return float(torch.softmax(m.stop.forward_features(f, self._stage_tensor()).float(), -1)[0, 1])
+        name, model = ("stop_s2", m.stop_s2) if self.stage == 2 and m.stop_s2 is not None else ("stop", m.stop)
+        f = self.history.features(m.encoder_keys[name], newest_only=True)
+        return float(torch.softmax(model.forward_features(f, self._stage_tensor()).float(), -1)[0, 1])
 
     def head_logits(self, task: str, reencode: bool = False) -> torch.Tensor:
         """Logits ``[1, classes]`` of this stage's gate or corrector on the current window:

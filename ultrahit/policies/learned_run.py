@@ -91,6 +91,9 @@ class LoadedRun:
         source_size: ``(H, W)`` of the dataset images the run was trained on (what the
             observation images must be); ``None`` if the run does not record it.
         stop / gates / correctors: the hierarchy (``gates[stage]``), or ``e2e`` alone.
+        stop_s2: an optional stage-2 Stop Model with its own encoder (``stop_s2/``, written by
+            ``ultrahit stop-refit --fine-tune-epochs``): where present it decides the stage-2
+            stop instead of ``stop``, whose encoder the gates and correctors keep sharing.
         encoder_keys: model name -> key of the encoder it uses; models with the same key
             share one encoder module (encode once for all of them).
         encoders: key -> (encoder module, input size).
@@ -105,6 +108,7 @@ class LoadedRun:
     device: torch.device
     dtype: torch.dtype
     stop: StopModel | None = None
+    stop_s2: StopModel | None = None
     gates: dict[int, CausalTransformerPolicy] = field(default_factory=dict)
     correctors: dict[int, CausalTransformerPolicy] = field(default_factory=dict)
     e2e: E2EModel | None = None
@@ -245,6 +249,8 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
         if T < 1:
             raise ValueError(f"seq_len must be at least 1, got {T}")
         names = {"stop": StopModel.model_type}
+        if (root / "stop_s2" / PRETRAINED / "config.json").is_file():
+            names["stop_s2"] = StopModel.model_type
         for s in (1, 2):
             names[f"gate_s{s}_T{T}"] = CausalTransformerPolicy.model_type
             names[f"corrector_s{s}_T{T}"] = CausalTransformerPolicy.model_type
@@ -255,6 +261,7 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
         out.e2e = models["e2e"]  # type: ignore[assignment]
         return _finish(out, models)
     out.stop = models["stop"]  # type: ignore[assignment]
+    out.stop_s2 = models.get("stop_s2")  # type: ignore[assignment]
     for s in (1, 2):
         for task, table in (("gate", out.gates), ("corrector", out.correctors)):
             name = f"{task}_s{s}_T{T}"

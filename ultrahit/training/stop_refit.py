@@ -40,7 +40,7 @@ import torch.nn.functional as F
 
 from ..anatomy import Population
 from ..data.atomic import atomic_write_json
-from ..models import StopModel, load_pretrained, save_pretrained
+from ..models import StopConfig, StopModel, load_pretrained, save_pretrained
 from ..policies.learned import LearnedPolicyConfig
 from ..policies.learned_run import resolve_run
 from .run import git_commit
@@ -65,6 +65,12 @@ class StopRefitConfig:
         seed: seed of the rollout jobs and of the fit.
         closed_loop: run the closed-loop val check of the written run.
         max_scan_time_s: the scans' timeout (``None``: the environment's, 180 s; tests shorten it).
+        fine_tune_epochs: 0: refit the Stop Model's stage-2 logits on its frozen features. More:
+            also train a stage-2 Stop Model of its own (``stop_s2/``: the Stop Model's encoder and
+            the refit logits as the start, fine-tuned on the traces' frames for this many
+            epochs; every fifth train subject held out to pick the epoch and the rule), which
+            the policy then asks in stage 2 while the gates and correctors keep their encoder.
+        fine_tune_lr: its learning rate (Adam, cosine schedule).
     """
 
     train_subjects: int | None = None
@@ -77,12 +83,16 @@ class StopRefitConfig:
     seed: int = 0
     closed_loop: bool = True
     max_scan_time_s: float | None = None
+    fine_tune_epochs: int = 0
+    fine_tune_lr: float = 3e-4
 
     def __post_init__(self) -> None:
         if self.train_subjects is not None and self.train_subjects < 1:
             raise ValueError(f"train_subjects must be at least 1 (or None: all), got {self.train_subjects}")
         if self.scans_per_subject < 1 or self.val_subjects < 0 or self.workers < 1 or self.epochs < 1:
             raise ValueError("scans_per_subject, workers and epochs must be >= 1 and val_subjects >= 0")
+        if self.fine_tune_epochs < 0 or self.fine_tune_lr <= 0:
+            raise ValueError("fine_tune_epochs must be >= 0 and fine_tune_lr > 0")
         if not self.consecutive or any(not 1 <= k <= 10 for k in self.consecutive):
             raise ValueError(f"consecutive must list values in 1..10, got {self.consecutive!r}")
 
@@ -128,28 +138,96 @@ def _logit(p: float) -> float:
     return math.log(p / (1.0 - p))
 
 
-def write_head(src: Path, dst: Path, w: np.ndarray, b: float) -> None:
-    """Copy the run folder ``src`` to ``dst`` with the Stop Model's stage-2 logits replaced by
-    ``(0, w . f + b)`` (softmax over them is ``sigmoid(w . f + b)``), in the weights' own dtype."""
+def copy_run(src: Path, dst: Path) -> Path:
+    """Copy the run folder ``src`` to ``dst.partial`` (renamed to ``dst`` by the caller once complete)."""
+    if dst.exists():
+        raise FileExistsError(f"{dst} already exists; choose another --out (nothing was overwritten)")
     tmp = dst.with_name(dst.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("stop_traces", "closed_loop", "*.partial"))
-    folder = tmp / "stop" / "pretrained_model"
+    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("closed_loop", "*.partial", "training_state"))
+    return tmp
+
+
+def set_stage2_logits(run: Path, w: np.ndarray, b: float) -> None:
+    """Replace the Stop Model's stage-2 logits of the run folder ``run`` by ``(0, w . f + b)``
+    (softmax over them is ``sigmoid(w . f + b)``), in the weights' own dtype."""
+    folder = run / "stop" / "pretrained_model"
     model = load_pretrained(folder, expected_type=StopModel.model_type)
     dtype = model.head.weight.dtype
     with torch.no_grad():
-        per = 2
-        s2 = slice(per, 2 * per)  # stage 2's two logits
+        s2 = slice(2, 4)  # stage 2's two logits
         model.head.weight[s2] = torch.from_numpy(np.stack([np.zeros_like(w), w])).to(dtype)
         model.head.bias[s2] = torch.tensor([0.0, b], dtype=dtype)
     tc_path = folder / "train_config.json"
     tc = json.loads(tc_path.read_text()) if tc_path.is_file() else {}
     save_pretrained(model, folder, {**tc, "stop_head_s2": "logistic regression on the policy's own stage-2 decisions, "
                                                           "target = the success test (ultrahit stop-refit)"})
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.exists():
-        raise FileExistsError(f"{dst} already exists; choose another --out (nothing was overwritten)")
-    tmp.rename(dst)
+
+
+def _frames(traces: Sequence[StopTrace]) -> tuple[np.ndarray, np.ndarray]:
+    asked = [t for t in traces if len(t.reached)]
+    if any(t.images is None for t in asked):
+        raise ValueError("these traces were recorded without images; fine-tuning needs them (a fresh OUT.traces/)")
+    return (np.concatenate([t.images[t.decided()] for t in asked]),
+            np.concatenate([t.reached[t.decided()] for t in asked]))
+
+
+@torch.no_grad()
+def model_probs(model: StopModel, traces: Sequence[StopTrace], device: torch.device, batch: int = 512) -> list[np.ndarray]:
+    """P(stop) of a stage-2 Stop Model on every row of every trace (from the traces' images)."""
+    model.eval()
+    out = []
+    for t in traces:
+        if not len(t.reached):
+            out.append(np.zeros(0))
+            continue
+        ps = []
+        for lo in range(0, len(t.images), batch):
+            x = torch.from_numpy(t.images[lo:lo + batch]).to(device).float().div_(255.0)[:, None]
+            logits = model(x, torch.full((len(x),), 2, device=device)).float()
+            ps.append(torch.softmax(logits, -1)[:, 1].cpu().numpy())
+        out.append(np.concatenate(ps))
+    return out
+
+
+def fine_tune_stage2(train: Sequence[StopTrace], hold: Sequence[StopTrace], source: StopModel, w: np.ndarray,
+                     b: float, cfg: StopRefitConfig, folder: Path, consecutive: Sequence[int],
+                     log: Callable[[str], None] = print) -> StopModel:
+    """A stage-2 Stop Model of its own: ``source``'s encoder and the refit logits as the start,
+    fine-tuned on the train traces' frames (target: the success test); the epoch with the best
+    replayed Final-ICA on ``hold`` is kept (``folder/pretrained_model``; resumable)."""
+    from .loop import FitSpec, fit, pick_device
+    from .recipes import augment
+    device = pick_device("auto")
+    model = StopModel(StopConfig(source.config.encoder, num_stages=1, aux_dims=0, dropout=source.config.dropout))
+    model.encoder.load_state_dict({k: v.float() for k, v in source.encoder.state_dict().items()})
+    with torch.no_grad():
+        model.head.weight.copy_(torch.from_numpy(np.stack([np.zeros_like(w), w])).float())
+        model.head.bias.copy_(torch.tensor([0.0, b]))
+    images, reached = _frames(train)
+    y = torch.from_numpy(reached.astype(np.int64))
+    batch = 128
+    two = torch.full((batch,), 2)
+
+    def step(net: torch.nn.Module, idx: np.ndarray) -> tuple[torch.Tensor, int, int]:
+        x = augment(torch.from_numpy(images[idx]).float().div_(255.0)[:, None]).to(device)
+        logits = net(x, two[: len(idx)].to(device))
+        t = y[idx].to(device)
+        return F.cross_entropy(logits.float(), t), int((logits.argmax(-1) == t).sum()), len(idx)
+
+    def validate(m: torch.nn.Module) -> dict[str, float]:
+        probs = model_probs(m, hold, device)
+        thr, k, res = choose_rule(hold, probs, consecutive)
+        return {"replay_final_ica": res.final_ica / max(res.n, 1), "threshold": thr, "consecutive": k}
+
+    spec = FitSpec("stop_s2", folder, len(images), cfg.fine_tune_epochs, batch, cfg.fine_tune_lr, 1e-3, 1e-6,
+                   seed=cfg.seed, select="replay_final_ica",
+                   train_config={"model": "stop_s2", "trained_on": "the policy's own stage-2 traces (ultrahit stop-refit)",
+                                 "target": "the success test (ica_longitudinal)", "frames": int(len(images)),
+                                 "hold_traces": len(hold)})
+    resume = (folder / "training_state" / "latest.json").is_file()
+    fit(model, spec, step, validate, device, resume, None, log)
+    return load_pretrained(folder / "pretrained_model", expected_type=StopModel.model_type)
 
 
 def replay_table(rows: dict[str, dict[str, Any]]) -> str:
@@ -172,7 +250,7 @@ def plot_replay(path: Path, curves: dict[str, dict[int, list[int]]], n: int, rea
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 4.2))
     grid = threshold_grid()
-    styles = {"run's own head": "--", "refit head": "-"}
+    styles = {"run's own head": "--", "refit head": "-", "stage-2 Stop Model": "-."}
     for name, per_k in curves.items():
         for k, ys in per_k.items():
             ax.plot(grid, np.array(ys) / max(n, 1) * 100, styles.get(name, "-"), label=f"{name}, {k} in a row")
@@ -201,25 +279,53 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     t0 = time.time()
     train_ids = pop.split("train")[: cfg.train_subjects]
     val_ids = pop.split("val")[: cfg.val_subjects]
-    kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s}
+    source = load_pretrained(src / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+    image_size = source.config.encoder.img_size if cfg.fine_tune_epochs else None
+    kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s,
+          "image_size": image_size}
     train = collect_traces(src, trace_jobs("train", train_ids, cfg.scans_per_subject, cfg.seed), work / "train",
                            desc="train traces", **kw)
     val = collect_traces(src, trace_jobs("val", val_ids), work / "val", desc="val traces", **kw) if val_ids else []
     t_roll = time.time() - t0
     X, y = _rows(train)
     w, b = fit_logit(X, y, cfg.weight_decay, cfg.epochs, cfg.seed)
-    own = {"train": [t.stop_prob for t in train], "val": [t.stop_prob for t in val]}
-    new = {"train": _probs(train, w, b), "val": _probs(val, w, b)}
+    probs = {"run's own head": {"train": [t.stop_prob for t in train], "val": [t.stop_prob for t in val]},
+             "refit head": {"train": _probs(train, w, b), "val": _probs(val, w, b)}}
     rows: dict[str, dict[str, Any]] = {}
-    for name, probs in (("run's own head", own), ("refit head", new)):
-        thr, k, res_tr = choose_rule(train, probs["train"], cfg.consecutive)
+    for name, p in probs.items():
+        thr, k, res_tr = choose_rule(train, p["train"], cfg.consecutive)
         rows[name] = {"threshold": thr, "consecutive": k, "train": res_tr.to_dict()}
         if val:
-            rows[name]["val"] = replay(val, probs["val"], thr, k).to_dict()
+            rows[name]["val"] = replay(val, p["val"], thr, k).to_dict()
     op = LearnedPolicyConfig().stop_threshold_s2 or LearnedPolicyConfig().stop_threshold
-    chosen = rows["refit head"]
-    shift = _logit(op) - _logit(chosen["threshold"])
-    write_head(src, out, w, b + shift)
+    tmp = copy_run(src, out)
+    if cfg.fine_tune_epochs:
+        # Every fifth train subject is held out: the epoch and the rule are chosen on scans the
+        # model did not learn from (on its own train frames it is over-confident).
+        held = set(train_ids[::5])
+        fit_tr = [t for t in train if t.job.subject_id not in held]
+        hold = [t for t in train if t.job.subject_id in held]
+        ft = fine_tune_stage2(fit_tr, hold, source, w, b, cfg, work / "stop_s2", cfg.consecutive, log)
+        device = next(ft.parameters()).device
+        p = {"train": model_probs(ft, hold, device), "val": model_probs(ft, val, device)}
+        probs["stage-2 Stop Model"] = p
+        thr, k, res_h = choose_rule(hold, p["train"], cfg.consecutive)
+        name = "stage-2 Stop Model"
+        rows[name] = {"threshold": thr, "consecutive": k, "train": res_h.to_dict(), "rule_chosen_on": "held-out train"}
+        if val:
+            rows[name]["val"] = replay(val, p["val"], thr, k).to_dict()
+        chosen = rows[name]
+        shift = _logit(op) - _logit(thr)
+        with torch.no_grad():
+            ft.head.bias[1] += shift
+        tc = json.loads((work / "stop_s2" / "pretrained_model" / "train_config.json").read_text())
+        save_pretrained(ft.cpu().float(), tmp / "stop_s2" / "pretrained_model",
+                        {**tc, "bias_shift": shift, "operating_threshold": op, "rule": {"threshold": thr, "consecutive": k}})
+    else:
+        chosen = rows["refit head"]
+        shift = _logit(op) - _logit(chosen["threshold"])
+        set_stage2_logits(tmp, w, b + shift)
+    tmp.rename(out)
     run_json = out / "run.json"
     meta = json.loads(run_json.read_text()) if run_json.is_file() else {}
     meta["stop_refit"] = {"source_run": str(src), "commit": git_commit(), "replay": rows}
@@ -230,12 +336,12 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
         "source_run": str(src), "config": asdict(cfg), "commit": git_commit(),
         "train": {"scans": len(train), "decisions": int(len(y)), "passing": int(y.sum())},
         "val": {"scans": len(val)}, "rollout_s": round(t_roll, 1), "replay": rows,
-        "operating_threshold": op, "bias_shift": shift,
+        "operating_threshold": op, "bias_shift": shift, "mode": "stage-2 Stop Model" if cfg.fine_tune_epochs else "refit head",
         "runtime": {"stop_threshold_s2": op, "stop_consecutive_s2": chosen["consecutive"]},
     }
-    curves = {name: {k: [replay(val, probs["val"], float(t), k).final_ica for t in threshold_grid()]
-                     for k in cfg.consecutive} for name, probs in (("run's own head", own), ("refit head", new))}
     if val:
+        curves = {name: {k: [replay(val, p["val"], float(t), k).final_ica for t in threshold_grid()]
+                         for k in cfg.consecutive} for name, p in probs.items()}
         plot_replay(out / "stop_refit.png", curves, len(val), sum(bool(t.reached.any()) for t in val))
     if cfg.closed_loop and val_ids:
         from ..env import EnvConfig, ScanEnv

@@ -28,6 +28,7 @@ from ..anatomy import Population
 from ..env import EnvConfig, ScanEnv
 from ..evaluation.trials import ScanTally
 from ..policies.learned import UltraHiTPolicy
+from ..policies.learned_history import preprocess
 from .dagger_rollout import CONDITIONS
 
 NEVER = 2.0  # a stage-2 threshold no probability reaches: the stop switched off
@@ -55,6 +56,7 @@ class StopTrace:
     stage2_score: np.ndarray  # [n] ground-truth stage-2 view score
     guard: np.ndarray  # [n] bool, the force guard decided (the Stop Model is not asked there)
     end: str  # how the scan ended: timeout, aborted, or stage-1 (stage 2 never began)
+    images: np.ndarray | None = None  # [n, S, S] uint8, the newest frame as the Stop Model sees it (optional)
 
     def decided(self) -> np.ndarray:
         """Rows at which the Stop Model is asked (every decision but the force guard's)."""
@@ -62,8 +64,9 @@ class StopTrace:
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(path.name + ".tmp.npz")
+        extra = {} if self.images is None else {"images": self.images}
         np.savez(tmp, features=self.features, stop_prob=self.stop_prob, reached=self.reached,
-                 stage2_score=self.stage2_score, guard=self.guard, end=np.array(self.end),
+                 stage2_score=self.stage2_score, guard=self.guard, end=np.array(self.end), **extra,
                  job=np.array([self.job.job_id, self.job.subject_id, self.job.start, self.job.motion, str(self.job.seed)]))
         tmp.replace(path)
 
@@ -72,7 +75,7 @@ class StopTrace:
         z = np.load(path)
         jid, sid, start, motion, seed = (str(v) for v in z["job"])
         return cls(TraceJob(jid, sid, start, motion, int(seed)), z["features"], z["stop_prob"], z["reached"].astype(bool),
-                   z["stage2_score"], z["guard"].astype(bool), str(z["end"]))
+                   z["stage2_score"], z["guard"].astype(bool), str(z["end"]), z["images"] if "images" in z else None)
 
 
 def trace_jobs(split: str, subject_ids: Sequence[str], per_subject: int | None = None, seed: int = 0) -> list[TraceJob]:
@@ -97,8 +100,10 @@ class _NoStage2Stop(UltraHiTPolicy):
         return NEVER if self.stage == 2 else super().stop_threshold()
 
 
-def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population: Population) -> StopTrace:
-    """Roll ``job`` out with ``policy`` (whose stage-2 stop must be off) and record its stage 2."""
+def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population: Population,
+                 image_size: int | None = None) -> StopTrace:
+    """Roll ``job`` out with ``policy`` (whose stage-2 stop must be off) and record its stage 2;
+    with ``image_size`` also each frame preprocessed as a Stop Model of that input size sees it."""
     subject = population.subject(job.subject_id)
     obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion, seed=job.seed)
     policy.reset({"subject_id": subject.subject_id, "start": job.start, "seed": job.seed})
@@ -109,6 +114,7 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
     reached: list[bool] = []
     score: list[float] = []
     guard: list[bool] = []
+    images: list[np.ndarray] = []
     while True:
         in_stage2 = policy.stage == 2 and obs["stage"] == 2
         dec = policy.act(obs, None)  # never reads info
@@ -119,6 +125,8 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
             reached.append(bool(info["view"].ica_longitudinal))
             score.append(float(info["view"].stage2))
             guard.append(bool(dec.extras.get("force_guard", False)))
+            if image_size:
+                images.append((preprocess(obs["image"], image_size)[0, 0] * 255.0).round().to(torch.uint8).numpy())
         tally.note_action(dec.action, obs["stage"])
         obs, info = env.step(dec.action)
         if tally.note_outcome(info):
@@ -128,7 +136,8 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
     width = policy.models.stop.head.in_features
     end = str(info.get("reason")) if feats else "stage-1"
     return StopTrace(job, np.array(feats, np.float32).reshape(-1, width), np.array(probs, np.float32),
-                     np.array(reached, bool), np.array(score, np.float32), np.array(guard, bool), end)
+                     np.array(reached, bool), np.array(score, np.float32), np.array(guard, bool), end,
+                     np.array(images, np.uint8).reshape(-1, image_size, image_size) if image_size else None)
 
 
 _ENV: ScanEnv | None = None
@@ -137,25 +146,36 @@ _POLICY: dict[str, UltraHiTPolicy] = {}
 
 def _worker(args: tuple) -> StopTrace:
     global _ENV
-    job, run, options, pop_seed, pop_size, max_time = args
+    job, run, options, pop_seed, pop_size, max_time, image_size = args
     if _ENV is None or _ENV.config.max_scan_time_s != (max_time or EnvConfig().max_scan_time_s):
         _ENV = ScanEnv(EnvConfig(max_scan_time_s=max_time) if max_time else None)
     key = repr((run, sorted(options.items())))
     if key not in _POLICY:
         _POLICY[key] = _NoStage2Stop(run=run, device="cpu", **options)
-    return record_trace(_ENV, _POLICY[key], job, Population(seed=pop_seed, size=pop_size))
+    return record_trace(_ENV, _POLICY[key], job, Population(seed=pop_seed, size=pop_size), image_size)
+
+
+def _has(path: Path, image_size: int | None) -> bool:
+    """A recorded trace is there (with images of ``image_size`` when asked for)."""
+    if not path.is_file():
+        return False
+    if not image_size:
+        return True
+    with np.load(path) as z:
+        return "images" in z and (len(z["images"]) == 0 or z["images"].shape[-1] == image_size)
 
 
 def collect_traces(run: str | Path, jobs: Iterable[TraceJob], folder: Path, options: dict[str, Any] | None = None,
                    population: Population | None = None, workers: int = 1, progress: bool = True,
-                   desc: str = "stage-2 traces", max_scan_time_s: float | None = None) -> list[StopTrace]:
+                   desc: str = "stage-2 traces", max_scan_time_s: float | None = None,
+                   image_size: int | None = None) -> list[StopTrace]:
     """Record (or load, when already in ``folder``) the trace of every job; resumable per job.
     ``options`` are the policy's runtime options (its defaults where absent)."""
     pop = population or Population()
     folder.mkdir(parents=True, exist_ok=True)
     jobs = list(jobs)
-    todo = [j for j in jobs if not (folder / f"{j.job_id}.npz").is_file()]
-    args = [(j, str(run), dict(options or {}), pop.seed, pop.size, max_scan_time_s) for j in todo]
+    todo = [j for j in jobs if not _has(folder / f"{j.job_id}.npz", image_size)]
+    args = [(j, str(run), dict(options or {}), pop.seed, pop.size, max_scan_time_s, image_size) for j in todo]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc, unit="scan", disable=not progress)
     if workers <= 1 or len(args) <= 1:
         it: Iterable[StopTrace] = map(_worker, args)
