@@ -187,3 +187,22 @@ def test_settings_record_the_learned_policies_runtime_options(tmp_path) -> None:
     (out / "settings.json").write_text(json.dumps(saved))
     with pytest.raises(ValueError, match="other settings.*methods"):
         t1.open_folder(out, settings)
+
+
+def test_settings_record_the_run_folders_own_runtime_recommendation(tmp_path, sim_run) -> None:
+    """A run whose ``run.json`` recommends another stop rule (``runtime``) decides differently,
+    so its scans never join a folder made before that recommendation changed."""
+    import shutil
+    run = tmp_path / "run"
+    shutil.copytree(sim_run, run)
+    cfg = Table1Config(methods=parse_methods([f"ultrahit={run}"]), subjects=_subjects(1), progress=False)
+    before = t1.settings_of(cfg, None)
+    assert before["methods"][0]["run_runtime"] == {}
+    meta = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**meta, "runtime": {"stop_consecutive_s2": 3}}))
+    after = t1.settings_of(cfg, None)
+    assert after["methods"][0]["run_runtime"] == {"stop_consecutive_s2": 3}
+    out = tmp_path / "report"
+    t1.open_folder(out, before)
+    with pytest.raises(ValueError, match="other settings.*methods"):
+        t1.open_folder(out, after)

@@ -2,6 +2,7 @@
 closed-loop outcome, the chosen rule is the replay's best, and the refit run folder changes the
 Stop Model's stage-2 logits only."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -77,13 +78,16 @@ def test_replaying_a_threshold_over_a_trace_gives_the_closed_loop_scan_outcome()
     tr = record_trace(env, _NoStage2Stop(run=SHIPPED, device="cpu"), job, pop)
     asked = tr.stop_prob[tr.decided()]
     assert len(asked) > 10
-    thr = float(np.sort(asked)[-3])  # fires somewhere inside the trace
-    i = first_stop(asked, thr)
-    res = run_scan(env, UltraHiTPolicy(run=SHIPPED, device="cpu", stop_threshold_s2=thr), pop.subject(sid),
-                   "good", None, seed=3)
+    policy = UltraHiTPolicy(run=SHIPPED, device="cpu")
+    k = policy.stop_consecutive_s2  # the run's own rule (run.json runtime)
+    lows = np.array([asked[j:j + k].min() for j in range(len(asked) - k + 1)])
+    thr = float(np.sort(lows)[-2])  # the rule fires somewhere inside the trace
+    i = first_stop(asked, thr, k)
+    policy.config = replace(policy.config, stop_threshold_s2=thr)
+    res = run_scan(env, policy, pop.subject(sid), "good", None, seed=3)
     stage2_motions = len(res.actions) - (res.stage2_start_step or 0)
     assert stage2_motions == int(np.flatnonzero(tr.decided())[i])  # the same decision, counted over all rows
-    assert res.final_ica == bool(tr.reached[tr.decided()][i]) == replay([tr], [tr.stop_prob], thr).final_ica
+    assert res.final_ica == bool(tr.reached[tr.decided()][i]) == replay([tr], [tr.stop_prob], thr, k).final_ica
 
 
 @needs_shipped

@@ -154,6 +154,12 @@ def _runtime(root: Path, meta: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:
+    """The runtime recommendations of a run folder (``None``: the default one), checked."""
+    root = resolve_run(run)
+    return _runtime(root, _run_json(root))
+
+
 def _present(root: Path) -> str:
     have = sorted(p.parent.name for p in root.glob(f"*/{PRETRAINED}/config.json"))
     return ", ".join(have) if have else "no trained models"

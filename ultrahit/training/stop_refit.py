@@ -243,22 +243,24 @@ def replay_table(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot_replay(path: Path, curves: dict[str, dict[int, list[int]]], n: int, reachable: int) -> None:
-    """Replayed val Final-ICA against the threshold, per head and ``consecutive``."""
+def plot_replay(path: Path, curves: dict[str, dict[int, list[int]]], n: int, reachable: int,
+                split: str = "val") -> None:
+    """Replayed Final-ICA of ``n`` traces against the threshold, per head and ``consecutive``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(9, 4.2))
     grid = threshold_grid()
-    styles = {"run's own head": "--", "refit head": "-", "stage-2 Stop Model": "-."}
-    for name, per_k in curves.items():
-        for k, ys in per_k.items():
-            ax.plot(grid, np.array(ys) / max(n, 1) * 100, styles.get(name, "-"), label=f"{name}, {k} in a row")
-    ax.axhline(reachable / max(n, 1) * 100, color="k", lw=0.8, ls=":", label="a perfect stop (reachable)")
+    dashes = ["-", "--", ":", "-."]
+    for c, (name, per_k) in enumerate(curves.items()):
+        for j, (k, ys) in enumerate(per_k.items()):
+            ax.plot(grid, np.array(ys) / max(n, 1) * 100, dashes[j % len(dashes)], color=f"C{c}",
+                    label=f"{name}, {k} in a row")
+    ax.axhline(reachable / max(n, 1) * 100, color="k", lw=0.8, label="a perfect stop (reachable)")
     ax.set_xlabel("stage-2 stop threshold (each head's own probability)")
-    ax.set_ylabel(f"replayed Final-ICA, % of {n} val scans")
+    ax.set_ylabel(f"replayed Final-ICA, % of {n} {split} scans")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
