@@ -186,18 +186,13 @@ def _learned_options() -> dict[str, Any]:
     return LearnedPolicyConfig().decision_options()
 
 
-def _run_runtime(run: str | None) -> dict[str, Any]:
-    """The run folder's own runtime recommendations (``run.json`` ``runtime``), which the policy
-    follows where its options leave them open: part of what decides the scans."""
-    from ..policies.learned_run import run_runtime
-    return run_runtime(run)
-
-
 def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, Any]:
-    """Everything that decides the scans' results (not ``workers``): compared on resume."""
+    """Everything that decides the scans' results (not ``workers``): compared on resume. A learned
+    run's own runtime recommendations (``run.json`` ``runtime``) decide them too."""
+    from ..policies.learned_run import run_runtime
     return {"schema": SETTINGS_SCHEMA,
             "methods": [{"label": m.name, "policy": m.policy, "run": str(Path(m.run).resolve()) if m.run else None,
-                         **({"options": _learned_options(), "run_runtime": _run_runtime(m.run)}
+                         **({"options": _learned_options(), "run_runtime": run_runtime(m.run)}
                             if takes_run_folder(m.policy) else {})}
                         for m in cfg.methods],
             "cohort": cfg.cohort,

@@ -97,11 +97,15 @@ class StopRefitConfig:
             raise ValueError(f"consecutive must list values in 1..10, got {self.consecutive!r}")
 
 
-def _rows(traces: Sequence[StopTrace]) -> tuple[np.ndarray, np.ndarray]:
+def _rows(traces: Sequence[StopTrace], field: str = "features") -> tuple[np.ndarray, np.ndarray]:
+    """The rows at which the Stop Model is asked, over every trace: ``field`` (features or
+    images) and the success test."""
     asked = [t for t in traces if len(t.reached)]
+    if any(getattr(t, field) is None for t in asked):
+        raise ValueError(f"these traces were recorded without {field}; fine-tuning needs them (a fresh OUT.traces/)")
     if not asked:
         return np.zeros((0, 0), np.float32), np.zeros(0, bool)
-    return (np.concatenate([t.features[t.decided()] for t in asked]),
+    return (np.concatenate([getattr(t, field)[t.decided()] for t in asked]),
             np.concatenate([t.reached[t.decided()] for t in asked]))
 
 
@@ -164,14 +168,6 @@ def set_stage2_logits(run: Path, w: np.ndarray, b: float) -> None:
                                                           "target = the success test (ultrahit stop-refit)"})
 
 
-def _frames(traces: Sequence[StopTrace]) -> tuple[np.ndarray, np.ndarray]:
-    asked = [t for t in traces if len(t.reached)]
-    if any(t.images is None for t in asked):
-        raise ValueError("these traces were recorded without images; fine-tuning needs them (a fresh OUT.traces/)")
-    return (np.concatenate([t.images[t.decided()] for t in asked]),
-            np.concatenate([t.reached[t.decided()] for t in asked]))
-
-
 @torch.no_grad()
 def model_probs(model: StopModel, traces: Sequence[StopTrace], device: torch.device, batch: int = 512) -> list[np.ndarray]:
     """P(stop) of a stage-2 Stop Model on every row of every trace (from the traces' images)."""
@@ -204,7 +200,7 @@ def fine_tune_stage2(train: Sequence[StopTrace], hold: Sequence[StopTrace], sour
     with torch.no_grad():
         model.head.weight.copy_(torch.from_numpy(np.stack([np.zeros_like(w), w])).float())
         model.head.bias.copy_(torch.tensor([0.0, b]))
-    images, reached = _frames(train)
+    images, reached = _rows(train, "images")
     y = torch.from_numpy(reached.astype(np.int64))
     batch = 128
     two = torch.full((batch,), 2)
@@ -330,12 +326,13 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     tmp.rename(out)
     run_json = out / "run.json"
     meta = json.loads(run_json.read_text()) if run_json.is_file() else {}
-    meta["stop_refit"] = {"source_run": str(src), "commit": git_commit(), "replay": rows}
+    commit = git_commit()
+    meta["stop_refit"] = {"source_run": str(src), "commit": commit, "replay": rows}
     # What the policy reads: the rule's decisions in a row (its threshold is the runtime's own).
     meta["runtime"] = {**meta.get("runtime", {}), "stop_consecutive_s2": chosen["consecutive"]}
     atomic_write_json(run_json, meta)
     state: dict[str, Any] = {
-        "source_run": str(src), "config": asdict(cfg), "commit": git_commit(),
+        "source_run": str(src), "config": asdict(cfg), "commit": commit,
         "train": {"scans": len(train), "decisions": int(len(y)), "passing": int(y.sum())},
         "val": {"scans": len(val)}, "rollout_s": round(t_roll, 1), "replay": rows,
         "operating_threshold": op, "bias_shift": shift, "mode": "stage-2 Stop Model" if cfg.fine_tune_epochs else "refit head",
@@ -368,18 +365,23 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
 def card(state: dict[str, Any]) -> str:
     """The refit's model-card section (``STOP_REFIT.md`` in the run folder)."""
     rt = state["runtime"]
+    fine_tuned = state.get("mode") == "stage-2 Stop Model"
     lines = [
         "# Stage-2 Stop Model refit on the policy's own scans (`ultrahit stop-refit`)", "",
-        f"Source run: `{state['source_run']}` (commit {state['commit']}). The encoder, the stage-1 logits, the gates "
-        "and the correctors are the source run's; only the Stop Model's stage-2 logits changed.", "",
+        f"Source run: `{state['source_run']}` (commit {state['commit']}). The encoder, the gates and the correctors are "
+        "the source run's; " + ("a stage-2 Stop Model of its own (`stop_s2/`) was added." if fine_tuned
+                                else "only the Stop Model's stage-2 logits changed."), "",
         f"- Train traces: {state['train']['scans']} scans of the source policy with its stage-2 stop off, "
         f"{state['train']['decisions']} stage-2 decisions, {state['train']['passing']} on a view passing the success test "
         f"(rollouts {state['rollout_s']:.0f} s).",
-        f"- Fit: logistic regression on the frozen features, target = the success test; the rule chosen on the train "
-        f"traces by replayed Final-ICA; the bias shifted by {state['bias_shift']:+.3f} so that the rule's threshold is "
-        f"the runtime's stage-2 threshold {state['operating_threshold']}.",
-        f"- Runtime options: `stop_threshold_s2 = {rt['stop_threshold_s2']}`, "
-        f"`stop_consecutive_s2 = {rt['stop_consecutive_s2']}`.", "",
+        ("- Fit: the Stop Model's encoder and the refit logits fine-tuned on the traces' frames, target = the success "
+         "test; the epoch and the rule chosen on held-out train subjects by replayed Final-ICA"
+         if fine_tuned else "- Fit: logistic regression on the frozen features, target = the success test; the rule "
+                            "chosen on the train traces by replayed Final-ICA")
+        + f"; the bias shifted by {state['bias_shift']:+.3f} so that the rule's threshold is the runtime's stage-2 "
+          f"threshold {state['operating_threshold']}.",
+        f"- Runtime: `stop_threshold_s2 = {rt['stop_threshold_s2']}` (the policy's default) and "
+        f"`stop_consecutive_s2 = {rt['stop_consecutive_s2']}` (in `run.json` `runtime`, which the policy reads).", "",
         "Replay (exact up to the stop: the gates and correctors never read the Stop Model):", "",
         replay_table(state["replay"]), ""]
     cl = state.get("closed_loop_val")
