@@ -130,8 +130,10 @@ def test_stop_refit_writes_a_run_whose_only_change_is_the_stage2_stop_logits(tmp
 
 @needs_shipped
 def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_in_stage2(tmp_path):
+    # At its own input size (64 px against the shared encoder's 48): the policy encodes each frame
+    # once more, at that size, for the stage-2 stop only.
     cfg = StopRefitConfig(train_subjects=5, scans_per_subject=1, val_subjects=1, workers=1, epochs=20,
-                          max_scan_time_s=60.0, fine_tune_epochs=1, closed_loop=False)
+                          max_scan_time_s=60.0, fine_tune_epochs=1, closed_loop=False, fine_tune_img_size=64)
     out = tmp_path / "ft"
     state = run_stop_refit(SHIPPED, out, cfg, progress=False, log=lambda s: None)
     assert state["mode"] == "stage-2 Stop Model" and "stage-2 Stop Model" in state["replay"]
@@ -140,6 +142,7 @@ def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_
         (SHIPPED / "stop" / "pretrained_model" / "model.safetensors").read_bytes()
     pol = UltraHiTPolicy(run=out, device="cpu")
     assert pol.models.stop_s2 is not None and pol.models.encoder_keys["stop_s2"] != pol.models.encoder_keys["stop"]
+    assert pol.models.stop_s2.encoder.config.img_size == 64 and pol.models.stop.encoder.config.img_size == 48
     env = ScanEnv(EnvConfig(max_scan_time_s=30.0))
     obs, _ = env.reset(Population().subject(Population().split("val")[0]), seed=0)
     obs = {**obs, "force_torque": np.array([0, 0, -4.0, 0, 0, 0], np.float32)}  # in the band: no force guard
@@ -150,4 +153,10 @@ def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_
     n = pol.history.encoded_frames
     assert n[pol.models.encoder_keys["stop_s2"]] == 1  # stage 2 asks its own Stop Model
     tr = StopTrace.load(next((tmp_path / "ft.traces" / "val").glob("*.npz")))
-    assert tr.images is not None and tr.images.dtype == np.uint8 and tr.images.shape[1:] == (48, 48)
+    assert tr.images is not None and tr.images.dtype == np.uint8 and tr.images.shape[1:] == (64, 64)
+
+
+@pytest.mark.parametrize("bad", [{"fine_tune_img_size": 16}, {"fine_tune_epochs": -1}, {"consecutive": (0,)}])
+def test_stop_refit_config_refuses_values_outside_their_range_and_says_what_is_allowed(bad):
+    with pytest.raises(ValueError, match="must"):
+        StopRefitConfig(**bad)

@@ -133,6 +133,8 @@ def build_stop_refit(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fine-tune-epochs", type=int, default=0, metavar="N",
                    help="0 (default): refit the Stop Model's stage-2 logits on its frozen features; N: also train "
                         "a stage-2 Stop Model of its own (stop_s2/) on the traces' frames for N epochs")
+    p.add_argument("--fine-tune-img-size", type=int, default=None, metavar="PX",
+                   help="input side of that stage-2 Stop Model (default: the Stop Model's own, 48 in the cpu preset)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop val check of the new run")
 
 
@@ -144,7 +146,8 @@ def run_stop_refit_cli(args: argparse.Namespace) -> int:
         raise ValueError(f"--consecutive must be integers separated by commas, like 1,2,3; got {args.consecutive!r}") from None
     cfg = StopRefitConfig(train_subjects=args.train_subjects, scans_per_subject=args.scans_per_subject,
                           val_subjects=args.val_subjects, consecutive=ks, workers=args.workers,
-                          closed_loop=not args.no_closed_loop, fine_tune_epochs=args.fine_tune_epochs)
+                          closed_loop=not args.no_closed_loop, fine_tune_epochs=args.fine_tune_epochs,
+                          fine_tune_img_size=args.fine_tune_img_size)
     state = run_stop_refit(args.run, args.out, cfg)
     rt = state["runtime"]
     print(f"\n{args.out}: runtime stop_threshold_s2 = {rt['stop_threshold_s2']}, "

@@ -30,7 +30,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -71,6 +71,11 @@ class StopRefitConfig:
             epochs; every fifth train subject held out to pick the epoch and the rule), which
             the policy then asks in stage 2 while the gates and correctors keep their encoder.
         fine_tune_lr: its learning rate (Adam, cosine schedule).
+        fine_tune_img_size: input side of that stage-2 Stop Model in pixels (``None``: the Stop
+            Model's own). Larger than the shared encoder's (48 px in the ``cpu`` preset) lets it
+            see the fine in-plane detail of the success test; the ResNet's convolutions start
+            from the Stop Model's weights whatever the size, and the policy encodes each frame
+            at this size once for it.
     """
 
     train_subjects: int | None = None
@@ -85,6 +90,7 @@ class StopRefitConfig:
     max_scan_time_s: float | None = None
     fine_tune_epochs: int = 0
     fine_tune_lr: float = 3e-4
+    fine_tune_img_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.train_subjects is not None and self.train_subjects < 1:
@@ -93,6 +99,9 @@ class StopRefitConfig:
             raise ValueError("scans_per_subject, workers and epochs must be >= 1 and val_subjects >= 0")
         if self.fine_tune_epochs < 0 or self.fine_tune_lr <= 0:
             raise ValueError("fine_tune_epochs must be >= 0 and fine_tune_lr > 0")
+        if self.fine_tune_img_size is not None and not 32 <= self.fine_tune_img_size <= 512:
+            raise ValueError(f"fine_tune_img_size must be in 32..512 pixels (or None: the Stop Model's), "
+                             f"got {self.fine_tune_img_size}")
         if not self.consecutive or any(not 1 <= k <= 10 for k in self.consecutive):
             raise ValueError(f"consecutive must list values in 1..10, got {self.consecutive!r}")
 
@@ -195,12 +204,13 @@ def fine_tune_stage2(train: Sequence[StopTrace], hold: Sequence[StopTrace], sour
     from .loop import FitSpec, fit, pick_device
     from .recipes import augment
     device = pick_device("auto")
-    model = StopModel(StopConfig(source.config.encoder, num_stages=1, aux_dims=0, dropout=source.config.dropout))
+    images, reached = _rows(train, "images")
+    enc = replace(source.config.encoder, img_size=int(images.shape[-1]))
+    model = StopModel(StopConfig(enc, num_stages=1, aux_dims=0, dropout=source.config.dropout))
     model.encoder.load_state_dict({k: v.float() for k, v in source.encoder.state_dict().items()})
     with torch.no_grad():
         model.head.weight.copy_(torch.from_numpy(np.stack([np.zeros_like(w), w])).float())
         model.head.bias.copy_(torch.tensor([0.0, b]))
-    images, reached = _rows(train, "images")
     y = torch.from_numpy(reached.astype(np.int64))
     batch = 128
     two = torch.full((batch,), 2)
@@ -278,7 +288,7 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     train_ids = pop.split("train")[: cfg.train_subjects]
     val_ids = pop.split("val")[: cfg.val_subjects]
     source = load_pretrained(src / "stop" / "pretrained_model", expected_type=StopModel.model_type)
-    image_size = source.config.encoder.img_size if cfg.fine_tune_epochs else None
+    image_size = (cfg.fine_tune_img_size or source.config.encoder.img_size) if cfg.fine_tune_epochs else None
     kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s,
           "image_size": image_size}
     train = collect_traces(src, trace_jobs("train", train_ids, cfg.scans_per_subject, cfg.seed), work / "train",
