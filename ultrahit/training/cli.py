@@ -135,6 +135,8 @@ def build_stop_refit(p: argparse.ArgumentParser) -> None:
                         "a stage-2 Stop Model of its own (stop_s2/) on the traces' frames for N epochs")
     p.add_argument("--fine-tune-img-size", type=int, default=None, metavar="PX",
                    help="input side of that stage-2 Stop Model (default: the Stop Model's own, 48 in the cpu preset)")
+    p.add_argument("--fine-tune-lr", type=float, default=3e-4, metavar="LR",
+                   help="its learning rate (Adam, cosine schedule; default 3e-4)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop val check of the new run")
 
 
@@ -147,7 +149,7 @@ def run_stop_refit_cli(args: argparse.Namespace) -> int:
     cfg = StopRefitConfig(train_subjects=args.train_subjects, scans_per_subject=args.scans_per_subject,
                           val_subjects=args.val_subjects, consecutive=ks, workers=args.workers,
                           closed_loop=not args.no_closed_loop, fine_tune_epochs=args.fine_tune_epochs,
-                          fine_tune_img_size=args.fine_tune_img_size)
+                          fine_tune_img_size=args.fine_tune_img_size, fine_tune_lr=args.fine_tune_lr)
     state = run_stop_refit(args.run, args.out, cfg)
     rt = state["runtime"]
     print(f"\n{args.out}: runtime stop_threshold_s2 = {rt['stop_threshold_s2']}, "

@@ -318,6 +318,12 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
         p = {"train": model_probs(ft, hold, device), "val": model_probs(ft, val, device)}
         probs["stage-2 Stop Model"] = p
         thr, k, res_h = choose_rule(hold, p["train"], cfg.consecutive)
+        own = rows["run's own head"]
+        # The same held-out scans under the run's own head, for a like-for-like comparison (its
+        # rule was chosen on all train traces, the held-out ones included: if anything, optimistic).
+        rows["run's own head, held-out train"] = {
+            "threshold": own["threshold"], "consecutive": own["consecutive"],
+            "train": replay(hold, [t.stop_prob for t in hold], own["threshold"], own["consecutive"]).to_dict()}
         name = "stage-2 Stop Model"
         rows[name] = {"threshold": thr, "consecutive": k, "train": res_h.to_dict(), "rule_chosen_on": "held-out train"}
         if val:
