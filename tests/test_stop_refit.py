@@ -137,6 +137,9 @@ def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_
     out = tmp_path / "ft"
     state = run_stop_refit(SHIPPED, out, cfg, progress=False, log=lambda s: None)
     assert state["mode"] == "stage-2 Stop Model" and "stage-2 Stop Model" in state["replay"]
+    # The run's own head on the same held-out scans, for a like-for-like comparison.
+    own, ft = state["replay"]["run's own head, held-out train"], state["replay"]["stage-2 Stop Model"]
+    assert own["train"]["n"] == ft["train"]["n"] > 0
     # The source Stop Model (and so the encoder the gates and correctors read) is untouched.
     assert (out / "stop" / "pretrained_model" / "model.safetensors").read_bytes() == \
         (SHIPPED / "stop" / "pretrained_model" / "model.safetensors").read_bytes()

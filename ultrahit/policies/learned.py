@@ -32,6 +32,7 @@ from ..models import E2E_STOP_CLASS as E2E_STOP
 from ..robot.actions import ACTIONS, ROUTINE, STOP, get_action
 from .base import Decision
 from .learned_history import FeatureHistory
+from .learned_revisit import Revisit
 from .learned_run import LoadedRun, RunFolderError, load_run
 from .rule_based import OPPOSITE
 
@@ -42,6 +43,8 @@ FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simu
 LOOP_WINDOW = 6  # motions inspected by the loop escape (the evaluation's motion loop is 3 reversals)
 STOP_THRESHOLD_S2 = 0.3  # the stage-2 Stop Model threshold (chosen on val closed loop)
 LOOP_ESCAPE_STEPS = 6  # decisions the dithering axis stays suppressed (6 and 12 measured alike)
+REVISIT_AFTER_S = 150.0  # scan time after which a stage 2 without a stop returns to its best view
+REVISIT_MAX_STEPS = 40  # motions the return may take
 
 @dataclass(frozen=True)
 class LearnedPolicyConfig:
@@ -98,6 +101,13 @@ class LearnedPolicyConfig:
             check (32 scans): Final-ICA 16 vs 13, Pass-ICA 27 vs 22, timeouts 7 vs 15,
             corrections 60 vs 118 per scan; routing to the corrector's best off-axis action
             instead did worse (15, 10 timeouts).
+        revisit_after_s: return to the best view (:mod:`.learned_revisit`). Once this many
+            seconds of scan time (``obs["time"]``, counted from the policy's first observation
+            of the scan) have passed in stage 2 without a stop, the ``ultrahit`` policies steer
+            the probe back to the pose (``obs["pose"]``, the arm's own kinematics) at which the
+            stage-2 Stop Model's probability was highest and stop there. 150 s leaves about
+            40 decisions before the environment's 180 s timeout. ``None``: off (the paper).
+        revisit_max_steps: motions the return may take; then the policy stops where it is.
     """
 
     run: str | os.PathLike[str] | None = None
@@ -114,6 +124,8 @@ class LearnedPolicyConfig:
     force_band_n: tuple[float, float] | None = FORCE_BAND_N
     reversal_margin: float | None = None
     loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
+    revisit_after_s: float | None = REVISIT_AFTER_S
+    revisit_max_steps: int = REVISIT_MAX_STEPS
 
     def __post_init__(self) -> None:
         if self.force_band_n is not None:
@@ -130,6 +142,12 @@ class LearnedPolicyConfig:
             raise ValueError(f"reversal_margin must be in [0, 1) (or None), got {self.reversal_margin!r}")
         if self.loop_escape_steps is not None and not 1 <= self.loop_escape_steps <= 50:
             raise ValueError(f"loop_escape_steps must be in 1..50 (or None), got {self.loop_escape_steps!r}")
+        r = self.revisit_after_s
+        if r is not None and not (isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 < r <= 3600.0):
+            raise ValueError(f"revisit_after_s must be seconds in (0, 3600] (or None: off), got {r!r}")
+        m = self.revisit_max_steps
+        if not isinstance(m, int) or isinstance(m, bool) or not 1 <= m <= 500:
+            raise ValueError(f"revisit_max_steps must be an integer in 1..500, got {m!r}")
         k = self.stop_consecutive_s2
         if k is not None and (not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10):
             raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10 (or None: the run's), got {k!r}")
@@ -145,7 +163,8 @@ class LearnedPolicyConfig:
                 "stop_threshold_s2": self.stop_threshold_s2, "stop_consecutive_s2": self.stop_consecutive_s2,
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
-                "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps}
+                "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps,
+                "revisit_after_s": self.revisit_after_s, "revisit_max_steps": self.revisit_max_steps}
 
 
 def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
@@ -188,6 +207,10 @@ class _LearnedBase:
         self._motions: list[str] = []  # this stage's last LOOP_WINDOW executed motions
         self._escape: tuple[frozenset[str], int] | None = None  # (axis, until decision number)
         self._stop_run = 0  # decisions in a row at which the Stop Model reached its threshold
+        after = self.config.revisit_after_s
+        self._revisit = Revisit(after, self.config.revisit_max_steps) if after is not None else None
+        self._t_start: float | None = None  # scan clock at the first observation of this scan
+        self._obs: dict[str, Any] = {}
 
     def _push(self, obs: dict[str, Any]) -> None:
         img = obs.get("image") if isinstance(obs, dict) else None
@@ -199,6 +222,10 @@ class _LearnedBase:
             raise RunFolderError(f"the run {self.models.root} was trained on {want[0]}x{want[1]} images, "
                                  f"this observation is {shape[0]}x{shape[1]}")
         self.history.push(img)
+        self._obs = obs
+        t = obs.get("time")
+        if t is not None and self._t_start is None:
+            self._t_start = float(t)
 
     def _stage_done(self) -> None:
         """After this policy's own stop: stage 2 begins with an empty history, or the scan ends."""
@@ -208,6 +235,8 @@ class _LearnedBase:
             self.finished = True
         self.history.reset()
         self._stop_run = 0
+        if self._revisit is not None:
+            self._revisit.reset()
 
     def _decision(self, action: str, gate: int | None, note: str, t0: float, **extras: Any) -> Decision:
         self.decisions += 1
@@ -350,6 +379,17 @@ class UltraHiTPolicy(_LearnedBase):
             return model(self.history.frames(m.encoder_keys[name]), hist)
         return model.forward_features(self.history.features(m.encoder_keys[name]), hist)
 
+    def _revisit_step(self, p_stop: float) -> str | None:
+        """Stage 2 with ``revisit_after_s``: remember the best view; once due, the motion back
+        to it, ``"stop"`` when there, ``None`` when not returning (or without a pose)."""
+        rv, pose, t = self._revisit, self._obs.get("pose"), self._obs.get("time")
+        if rv is None or self.stage != 2 or pose is None:
+            return None
+        rv.note(p_stop, pose)
+        if not rv.due(None if t is None or self._t_start is None else float(t) - self._t_start):
+            return None
+        return rv.next_motion(pose) or STOP
+
     def _decide(self, t0: float) -> Decision:
         c = self.config
         p_stop = self.stop_prob()
@@ -366,6 +406,12 @@ class UltraHiTPolicy(_LearnedBase):
                   "corrector_top": top}
         if stop:
             return self._decision(STOP, None, f"stop model ({p_stop:.2f})", t0, **extras)
+        back = self._revisit_step(p_stop)
+        if back is not None:
+            if back == STOP:
+                return self._decision(STOP, None, f"revisit: back at the best view (P {self._revisit.best_prob:.2f})",
+                                      t0, revisit=True, **extras)
+            return self._decision(back, 1, "revisit: back to the best view", t0, revisit=True, **extras)
         if corrective:
             ranked = [ACTIONS[int(j)].name for j in probs.float().argsort(descending=True)]
             held = self._hold_direction(ranked, probs)

@@ -389,7 +389,7 @@ def card(state: dict[str, Any]) -> str:
                                 else "only the Stop Model's stage-2 logits changed."), "",
         f"- Train traces: {state['train']['scans']} scans of the source policy with its stage-2 stop off, "
         f"{state['train']['decisions']} stage-2 decisions, {state['train']['passing']} on a view passing the success test "
-        f"(rollouts {state['rollout_s']:.0f} s).",
+        f"(rollouts {state['rollout_s']:.0f} s in this run; traces already under `OUT.traces/` are loaded, not rolled out again).",
         ("- Fit: the Stop Model's encoder and the refit logits fine-tuned on the traces' frames, target = the success "
          "test; the epoch and the rule chosen on held-out train subjects by replayed Final-ICA"
          if fine_tuned else "- Fit: logistic regression on the frozen features, target = the success test; the rule "

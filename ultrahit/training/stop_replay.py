@@ -94,7 +94,11 @@ def trace_jobs(split: str, subject_ids: Sequence[str], per_subject: int | None =
 
 
 class _NoStage2Stop(UltraHiTPolicy):
-    """The run's policy with its stage-2 stop switched off (stage 1 unchanged)."""
+    """The run's policy with its stage-2 stop switched off (stage 1 unchanged); the return to
+    the best view, itself a stop, is off too, so a trace runs to the timeout."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**{**kwargs, "revisit_after_s": None})
 
     def stop_threshold(self) -> float:
         return NEVER if self.stage == 2 else super().stop_threshold()
