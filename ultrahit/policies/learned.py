@@ -43,8 +43,8 @@ FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simu
 LOOP_WINDOW = 6  # motions inspected by the loop escape (the evaluation's motion loop is 3 reversals)
 STOP_THRESHOLD_S2 = 0.3  # the stage-2 Stop Model threshold (chosen on val closed loop)
 LOOP_ESCAPE_STEPS = 6  # decisions the dithering axis stays suppressed (6 and 12 measured alike)
-REVISIT_AFTER_S = 150.0  # scan time after which a stage 2 without a stop returns to its best view
-REVISIT_MAX_STEPS = 40  # motions the return may take
+REVISIT_AFTER_S = 120.0  # scan time after which a stage 2 without a stop returns to its best view
+REVISIT_MAX_STEPS = 80  # motions the return may take
 
 @dataclass(frozen=True)
 class LearnedPolicyConfig:
@@ -105,8 +105,10 @@ class LearnedPolicyConfig:
             seconds of scan time (``obs["time"]``, counted from the policy's first observation
             of the scan) have passed in stage 2 without a stop, the ``ultrahit`` policies steer
             the probe back to the pose (``obs["pose"]``, the arm's own kinematics) at which the
-            stage-2 Stop Model's probability was highest and stop there. 150 s leaves about
-            40 decisions before the environment's 180 s timeout. ``None``: off (the paper).
+            stage-2 Stop Model's probability was highest and stop there. ``None``: off (the
+            paper). Measured on the shipped model's val check (32 scans; off: 17 Final-ICA):
+            150 s with at most 40 motions back 18, 120 s with at most 80 (about 60 s of the
+            environment's 180 s timeout) 21.
         revisit_max_steps: motions the return may take; then the policy stops where it is.
     """
 

@@ -68,7 +68,7 @@ class Revisit:
         max_steps: motions the return may take; then the policy stops where it is.
     """
 
-    def __init__(self, after_s: float, max_steps: int = 40) -> None:
+    def __init__(self, after_s: float, max_steps: int = 80) -> None:
         self.after_s, self.max_steps = float(after_s), int(max_steps)
         self.reset()
 
