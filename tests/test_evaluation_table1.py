@@ -189,6 +189,31 @@ def test_settings_record_the_learned_policies_runtime_options(tmp_path) -> None:
         t1.open_folder(out, settings)
 
 
+def test_option_overrides_reach_the_learned_policies_and_their_settings(tmp_path, capsys, monkeypatch) -> None:
+    """``--option revisit_after_s=null``: the learned methods are built with it and the settings
+    record it (so it never mixes with default scans); a bad name or value is a one-line error
+    before any scan runs."""
+    from dataclasses import replace
+    opts = t1.parse_options(["revisit_after_s=null", "force_band_n=[2.5, 6.0]"])
+    assert opts == {"revisit_after_s": None, "force_band_n": (2.5, 6.0)}
+    m = replace(parse_methods(["ultrahit"])[0], options=tuple(sorted(opts.items())))
+    cfg = Table1Config(methods=[m], subjects=_subjects(1), progress=False)
+    rec = t1.settings_of(cfg, None)["methods"][0]["options"]
+    assert rec["revisit_after_s"] is None and rec["force_band_n"] == [2.5, 6.0]
+    seen = {}
+    monkeypatch.setattr(t1, "make_policy", lambda name, **kw: seen.update(kw) or name)
+    m.make()
+    assert seen == {"revisit_after_s": None, "force_band_n": (2.5, 6.0)}
+    with pytest.raises(ValueError, match="NAME one of .*revisit_after_s"):
+        t1.parse_options(["no_such_option=1"])
+    with pytest.raises(ValueError, match="stop_threshold_s2 must be in"):
+        t1.parse_options(["stop_threshold_s2=2"])
+    with pytest.raises(ValueError, match="is not JSON"):
+        t1.parse_options(["revisit_after_s=soon"])
+    assert main(["table1", "--out", str(tmp_path / "r"), "--method", "ultrahit", "--option", "bogus=1"]) == 2
+    assert "bogus" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
 def test_settings_record_the_run_folders_own_runtime_recommendation(tmp_path, sim_run) -> None:
     """A run whose ``run.json`` recommends another stop rule (``runtime``) decides differently,
     so its scans never join a folder made before that recommendation changed."""

@@ -286,14 +286,20 @@ def _build_table1(p: argparse.ArgumentParser) -> None:
                         "(default: the first --method run folder; none: the column is n/a)")
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     p.add_argument("--no-examples", action="store_true", help="skip the example scan PNG per method")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=JSON",
+                   help="a runtime option of the learned methods (LearnedPolicyConfig), e.g. revisit_after_s=null "
+                        "or stop_threshold_s2=0.5; repeat for more (recorded in settings.json)")
     _add_population(p)
 
 
 @command("table1", "the paper's Table I and robustness study: every method x subject x start x motion, "
                    "closed loop, resumable; writes table1.md, PNGs and per-scan JSON")(_build_table1)
 def _run_table1(args: argparse.Namespace) -> int:
-    from .evaluation.table1 import Table1Config, default_methods, parse_methods, run_table1
+    from dataclasses import replace
+
+    from .evaluation.table1 import Table1Config, default_methods, parse_methods, parse_options, run_table1
     from .evaluation.table1_report import write_report
+    from .policies.registry import takes_run_folder
     pop = _population(args)
     if args.method:
         methods = parse_methods(args.method)
@@ -301,6 +307,9 @@ def _run_table1(args: argparse.Namespace) -> int:
         methods, missing = default_methods()
         if missing:
             print(f"note: not registered, left out: {', '.join(missing)}", file=sys.stderr)
+    if args.option:
+        opts = tuple(sorted(parse_options(args.option).items()))
+        methods = [replace(m, options=opts) if takes_run_folder(m.policy) else m for m in methods]
     cfg = Table1Config(methods=methods, subjects=_trial_subjects(args, pop),
                        cohort="given" if args.subject else args.split, starts=tuple(args.start or ["good"]),
                        motions=tuple(args.motion or ["still"]), repeats=args.repeats, seed=args.seed,

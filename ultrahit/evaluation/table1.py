@@ -50,6 +50,7 @@ class MethodSpec:
     policy: str
     run: str | None = None
     label: str = ""  # unique name in the report (default: the policy name)
+    options: tuple[tuple[str, Any], ...] = ()  # LearnedPolicyConfig fields (learned policies only)
 
     @property
     def name(self) -> str:
@@ -57,7 +58,29 @@ class MethodSpec:
 
     def make(self):
         """The policy object (``run`` passed as ``run=Path(...)``)."""
-        return make_policy(self.policy, **({"run": Path(self.run)} if self.run else {}))
+        return make_policy(self.policy, **({"run": Path(self.run)} if self.run else {}), **dict(self.options))
+
+
+def parse_options(specs: Sequence[str]) -> dict[str, Any]:
+    """``["revisit_after_s=null", "stop_threshold_s2=0.5"]`` -> ``LearnedPolicyConfig`` overrides
+    for the learned methods; an unknown field or a bad value is a one-line error."""
+    from dataclasses import fields
+
+    from ..policies.learned import LearnedPolicyConfig
+    allowed = [f.name for f in fields(LearnedPolicyConfig) if f.name not in ("run", "device", "threads")]
+    out: dict[str, Any] = {}
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        name = name.strip()
+        if not sep or name not in allowed:
+            raise ValueError(f"--option must be NAME=JSON with NAME one of {', '.join(allowed)}; got {spec!r}")
+        try:
+            v = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--option {name}: {value!r} is not JSON (numbers, true/false, null, [2.0, 6.5])") from None
+        out[name] = tuple(v) if isinstance(v, list) else v  # hashable, as the config's tuples
+    LearnedPolicyConfig(**out)  # the config's own range checks, before any scan runs
+    return out
 
 
 def parse_methods(specs: Sequence[str]) -> list[MethodSpec]:
@@ -180,10 +203,11 @@ def make_jobs(cfg: Table1Config) -> list[ScanJob]:
             for m in cfg.methods]
 
 
-def _learned_options() -> dict[str, Any]:
-    """The learned policies' runtime decision options (force guard, loop escape, thresholds)."""
+def _learned_options(options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
+    """The learned policies' runtime decision options (force guard, loop escape, thresholds),
+    with a method's ``--option`` overrides."""
     from ..policies.learned import LearnedPolicyConfig
-    return LearnedPolicyConfig().decision_options()
+    return LearnedPolicyConfig(**dict(options)).decision_options()
 
 
 def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, Any]:
@@ -192,7 +216,7 @@ def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, 
     from ..policies.learned_run import run_runtime
     return {"schema": SETTINGS_SCHEMA,
             "methods": [{"label": m.name, "policy": m.policy, "run": str(Path(m.run).resolve()) if m.run else None,
-                         **({"options": _learned_options(), "run_runtime": run_runtime(m.run)}
+                         **({"options": _learned_options(m.options), "run_runtime": run_runtime(m.run)}
                             if takes_run_folder(m.policy) else {})}
                         for m in cfg.methods],
             "cohort": cfg.cohort,
