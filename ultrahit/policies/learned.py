@@ -8,8 +8,10 @@
 * ``e2e-single``: the UltraBot-style baseline, one frame -> 12 motions + stop.
 
 None of them is privileged: they never read ``info`` (nor the anatomy in the reset context)
-and need only ``obs["image"]``. The stage is tracked from the policy's own stop decisions (a
-console that hands over mid-scan passes ``context["stage"]`` at reset). Each new frame is
+and need only ``obs["image"]`` (they also use, when present, what a real arm has: the wrist
+F/T sensor for the force guard, the probe pose and the scan clock for the revisit). The
+stage is tracked from the policy's own stop decisions (a console that hands over mid-scan
+passes ``context["stage"]`` at reset). Each new frame is
 preprocessed as in training and encoded once per encoder; the small heads then run over the
 cached features of the window (:class:`~ultrahit.policies.learned_history.FeatureHistory`).
 
