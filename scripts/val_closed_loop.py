@@ -17,6 +17,7 @@ import json
 import numpy as np
 
 from ultrahit.anatomy import Population
+from ultrahit.evaluation.table1 import parse_options
 from ultrahit.training.dagger import val_scans
 from ultrahit.training.dagger_rollout import CONDITIONS
 
@@ -31,12 +32,10 @@ def main() -> None:
     ap.add_argument("--offset", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    kw = {}
-    for o in a.option:
-        name, sep, value = o.partition("=")
-        if not sep:
-            ap.error(f"--option must be NAME=JSON, got {o!r}")
-        kw[name] = json.loads(value)
+    try:
+        kw = parse_options(a.option)  # the same NAME=JSON options as `ultrahit table1 --option`
+    except ValueError as e:
+        ap.error(str(e))
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
     res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..robot.actions import ActionConfig
 
@@ -30,22 +31,10 @@ ARRIVED_STEPS = 0.6  # every component within this fraction of one motion's step
 def vec_to_pose(v: np.ndarray) -> np.ndarray:
     """(7,) position (m) + unit quaternion (w, x, y, z) -> 4x4 pose (the observation's ``pose``)."""
     v = np.asarray(v, dtype=float)
-    w, x, y, z = v[3:7] / max(float(np.linalg.norm(v[3:7])), 1e-12)
     T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, :3] = Rotation.from_quat(v[[4, 5, 6, 3]]).as_matrix()  # scipy's order is (x, y, z, w)
     T[:3, 3] = v[:3]
     return T
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> rotation vector (axis x angle, rad)."""
-    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
-    a = math.acos(c)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = math.sin(a)
-    return axis * (0.5 if s < 1e-9 else a / (2.0 * s))
 
 
 def steps_to(current: np.ndarray, target: np.ndarray, steps: ActionConfig | None = None) -> np.ndarray:
@@ -53,7 +42,7 @@ def steps_to(current: np.ndarray, target: np.ndarray, steps: ActionConfig | None
     motion steps: (forward, right, roll, pitch, yaw)."""
     cfg = steps or ActionConfig()
     rel = np.linalg.inv(current) @ target
-    rv = _rotvec(rel[:3, :3])
+    rv = Rotation.from_matrix(rel[:3, :3]).as_rotvec()
     step_rad = math.radians(cfg.rotation_step_deg)
     return np.array([rel[0, 3] / cfg.translation_step_m, rel[1, 3] / cfg.translation_step_m,
                      rv[0] / step_rad, rv[1] / step_rad, rv[2] / step_rad])
