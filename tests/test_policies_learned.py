@@ -284,7 +284,8 @@ def test_an_incomplete_or_mismatched_run_folder_is_a_clear_error(run, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(run, bad)
     shutil.rmtree(bad / "gate_s2_T5")
-    with pytest.raises(RunFolderError, match=r"lacks the model gate_s2_T5/pretrained_model.*--model gate"):
+    with pytest.raises(RunFolderError, match=r"lacks the model gate_s2_T5/pretrained_model \(it has: .*"
+                                             r"gate_s1_T5, .*stop\).*--model gate --lengths 5`"):
         UltraHiTPolicy(run=bad)
     UltraHiTSinglePolicy(run=bad)  # T = 1 models are all there
     shutil.rmtree(bad / "corrector_s1_T1" / "pretrained_model")

@@ -11,14 +11,13 @@ None of them is privileged: they never read ``info`` (nor the anatomy in the res
 and need only ``obs["image"]`` (they also use, when present, what a real arm has: the wrist
 F/T sensor for the force guard, the probe pose and the scan clock for the revisit). The
 stage is tracked from the policy's own stop decisions (a console that hands over mid-scan
-passes ``context["stage"]`` at reset). Each new frame is
-preprocessed as in training and encoded once per encoder; the small heads then run over the
-cached features of the window (:class:`~ultrahit.policies.learned_history.FeatureHistory`).
+passes ``context["stage"]`` at reset). Each new frame is preprocessed as in training and
+encoded once per encoder; the small heads then run over the cached features of the window
+(:class:`~ultrahit.policies.learned_history.FeatureHistory`).
 
 ``Decision.extras`` carries what the console shows: ``stage``, ``stop_prob``, ``gate_prob``
-(probability of "corrective"; ``None`` when not evaluated), ``corrector_top`` (the
-corrector's ``top_k`` actions as ``[name, probability]``; ``None`` when not evaluated),
-``T`` and ``infer_ms`` (this decision's inference time).
+("corrective"), ``corrector_top`` (the corrector's ``top_k`` ``[name, probability]``; both
+``None`` when not evaluated), ``T`` and ``infer_ms`` (this decision's inference time).
 """
 from __future__ import annotations
 
@@ -35,6 +34,7 @@ from ..robot.actions import ACTIONS, ROUTINE, STOP, get_action
 from .base import Decision
 from .learned_history import FeatureHistory
 from .learned_revisit import Revisit
+from .learned_settle import Settle
 from .learned_run import LoadedRun, RunFolderError, load_run
 from .rule_based import OPPOSITE
 
@@ -86,14 +86,10 @@ class LearnedPolicyConfig:
             (measured: up/down oscillations until the timeout). Within the band, a learned
             press (ease) less than one step below the top (above the bottom) is vetoed in favour
             of the model's next choice. ``None``: the paper's image-only policy.
-        reversal_margin: direction-reversal hysteresis of the Adaptive Corrector. A corrective
-            action that undoes the previous motion (Back after Forward, Pitch- after Pitch+) is
-            taken only when the corrector prefers it to repeating that motion by at least this
-            probability margin; otherwise the previous motion is repeated. Without it a
-            corrector torn between the two directions (measured: Forward 0.49 / Back 0.47 where
-            the expert says Back) steps back and forth until the timeout, the dominant failure
-            of the DAgger model. ``None`` (default): the paper's plain argmax. Measured on the
-            DAgger val check it only widened the loops (12/32 vs 13/32 Final-ICA), so it is off.
+        reversal_margin: direction-reversal hysteresis of the Adaptive Corrector: a motion that
+            undoes the previous one is taken only when the corrector prefers it to repeating
+            that motion by at least this probability margin. ``None`` (default): the paper's
+            plain argmax; on the DAgger val check it only widened the loops (12/32 vs 13/32).
         loop_escape_steps: motion-loop escape. When the stage's last ``LOOP_WINDOW`` motions
             all lie on one axis and reverse at least twice (Pitch+/Pitch-/Pitch+...: the
             corrector cannot tell the sign of an error the image shows symmetrically, such as
@@ -112,6 +108,11 @@ class LearnedPolicyConfig:
             150 s with at most 40 motions back 18, 120 s with at most 80 (about 60 s of the
             environment's 180 s timeout) 21.
         revisit_max_steps: motions the return may take; then the policy stops where it is.
+        settle_max_steps: when the stage-2 stop rule fires, first search the neighbouring
+            views for a higher P(stop) with at most this many probe motions
+            (:mod:`.learned_settle`). ``None`` (default): off. Measured on 96 val scans of the
+            shipped model it loses good views: 20 motions 47 Final-ICA vs 54 off (2 gained, 9 lost).
+        settle_margin: the rise of P(stop) a settle motion must bring to be kept.
     """
 
     run: str | os.PathLike[str] | None = None
@@ -130,6 +131,8 @@ class LearnedPolicyConfig:
     loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
     revisit_after_s: float | None = REVISIT_AFTER_S
     revisit_max_steps: int = REVISIT_MAX_STEPS
+    settle_max_steps: int | None = None
+    settle_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.force_band_n is not None:
@@ -152,6 +155,11 @@ class LearnedPolicyConfig:
         m = self.revisit_max_steps
         if not isinstance(m, int) or isinstance(m, bool) or not 1 <= m <= 500:
             raise ValueError(f"revisit_max_steps must be an integer in 1..500, got {m!r}")
+        n = self.settle_max_steps
+        if n is not None and (not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 100):
+            raise ValueError(f"settle_max_steps must be an integer in 1..100 (or None: off), got {n!r}")
+        if not 0.0 <= self.settle_margin < 1.0:
+            raise ValueError(f"settle_margin must be in [0, 1), got {self.settle_margin!r}")
         k = self.stop_consecutive_s2
         if k is not None and (not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 10):
             raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10 (or None: the run's), got {k!r}")
@@ -168,7 +176,8 @@ class LearnedPolicyConfig:
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
                 "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps,
-                "revisit_after_s": self.revisit_after_s, "revisit_max_steps": self.revisit_max_steps}
+                "revisit_after_s": self.revisit_after_s, "revisit_max_steps": self.revisit_max_steps,
+                "settle_max_steps": self.settle_max_steps, "settle_margin": self.settle_margin}
 
 
 def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
@@ -213,6 +222,8 @@ class _LearnedBase:
         self._stop_run = 0  # decisions in a row at which the Stop Model reached its threshold
         after = self.config.revisit_after_s
         self._revisit = Revisit(after, self.config.revisit_max_steps) if after is not None else None
+        n = self.config.settle_max_steps
+        self._settle = Settle(n, self.config.settle_margin) if n is not None else None
         self._t_start: float | None = None  # scan clock at the first observation of this scan
         self._obs: dict[str, Any] = {}
 
@@ -241,6 +252,8 @@ class _LearnedBase:
         self._stop_run = 0
         if self._revisit is not None:
             self._revisit.reset()
+        if self._settle is not None:
+            self._settle.reset()
 
     def _decision(self, action: str, gate: int | None, note: str, t0: float, **extras: Any) -> Decision:
         self.decisions += 1
@@ -394,21 +407,37 @@ class UltraHiTPolicy(_LearnedBase):
             return None
         return rv.next_motion(pose) or STOP
 
+    def _settle_step(self, p_stop: float, stop: bool) -> str | None:
+        """Stage 2 with settle on: the search's next motion, ``"stop"`` when done, else ``None``."""
+        st = self._settle
+        if st is None or self.stage != 2 or not (st.active or stop):
+            return None
+        if not st.active:
+            st.begin(p_stop)
+        return st.next_motion(p_stop) or STOP
+
     def _decide(self, t0: float) -> Decision:
         c = self.config
         p_stop = self.stop_prob()
+        settling = self._settle is not None and self._settle.active
         self._stop_run = self._stop_run + 1 if p_stop >= self.stop_threshold() else 0
         stop = self._stop_run >= (self.stop_consecutive_s2 if self.stage == 2 else 1)
         p_gate = top = None
-        if not stop or c.evaluate_all:
+        if not (stop or settling) or c.evaluate_all:
             p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])
         corrective = p_gate is not None and p_gate >= c.gate_threshold
-        if (corrective and not stop) or (c.evaluate_all and p_gate is not None):
+        if (corrective and not (stop or settling)) or (c.evaluate_all and p_gate is not None):
             probs = torch.softmax(self.head_logits("corrector").float(), -1)[0]
             top = _top(probs, c.top_k)
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None if p_gate is None else round(p_gate, 4),
                   "corrector_top": top}
-        if stop:
+        if stop or settling:
+            move = self._settle_step(p_stop, stop)
+            if move == STOP:
+                return self._decision(STOP, None, f"settle: best neighbouring view (P {self._settle.ref_prob:.2f}, "
+                                      f"{len(self._settle.kept)} kept)", t0, settle=True, **extras)
+            if move is not None:
+                return self._decision(move, 1, f"settle: trying {move} (P {p_stop:.2f})", t0, settle=True, **extras)
             return self._decision(STOP, None, f"stop model ({p_stop:.2f})", t0, **extras)
         back = self._revisit_step(p_stop)
         if back is not None:

@@ -161,7 +161,7 @@ def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:
 
 
 def _present(root: Path) -> str:
-    have = sorted(p.parent.name for p in root.glob(f"*/{PRETRAINED}/config.json"))
+    have = sorted(p.parent.parent.name for p in root.glob(f"*/{PRETRAINED}/config.json"))
     return ", ".join(have) if have else "no trained models"
 
 
@@ -169,9 +169,11 @@ def _load(root: Path, name: str, model_type: str) -> nn.Module:
     """One sub-model of the run, with errors that name the run and what to do."""
     folder = root / name / PRETRAINED
     if not (folder / "config.json").is_file():
-        family = name.split("_")[0]
+        family, _, tail = name.partition("_")
+        seq = tail.rpartition("_T")[2] if "_T" in tail else ""
+        lengths = f" --lengths {seq}" if seq.isdigit() else ""
         raise RunFolderError(f"run folder {root} lacks the model {name}/{PRETRAINED} (it has: {_present(root)}); "
-                             f"train it with `ultrahit train --data DATASET --out {root} --model {family}` "
+                             f"train it with `ultrahit train --data DATASET --out {root} --model {family}{lengths}` "
                              f"(same --preset as the run)")
     try:
         return load_pretrained(folder, expected_type=model_type)
