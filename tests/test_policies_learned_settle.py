@@ -87,6 +87,8 @@ def test_settle_is_off_by_default_and_a_bad_value_is_a_clear_error(sim_run, monk
     ft = np.array([0, 0, -4.0, 0, 0, 0], np.float32)
     policy = UltraHiTPolicy(run=sim_run, gate_threshold=1.0, stop_consecutive_s2=1)
     assert policy.config.settle_max_steps is None
+    assert "settle_max_steps" not in policy.config.decision_options()  # Table I folders made before it resume
+    assert UltraHiTPolicy(run=sim_run, settle_max_steps=5).config.decision_options()["settle_max_steps"] == 5
     monkeypatch.setattr(policy, "stop_prob", lambda: 0.0)
     policy.act({"image": img, "force_torque": ft, "pose": pose_to_vec(np.eye(4)), "time": 0.0})
     policy.override_last("stop")

@@ -171,13 +171,14 @@ class LearnedPolicyConfig:
     def decision_options(self) -> dict[str, Any]:
         """The fields that change what the policy decides (not where or how fast it runs): a
         Table-I folder records them, so scans of differently configured policies never mix."""
-        return {"seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
+        settle = {} if self.settle_max_steps is None else {  # only when on: older folders stay resumable
+            "settle_max_steps": self.settle_max_steps, "settle_margin": self.settle_margin}
+        return {**settle, "seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
                 "stop_threshold_s2": self.stop_threshold_s2, "stop_consecutive_s2": self.stop_consecutive_s2,
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),
                 "reversal_margin": self.reversal_margin, "loop_escape_steps": self.loop_escape_steps,
-                "revisit_after_s": self.revisit_after_s, "revisit_max_steps": self.revisit_max_steps,
-                "settle_max_steps": self.settle_max_steps, "settle_margin": self.settle_margin}
+                "revisit_after_s": self.revisit_after_s, "revisit_max_steps": self.revisit_max_steps}
 
 
 def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
