@@ -7,6 +7,10 @@ parameters when loaded (``load_state_dict`` copies with a cast), so only the rou
 Training state (optimiser moments) is never shipped.
 
     python scripts/ship_model.py runs/cpu --out models/ultrahit-cpu --lengths 5 --fp16
+
+``--add`` puts the gates and correctors of ``--lengths`` from ``run`` into an existing shipped
+folder instead (e.g. the ``T = 1`` heads that ``ultrahit-single`` needs, trained on the shipped
+Stop Model's frozen encoder); the models already there are never touched or replaced.
 """
 from __future__ import annotations
 
@@ -16,9 +20,62 @@ import shutil
 import sys
 from pathlib import Path
 
+import torch
 from safetensors.torch import load_file, save_file
 
 KEEP_FILES = ("run.json", "README.md", "curves.png", "stop_refit.json", "stop_refit.png", "STOP_REFIT.md")
+
+
+def _copy_model(src: Path, dst: Path, fp16: bool) -> None:
+    dst.mkdir(parents=True)
+    shutil.copy2(src / "config.json", dst / "config.json")
+    shutil.copy2(src / "train_config.json", dst / "train_config.json")
+    state = load_file(str(src / "model.safetensors"))
+    if fp16:
+        state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
+    save_file(state, str(dst / "model.safetensors"), metadata={"shipped_dtype": "fp16" if fp16 else "fp32"})
+
+
+def _same_weights(a: Path, b: Path) -> bool:
+    """The same weights, up to the fp16 rounding of a shipped copy."""
+    if not (a.is_file() and b.is_file()):
+        return False
+    sa, sb = load_file(str(a)), load_file(str(b))
+    return sa.keys() == sb.keys() and all(
+        sa[k].shape == sb[k].shape and torch.equal(sa[k].half() if sa[k].is_floating_point() else sa[k],
+                                                   sb[k].half() if sb[k].is_floating_point() else sb[k]) for k in sa)
+
+
+def add(run: Path, out: Path, lengths: list[int], fp16: bool) -> list[str]:
+    """Add ``run``'s gates and correctors of ``lengths`` to the shipped folder ``out``; returns
+    their names. Refuses a model ``out`` already has, and heads whose encoder is not ``out``'s
+    own Stop Model (they would read other features than they were trained on)."""
+    meta_path = out / "SHIPPED.json"
+    if not meta_path.is_file():
+        raise SystemExit(f"ship_model --add: {out} is not a shipped model folder (no SHIPPED.json)")
+    names = [f"{task}_s{s}_T{T}" for T in lengths for s in (1, 2) for task in ("gate", "corrector")]
+    for name in names:
+        src = run / name / "pretrained_model"
+        if not (src / "config.json").is_file():
+            raise SystemExit(f"ship_model --add: {src} is missing (was T={lengths} trained?)")
+        if (out / name).exists():
+            raise SystemExit(f"ship_model --add: {out / name} already exists; the shipped models are never replaced")
+        ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
+        if ref is None or not _same_weights(src / ref / "model.safetensors", out / "stop" / "pretrained_model" / "model.safetensors"):
+            raise SystemExit(f"ship_model --add: {name} was not trained on {out}'s own Stop Model encoder "
+                             f"(its encoder_ref {ref!r}); train it on a copy of {out / 'stop'}")
+    for name in names:
+        tmp = out / f"{name}.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        _copy_model(run / name / "pretrained_model", tmp / "pretrained_model", fp16)
+        tmp.rename(out / name)
+    meta = json.loads(meta_path.read_text())
+    meta["models"] = list(meta.get("models", [])) + names
+    meta.setdefault("added", []).append({"source_run": str(run), "models": names, "fp16": fp16})
+    tmp_meta = meta_path.with_suffix(".json.tmp")
+    tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
+    tmp_meta.replace(meta_path)
+    return names
 
 
 def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
@@ -37,13 +94,7 @@ def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
         if not (src / "config.json").is_file():
             raise SystemExit(f"ship_model: {src} is missing (was T={lengths} trained?)")
         dst = tmp / name / "pretrained_model"
-        dst.mkdir(parents=True)
-        shutil.copy2(src / "config.json", dst / "config.json")
-        shutil.copy2(src / "train_config.json", dst / "train_config.json")
-        state = load_file(str(src / "model.safetensors"))
-        if fp16:
-            state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
-        save_file(state, str(dst / "model.safetensors"), metadata={"shipped_dtype": "fp16" if fp16 else "fp32"})
+        _copy_model(src, dst, fp16)
     for f in KEEP_FILES:
         if (run / f).is_file():
             shutil.copy2(run / f, tmp / f)
@@ -67,11 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--not-console-default", metavar="REASON", default=None,
                     help="ship it selectable, but keep the console's default policy (the expert), "
                          "saying why (e.g. its closed-loop Final-ICA)")
+    ap.add_argument("--add", action="store_true",
+                    help="add the gates and correctors of --lengths to the existing shipped folder --out")
     a = ap.parse_args(argv)
     try:
         lengths = [int(t) for t in a.lengths.split(",") if t]
     except ValueError:
         raise SystemExit(f"ship_model: --lengths must be integers separated by commas, got {a.lengths!r}") from None
+    if a.add:
+        print(f"{a.out}: added {', '.join(add(a.run, a.out, lengths, a.fp16))}")
+        return 0
     size = ship(a.run, a.out, lengths, a.fp16, e2e=not a.no_e2e, held_back=a.not_console_default)
     print(f"{a.out}: {size / 1e6:.1f} MB")
     return 0
