@@ -10,7 +10,9 @@ Training state (optimiser moments) is never shipped.
 
 ``--add`` puts the gates and correctors of ``--lengths`` from ``run`` into an existing shipped
 folder instead (e.g. the ``T = 1`` heads that ``ultrahit-single`` needs, trained on the shipped
-Stop Model's frozen encoder); the models already there are never touched or replaced.
+Stop Model's frozen encoder); the models already there are never touched or replaced. With
+``--int8`` the added heads' large weight matrices are stored as int8 with one fp32 scale per
+row (a quarter of fp32; ``ultrahit.models.io`` dequantizes them on load).
 """
 from __future__ import annotations
 
@@ -23,17 +25,22 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from ultrahit.models.io import INT8_SCALE, quantize_int8
+
 KEEP_FILES = ("run.json", "README.md", "curves.png", "stop_refit.json", "stop_refit.png", "STOP_REFIT.md")
 
 
-def _copy_model(src: Path, dst: Path, fp16: bool) -> None:
+def _copy_model(src: Path, dst: Path, fp16: bool, int8: bool = False) -> None:
     dst.mkdir(parents=True)
     shutil.copy2(src / "config.json", dst / "config.json")
     shutil.copy2(src / "train_config.json", dst / "train_config.json")
     state = load_file(str(src / "model.safetensors"))
-    if fp16:
-        state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
-    save_file(state, str(dst / "model.safetensors"), metadata={"shipped_dtype": "fp16" if fp16 else "fp32"})
+    if int8:
+        state = quantize_int8(state)
+    if fp16 or int8:  # int8: the tensors left unquantized are fp16
+        state = {k: (v.half() if v.is_floating_point() and not k.endswith(INT8_SCALE) else v) for k, v in state.items()}
+    dtype = "int8" if int8 else "fp16" if fp16 else "fp32"
+    save_file(state, str(dst / "model.safetensors"), metadata={"shipped_dtype": dtype})
 
 
 def _same_weights(a: Path, b: Path) -> bool:
@@ -46,7 +53,7 @@ def _same_weights(a: Path, b: Path) -> bool:
                                                    sb[k].half() if sb[k].is_floating_point() else sb[k]) for k in sa)
 
 
-def add(run: Path, out: Path, lengths: list[int], fp16: bool) -> list[str]:
+def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False) -> list[str]:
     """Add ``run``'s gates and correctors of ``lengths`` to the shipped folder ``out``; returns
     their names. Refuses a model ``out`` already has, and heads whose encoder is not ``out``'s
     own Stop Model (they would read other features than they were trained on)."""
@@ -67,11 +74,12 @@ def add(run: Path, out: Path, lengths: list[int], fp16: bool) -> list[str]:
     for name in names:
         tmp = out / f"{name}.partial"
         shutil.rmtree(tmp, ignore_errors=True)
-        _copy_model(run / name / "pretrained_model", tmp / "pretrained_model", fp16)
+        _copy_model(run / name / "pretrained_model", tmp / "pretrained_model", fp16, int8)
         tmp.rename(out / name)
     meta = json.loads(meta_path.read_text())
     meta["models"] = list(meta.get("models", [])) + names
-    meta.setdefault("added", []).append({"source_run": str(run), "models": names, "fp16": fp16})
+    meta.setdefault("added", []).append({"source_run": str(run), "models": names,
+                                         "dtype": "int8" if int8 else "fp16" if fp16 else "fp32"})
     tmp_meta = meta_path.with_suffix(".json.tmp")
     tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
     tmp_meta.replace(meta_path)
@@ -118,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--not-console-default", metavar="REASON", default=None,
                     help="ship it selectable, but keep the console's default policy (the expert), "
                          "saying why (e.g. its closed-loop Final-ICA)")
+    ap.add_argument("--int8", action="store_true",
+                    help="with --add: store the large weight matrices as int8 (one scale per row), the rest fp16")
     ap.add_argument("--add", action="store_true",
                     help="add the gates and correctors of --lengths to the existing shipped folder --out")
     a = ap.parse_args(argv)
@@ -125,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         lengths = [int(t) for t in a.lengths.split(",") if t]
     except ValueError:
         raise SystemExit(f"ship_model: --lengths must be integers separated by commas, got {a.lengths!r}") from None
+    if a.int8 and not a.add:
+        raise SystemExit("ship_model: --int8 is for --add (the heads added to a shipped folder)")
     if a.add:
-        print(f"{a.out}: added {', '.join(add(a.run, a.out, lengths, a.fp16))}")
+        print(f"{a.out}: added {', '.join(add(a.run, a.out, lengths, a.fp16, a.int8))}")
         return 0
     size = ship(a.run, a.out, lengths, a.fp16, e2e=not a.no_e2e, held_back=a.not_console_default)
     print(f"{a.out}: {size / 1e6:.1f} MB")

@@ -4,10 +4,11 @@ import json
 
 import pytest
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 from ultrahit.models import (CausalTransformerPolicy, CheckpointError, E2EConfig, E2EModel, EncoderConfig,
                              PolicyConfig, StopConfig, StopModel, load_pretrained, save_pretrained)
+from ultrahit.models.io import INT8_SCALE, dequantize, quantize_int8
 
 torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
 ENC = EncoderConfig("resnet_small", 32)
@@ -30,6 +31,28 @@ def test_round_trip_gives_identical_logits_and_shared_encoder_is_not_duplicated(
     assert torch.equal(back(x, h), pol(x, h))
     s2 = load_pretrained(tmp_path / "stop" / "pretrained_model", expected_type="stop_model")
     assert torch.equal(s2(x[:, 0], st), stop(x[:, 0], st))
+
+
+def test_int8_stored_weights_load_as_the_same_fp32_module_within_rounding(tmp_path):
+    torch.manual_seed(0)
+    pol = CausalTransformerPolicy(PolicyConfig(encoder=ENC, d_image=64, d_action_embed=32, d_action=64, n_layers=2,
+                                               n_heads=4)).eval()
+    d = save_pretrained(pol, tmp_path / "gate" / "pretrained_model")
+    state = load_file(str(d / "model.safetensors"))
+    q = quantize_int8(state)
+    big = [k for k, v in state.items() if v.dim() >= 2 and v.numel() >= 4096]
+    assert big and all(q[k].dtype == torch.int8 and k + INT8_SCALE in q for k in big)
+    assert all(torch.equal(q[k], v) for k, v in state.items() if k not in big)  # biases, norms untouched
+    save_file(q, str(d / "model.safetensors"))
+    back = load_pretrained(d)
+    assert all(p.dtype == torch.float32 for p in back.parameters())
+    for k in big:  # per-row symmetric int8: error at most half a step of the row's scale
+        w, wq = state[k], back.state_dict()[k]
+        step = w.abs().reshape(w.shape[0], -1).amax(1) / 127
+        assert ((w - wq).abs().reshape(w.shape[0], -1).amax(1) <= step / 2 + 1e-7).all()
+    x, h = torch.rand(3, 5, 1, 32, 32), torch.randint(0, 13, (3, 4))
+    assert torch.allclose(back(x, h), pol(x, h), atol=0.05)
+    assert dequantize(state).keys() == state.keys()  # a plain state comes back as it was
 
 
 def test_wrong_type_or_config_is_a_clear_error(tmp_path):

@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 from safetensors.torch import load_file, save_file
 
 from ultrahit.policies.learned import UltraHiTPolicy, UltraHiTSinglePolicy
@@ -27,15 +28,25 @@ def test_ship_then_add_the_single_frame_heads(sim_run, tmp_path):
     with pytest.raises(RunFolderError, match="lacks the model gate_s1_T1.*--lengths 1"):
         UltraHiTSinglePolicy(run=out, device="cpu")
     before = _digest(out)
-    assert ship_model.main([str(sim_run), "--out", str(out), "--lengths", "1", "--fp16", "--add"]) == 0
+    assert ship_model.main([str(sim_run), "--out", str(out), "--lengths", "1", "--add", "--int8"]) == 0
     after = _digest(out)
     assert all(after[k] == v for k, v in before.items())  # nothing already shipped changes
     assert {k.split("/")[0] for k in set(after) - set(before)} == {"gate_s1_T1", "gate_s2_T1", "corrector_s1_T1",
                                                                    "corrector_s2_T1"}
     meta = json.loads((out / "SHIPPED.json").read_text())
-    assert "gate_s1_T1" in meta["models"] and meta["added"][0]["source_run"] == str(sim_run)
-    assert load_file(str(out / "gate_s1_T1" / "pretrained_model" / "model.safetensors"))
-    UltraHiTSinglePolicy(run=out, device="cpu")  # the registered T = 1 policy now loads the shipped folder
+    assert "gate_s1_T1" in meta["models"] and meta["added"][0] == {"source_run": str(sim_run), "dtype": "int8",
+                                                                   "models": meta["models"][-4:]}
+    stored = load_file(str(out / "gate_s1_T1" / "pretrained_model" / "model.safetensors"))
+    assert any(v.dtype == torch.int8 for v in stored.values())
+    single = UltraHiTSinglePolicy(run=out, device="cpu")  # the registered T = 1 policy now loads the shipped folder
+    ref = UltraHiTSinglePolicy(run=sim_run, device="cpu")
+    for name in ("gate", "corrector"):
+        a, b = single.models.gates[1] if name == "gate" else single.models.correctors[1], \
+            ref.models.gates[1] if name == "gate" else ref.models.correctors[1]
+        for (k, wa), wb in zip(a.state_dict().items(), b.state_dict().values()):
+            assert torch.allclose(wa, wb, atol=wb.abs().max().item() / 127 + 1e-3), k
+    with pytest.raises(SystemExit, match="--int8 is for --add"):
+        ship_model.main([str(sim_run), "--out", str(tmp_path / "x"), "--int8"])
     with pytest.raises(SystemExit, match="already exists"):
         ship_model.main([str(sim_run), "--out", str(out), "--lengths", "1", "--add"])
 

@@ -5,6 +5,9 @@ model.safetensors, train_config.json}``.
 (never pickles). A gate or corrector that uses the run's shared encoder frozen stores only its
 own weights and names the encoder's model folder in ``encoder_ref``; loading resolves it.
 Every write is atomic (temp file + rename), so a kill never leaves an unreadable file.
+A shipped copy may store large weight matrices as int8 with one fp32 scale per output row
+(``<name>`` + ``<name>.int8_scale``, written by ``scripts/ship_model.py --int8``); loading
+dequantizes them, so the model in memory is the same fp32 module either way.
 """
 from __future__ import annotations
 
@@ -28,6 +31,34 @@ MODEL_TYPES: dict[str, tuple[type, type]] = {
     E2EModel.model_type: (E2EConfig, E2EModel),
 }
 CONFIG_NAME, WEIGHTS_NAME, TRAIN_CONFIG_NAME = "config.json", "model.safetensors", "train_config.json"
+
+
+INT8_SCALE = ".int8_scale"  # key suffix of the per-row scale of an int8-stored weight
+
+
+def quantize_int8(state: dict[str, torch.Tensor], min_numel: int = 4096) -> dict[str, torch.Tensor]:
+    """Symmetric per-output-row int8 of the float matrices with at least ``min_numel`` entries
+    (the linear and embedding weights); the rest (biases, norms, small convolutions) stay as they are."""
+    out: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        if v.is_floating_point() and v.dim() >= 2 and v.numel() >= min_numel:
+            rows = v.float().reshape(v.shape[0], -1)
+            scale = (rows.abs().amax(1, keepdim=True) / 127.0).clamp_min(1e-12)
+            out[k] = torch.round(rows / scale).clamp(-127, 127).to(torch.int8).reshape(v.shape)
+            out[k + INT8_SCALE] = scale.reshape((v.shape[0],) + (1,) * (v.dim() - 1))
+        else:
+            out[k] = v
+    return out
+
+
+def dequantize(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Undo :func:`quantize_int8` (a state without int8 weights comes back unchanged)."""
+    out = {k: v for k, v in state.items() if not k.endswith(INT8_SCALE)}
+    for k in out:
+        scale = state.get(k + INT8_SCALE)
+        if scale is not None:
+            out[k] = out[k].float() * scale.float()
+    return out
 
 
 class CheckpointError(ValueError):
@@ -92,7 +123,7 @@ def load_pretrained(folder: Path, expected_type: str | None = None, expected_con
         raise CheckpointError(f"{folder} was trained with another configuration (differs in: {', '.join(diff)})")
     model = MODEL_TYPES[kind][1](cfg)
     try:
-        state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
+        state = dequantize(load_file(str(folder / WEIGHTS_NAME), device=str(map_location)))
     except Exception as e:  # safetensors raises its own error types
         raise CheckpointError(f"{folder / WEIGHTS_NAME} is missing or unreadable: {e}") from None
     ref = getattr(cfg, "encoder_ref", None)
