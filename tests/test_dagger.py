@@ -2,6 +2,7 @@
 control keeps the learned policy's history and stage on what was executed, rollout frames carry
 the expert's labels beside the executed action, and a tiny run goes end to end and resumes."""
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -167,6 +168,31 @@ def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     legacy = run_dagger(run, out, replace(get_dagger_preset("tiny"), loop_escape_steps=None), progress=False,
                         log=lambda m: None)
     assert legacy["rounds"]["1"]["closed_loop"] == r1["closed_loop"]
+
+
+def test_dagger_on_stage_2_only_keeps_stage_1_the_stop_model_and_the_runs_runtime(run, tmp_path):
+    base = tmp_path / "base"
+    shutil.copytree(run, base)
+    rj = json.loads((base / "run.json").read_text())
+    (base / "run.json").write_text(json.dumps({**rj, "runtime": {"stop_consecutive_s2": 3}}))
+    out = tmp_path / "dagger"
+    assert main(["dagger", "--run", str(base), "--preset", "tiny", "--out", str(out), "--stages", "2",
+                 "--no-stop-refit"]) == 0
+    rd = out / "round-01"
+
+    def same(name: str) -> bool:
+        f = "pretrained_model/model.safetensors"
+        return (rd / name / f).read_bytes() == (base / name / f).read_bytes()
+
+    assert same("stop") and same("gate_s1_T5") and same("corrector_s1_T5")
+    assert not same("gate_s2_T5") and not same("corrector_s2_T5")
+    assert json.loads((rd / "run.json").read_text())["runtime"] == {"stop_consecutive_s2": 3}
+    card = (rd / "README.md").read_text()
+    assert "kept as it was (no refit)" in card and "gate_s1_T5" in card and "carried over unchanged" in card
+    assert make_policy("ultrahit", run=rd).stop_consecutive_s2 == 3
+    with pytest.raises(ValueError, match="stages"):
+        DaggerConfig(stages=(3,))
+    assert main(["dagger", "--run", str(base), "--preset", "tiny", "--out", str(tmp_path / "x"), "--stages", "a"]) == 2
 
 
 def test_bad_dagger_input_is_a_clear_error(tmp_path, capsys):

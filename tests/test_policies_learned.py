@@ -64,6 +64,14 @@ def test_learned_policy_completes_a_scan_on_the_standard_subject_without_info(na
     assert res.failure is None or isinstance(res.failure, str)
 
 
+@pytest.mark.skipif(not (default_run_dir() / "run.json").is_file(), reason="no shipped model in models/")
+@pytest.mark.parametrize("name", LEARNED)
+def test_every_learned_policy_loads_the_shipped_model_and_completes_a_scan(name, short_env):
+    policy = make_policy(name)  # run=None: the shipped models/ultrahit-cpu/
+    res = run_scan(short_env, policy, Subject.standard(), "good", None, seed=0)
+    assert res.policy == name and res.steps >= 1
+
+
 @pytest.mark.parametrize("cls", [UltraHiTPolicy, UltraHiTSinglePolicy, E2ESinglePolicy])
 def test_learned_policies_never_read_info_and_need_only_the_image(cls, run):
     policy = cls(run=run)

@@ -95,6 +95,11 @@ def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stop-threshold-s2", type=float, default=None, metavar="P",
                    help="the policy's stage-2 Stop Model threshold in rollouts and the val check (default: the "
                         "policy's, 0.3; 0: stage 1's 0.5, as runs made before it existed)")
+    p.add_argument("--stages", default=None, metavar="S[,S]",
+                   help="stages whose gate and corrector are fine-tuned each round, e.g. 2 (default: 1,2); "
+                        "the others are carried over unchanged")
+    p.add_argument("--no-stop-refit", action="store_true",
+                   help="keep the Stop Model as it is (default: refit its final layer on the aggregate each round)")
 
 
 def run_dagger_cli(args: argparse.Namespace) -> int:
@@ -109,6 +114,14 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
         if not 0.0 <= args.stop_threshold_s2 <= 1.0:
             raise ValueError(f"--stop-threshold-s2 must be 0 (stage 1's) or a probability in (0, 1], got {args.stop_threshold_s2}")
         cfg = replace(cfg, stop_threshold_s2=args.stop_threshold_s2 or None)
+    if args.stages is not None:
+        try:
+            stages = tuple(int(x) for x in args.stages.split(","))
+        except ValueError:
+            raise ValueError(f"--stages must be 1, 2 or 1,2; got {args.stages!r}") from None
+        cfg = replace(cfg, stages=stages)
+    if args.no_stop_refit:
+        cfg = replace(cfg, refit_stop=False)
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -91,6 +91,12 @@ class DaggerConfig:
             the rollouts visit the states the deployed policy visits.
         stop_threshold_s2: the runtime policy's stage-2 Stop Model threshold in rollouts and
             the val check (``None``: stage 1's, 0.5), for the same reason.
+        stages: the stages whose gate and corrector each round fine-tunes; the others are
+            carried over unchanged (e.g. ``(2,)`` when stage 1 already works and stage 2's
+            alignment is what fails).
+        refit_stop: refit the Stop Model's final layer on the aggregate each round (kept only
+            when its val F1 does not drop); ``False`` keeps the Stop Model as it is, so that a
+            round changes only the heads it trains.
     """
 
     name: str = "cpu"
@@ -110,8 +116,14 @@ class DaggerConfig:
     history_dropout: float = 0.0
     loop_escape_steps: int | None = LOOP_ESCAPE_STEPS
     stop_threshold_s2: float | None = STOP_THRESHOLD_S2
+    stages: tuple[int, ...] = (1, 2)
+    refit_stop: bool = True
 
     def __post_init__(self) -> None:
+        stages = tuple(self.stages)
+        if not stages or len(set(stages)) != len(stages) or not set(stages) <= {1, 2}:
+            raise ValueError(f"DaggerConfig.stages must be a non-empty subset of (1, 2), got {self.stages!r}")
+        object.__setattr__(self, "stages", tuple(sorted(stages)))
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
                   "workers", "threads"):
             v = getattr(self, k)
@@ -295,20 +307,27 @@ def refit_stop(table: FrameTable, round_dir: Path, device: torch.device, method:
 def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Path, preset: TrainPreset,
                 seq_len: int, cfg: DaggerConfig, device: torch.device, log: Callable[[str], None]) -> dict[str, Any]:
     """The round's run folder: Stop Model head refit, gates and correctors fine-tuned."""
-    heads = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in (1, 2)]
+    heads = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in cfg.stages]
+    kept = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in (1, 2) if s not in cfg.stages]
     # The E2E baseline is not part of the hierarchy DAgger trains; it travels along unchanged
     # so that a round folder is a complete run (the shipped model carries it).
-    _copy_models(prev_dir, round_dir, ["stop"] + (["e2e"] if (prev_dir / "e2e" / "pretrained_model").is_dir() else []))
+    _copy_models(prev_dir, round_dir, ["stop"] + (["e2e"] if (prev_dir / "e2e" / "pretrained_model").is_dir() else [])
+                 + kept)
     base_json = json.loads((base_run / "run.json").read_text())
     method = (base_json.get("models", {}).get("stop", {}).get("imbalance", {}) or {}).get("chosen", "dense")
-    stop_res, feats = refit_stop(table, round_dir, device, "dense" if method == "trained_head" else method, log)
+    if cfg.refit_stop:
+        stop_res, feats = refit_stop(table, round_dir, device, "dense" if method == "trained_head" else method, log)
+    else:
+        stop_model = load_pretrained(round_dir / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+        stop_res, feats = {"kept": "not refit (refit_stop off)"}, encode_all(stop_model.encoder.to(device).float(), table, device)
+        log("[stop] kept as it is (refit_stop off)")
     tuned = replace(preset, policy_epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr)
     train_cfg = {"preset": preset.name, "dataset": str(table.root), "dataset_fingerprint": table.fingerprint,
                  "source_size": list(table.source_size), "img_size": preset.img_size, "dagger_round": round_dir.name}
     # Outside the force band the runtime's force guard acts, not the heads: those frames'
     # up/down labels follow a force the image does not show, so they are no targets.
     keep = table.in_force_band(cfg.force_band_n)
-    out: dict[str, Any] = {"stop": stop_res, "targets_kept": float(keep.mean())}
+    out: dict[str, Any] = {"stop": stop_res, "targets_kept": float(keep.mean()), **{n: "carried over" for n in kept}}
     for name in heads:
         task, s, _ = name.split("_")
         resume = (round_dir / name / "training_state" / "latest.json").exists()
@@ -323,7 +342,8 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
 def _round_run_json(base_run: Path, round_dir: Path, table: FrameTable, models: dict[str, Any], extra: dict) -> None:
     base = json.loads((base_run / "run.json").read_text())
     atomic_write_json(round_dir / "run.json", {
-        **{k: base[k] for k in ("preset", "source_size") if k in base}, "dataset": str(table.root),
+        # the run's runtime recommendation (e.g. stop-refit's stop rule) travels with its heads
+        **{k: base[k] for k in ("preset", "source_size", "runtime") if k in base}, "dataset": str(table.root),
         "dataset_fingerprint": table.fingerprint, "base_run": str(base_run), "models": models, **extra})
 
 

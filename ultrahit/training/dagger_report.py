@@ -48,6 +48,14 @@ def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
     models = "\n".join(f"| {n} | " + " | ".join(f"{m.get(x, float('nan')):.3f}" for x in ("accuracy", "f1")) + " |"
                        for n, m in r["models"].items() if isinstance(m, dict) and n != "stop")
     st = r["models"]["stop"]
+    if "before" in st:
+        stop_line = (f"Stop Model\n  final layer refit ({st['method']}: val F1 {st['before']['f1']:.3f} -> {st['after']['f1']:.3f},\n"
+                     f"  {'kept' if st['kept'] else 'previous layer kept'})")
+    else:
+        stop_line = "Stop Model\n  kept as it was (no refit)"
+    tuned = [n for n, m in r["models"].items() if isinstance(m, dict) and n != "stop"]
+    carried = [n for n, m in r["models"].items() if m == "carried over"]
+    heads = f"{', '.join(tuned)} fine-tuned" + (f" ({', '.join(carried)} carried over unchanged)" if carried else "")
     text = f"""# DAgger round {k}
 
 Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'unknown')}`), preset
@@ -59,9 +67,8 @@ Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'u
   expert in its deterministic labelling mode; policy/expert agreement {ro['agreement']}.
 - **Aggregate:** {r['aggregate']['frames']} frames ({r['aggregate']['rollout_episodes']} rollout episodes
   + the expert demonstrations), dataset `{Path(state['base_data']).name}` copied into the DAgger run's `data/`.
-- **Training:** frozen shared encoder of the base run (features cached once per frame); Stop Model
-  final layer refit ({st['method']}: val F1 {st['before']['f1']:.3f} -> {st['after']['f1']:.3f},
-  {'kept' if st['kept'] else 'previous layer kept'}); gates and correctors fine-tuned from round {k - 1}
+- **Training:** frozen shared encoder of the base run (features cached once per frame); {stop_line};
+  {heads} from round {k - 1}
   for {cfg['epochs']} epochs (batch {cfg['batch_size']}, lr {cfg['lr']}, cosine), selected on val F1.
 - **Wall time:** rollouts {r['wall_s']['rollouts']:.0f} s, training {r['wall_s']['train']:.0f} s,
   closed-loop evaluation {r['wall_s']['eval']:.0f} s; peak RSS {r['peak_rss_mb']:.0f} MiB.
