@@ -408,10 +408,10 @@ class UltraHiTPolicy(_LearnedBase):
             return None
         return rv.next_motion(pose) or STOP
 
-    def _settle_step(self, p_stop: float, stop: bool) -> str | None:
+    def _settle_step(self, p_stop: float) -> str | None:
         """Stage 2 with settle on: the search's next motion, ``"stop"`` when done, else ``None``."""
-        st = self._settle
-        if st is None or self.stage != 2 or not (st.active or stop):
+        st = self._settle  # called when the stop rule fired or a search is under way
+        if st is None or self.stage != 2:
             return None
         if not st.active:
             st.begin(p_stop)
@@ -433,7 +433,7 @@ class UltraHiTPolicy(_LearnedBase):
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None if p_gate is None else round(p_gate, 4),
                   "corrector_top": top}
         if stop or settling:
-            move = self._settle_step(p_stop, stop)
+            move = self._settle_step(p_stop)
             if move == STOP:
                 return self._decision(STOP, None, f"settle: best neighbouring view (P {self._settle.ref_prob:.2f}, "
                                       f"{len(self._settle.kept)} kept)", t0, settle=True, **extras)

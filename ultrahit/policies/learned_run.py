@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,9 +170,8 @@ def _load(root: Path, name: str, model_type: str) -> nn.Module:
     """One sub-model of the run, with errors that name the run and what to do."""
     folder = root / name / PRETRAINED
     if not (folder / "config.json").is_file():
-        family, _, tail = name.partition("_")
-        seq = tail.rpartition("_T")[2] if "_T" in tail else ""
-        lengths = f" --lengths {seq}" if seq.isdigit() else ""
+        family, seq = name.split("_")[0], re.search(r"_T(\d+)$", name)
+        lengths = f" --lengths {seq.group(1)}" if seq else ""
         raise RunFolderError(f"run folder {root} lacks the model {name}/{PRETRAINED} (it has: {_present(root)}); "
                              f"train it with `ultrahit train --data DATASET --out {root} --model {family}{lengths}` "
                              f"(same --preset as the run)")

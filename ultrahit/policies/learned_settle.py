@@ -11,8 +11,9 @@ without a gain, or after ``max_steps`` motions (an unfinished trial is undone fi
 Why: over 420 stage-2 traces of the shipped model on train subjects, about one stop in three
 that fails the success test stops on a view scoring 0.4-0.6 (the test needs 0.6), and the
 Stop Model's probability orders two successive views the way their true scores do in 73 % of
-steps. Whether the search gains more near misses than it loses good views is measured closed
-loop (``scripts/val_closed_loop.py --option settle_max_steps=N``) before it is switched on.
+steps. Closed loop it loses more good views than it gains near misses, so it is off by default:
+on 96 val scans of the shipped model (``scripts/val_closed_loop.py --subjects 24 --option
+settle_max_steps=20``) 47 Final-ICA against 54 without it.
 Only what a real robot has is used: the image (through the Stop Model) and the policy's own
 motions. Depth stays with the contact-force guard, which may act between the trials.
 """

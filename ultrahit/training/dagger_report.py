@@ -45,15 +45,15 @@ def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
     r = state["rounds"][str(k)]
     cfg = state["config"]
     ro = r["rollouts"]
+    tuned = {n: m for n, m in r["models"].items() if isinstance(m, dict) and n != "stop"}
     models = "\n".join(f"| {n} | " + " | ".join(f"{m.get(x, float('nan')):.3f}" for x in ("accuracy", "f1")) + " |"
-                       for n, m in r["models"].items() if isinstance(m, dict) and n != "stop")
+                       for n, m in tuned.items())
     st = r["models"]["stop"]
     if "before" in st:
         stop_line = (f"Stop Model\n  final layer refit ({st['method']}: val F1 {st['before']['f1']:.3f} -> {st['after']['f1']:.3f},\n"
                      f"  {'kept' if st['kept'] else 'previous layer kept'})")
     else:
         stop_line = "Stop Model\n  kept as it was (no refit)"
-    tuned = [n for n, m in r["models"].items() if isinstance(m, dict) and n != "stop"]
     carried = [n for n, m in r["models"].items() if m == "carried over"]
     heads = f"{', '.join(tuned)} fine-tuned" + (f" ({', '.join(carried)} carried over unchanged)" if carried else "")
     text = f"""# DAgger round {k}
