@@ -109,6 +109,11 @@ def test_no_encoder_says_so_instead_of_a_number(report) -> None:
     md = write_report(cfg2, plain, out.parent / "plain", settings)["markdown"]
     rows = [ln for ln in md.splitlines() if "| ours |" in ln]
     assert len(rows) == 2 and all(NO_ENCODER in ln for ln in rows)
+    # `--encoder none` beside a learned method's run folder: no encoder, as its help says
+    shipped = str(Path(__file__).resolve().parents[1] / "models" / "ultrahit-cpu")
+    learned = tuple(parse_methods([f"ultrahit={shipped}"]))
+    assert Table1Config(methods=learned, subjects=cfg.subjects, encoder_run="none").encoder_run is None
+    assert Table1Config(methods=learned, subjects=cfg.subjects).encoder_run == shipped
 
 
 def test_resume_after_a_partial_run_and_refuse_changed_settings(tmp_path, monkeypatch) -> None:

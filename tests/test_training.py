@@ -131,3 +131,32 @@ def test_frame_table_resizes_while_decoding_to_the_same_frames(data, threads):
         assert np.array_equal(arr, raw[start:start + len(arr)])
         n += len(arr)
     assert starts == sorted(starts) and n == len(raw)
+
+
+def test_e2e_stop_weight_raises_the_stop_class_and_is_part_of_the_run(data, tmp_path, capsys):
+    """The E2E baseline's stop class is ~2 % of frames: its CE weight (--e2e-stop-weight) must
+    reach the loss, be recorded with the run, and a run saved before the field existed resumes
+    as trained with plain CE (weight 1)."""
+    from ultrahit.models import E2E_STOP_CLASS, E2EConfig, E2EModel
+    from ultrahit.models.encoders import EncoderConfig
+    torch.manual_seed(0)
+    m = E2EModel(E2EConfig(EncoderConfig("resnet_small", 32)))
+    logits, d = torch.randn(6, 13), torch.zeros(6, 6)
+    y = torch.tensor([E2E_STOP_CLASS, 0, 1, 2, 3, 4])
+    plain, weighted = m.loss(logits, d, y, d), m.loss(logits, d, y, d, stop_weight=10.0)
+    per = torch.nn.functional.cross_entropy(logits, y, reduction="none")
+    assert torch.isclose(weighted, (10 * per[0] + per[1:].sum()) / 15)  # a weighted mean, not a sum
+    assert torch.isclose(plain, per.mean())
+    out = tmp_path / "r"
+    common = ["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--model", "e2e"]
+    assert main(common + ["--e2e-stop-weight", "6"]) == 0
+    assert json.loads((out / "run.json").read_text())["preset"]["e2e_stop_weight"] == 6.0
+    assert json.loads((out / "e2e" / "pretrained_model" / "train_config.json").read_text())["stop_weight"] == 6.0
+    assert main(common + ["--resume"]) == 2
+    assert "e2e_stop_weight (saved 6.0, now 1.0)" in capsys.readouterr().err
+    run = json.loads((out / "run.json").read_text())
+    del run["preset"]["e2e_stop_weight"]  # a run made before the field existed
+    (out / "run.json").write_text(json.dumps(run))
+    assert main(common + ["--resume"]) == 0  # a saved run without the field counts as weight 1
+    assert main(common + ["--e2e-stop-weight", "0"]) == 2
+    assert "e2e_stop_weight must be positive" in capsys.readouterr().err

@@ -127,7 +127,8 @@ class Table1Config:
         repeats: scans per subject x start x motion.
         seed: base seed of start poses, motions and the renderer's speckle.
         encoder_run: the run folder whose Stop Model encodes frames for the cosine similarity
-            (None: the first method's run folder, if any; none at all: the column is n/a).
+            (None: the first method's run folder, if any; ``"none"``, or no run folder at all:
+            the column is n/a).
         workers: worker processes (1: in this process).
         examples: write one example scan report PNG per method.
         start_method: multiprocessing start method of the workers (None: ``fork``, or
@@ -163,6 +164,8 @@ class Table1Config:
             raise ValueError(f"repeats and workers must be at least 1, got {self.repeats}, {self.workers}")
         if self.encoder_run is None:
             self.encoder_run = next((m.run for m in self.methods if m.run), None)
+        elif str(self.encoder_run).lower() in ("", "none"):  # asked for no encoder: the column is n/a
+            self.encoder_run = None
         if self.start_method is None:
             self.start_method = "spawn" if self.encoder_run or any(m.run for m in self.methods) else "fork"
 

@@ -73,10 +73,15 @@ class E2EModel(nn.Module):
         return self.forward_features(frames if frames.dim() == 2 else self.encode(frames), stage)
 
     def loss(self, logits: torch.Tensor, pred_distances: torch.Tensor, target: torch.Tensor,
-             distances: torch.Tensor) -> torch.Tensor:
+             distances: torch.Tensor, stop_weight: float = 1.0) -> torch.Tensor:
         """UltraBot's loss on this model's outputs: CE + ``distance_weight`` x MSE over the
-        finite (supervised) distances."""
-        loss = nn.functional.cross_entropy(logits, target)
+        finite (supervised) distances. ``stop_weight`` re-weights the stop class in the CE
+        (UltraBot's optional class re-weighting; 1: plain CE)."""
+        weight = None
+        if stop_weight != 1.0:
+            weight = torch.ones(logits.shape[-1], device=logits.device, dtype=logits.dtype)
+            weight[E2E_STOP_CLASS] = stop_weight
+        loss = nn.functional.cross_entropy(logits, target, weight=weight)
         mask = torch.isfinite(distances)
         if mask.any():
             loss = loss + self.config.distance_weight * nn.functional.mse_loss(pred_distances[mask], distances[mask])

@@ -36,6 +36,10 @@ class TrainPreset:
         stop_imbalance: how the Stop Model's final layer handles the scarce positives; ``auto``
             measures every method in :data:`STOP_IMBALANCE` on the frozen features and keeps
             the best on val.
+        e2e_stop_weight: cross-entropy weight of the E2E baseline's stop class (1: UltraBot's
+            plain CE). Stop is one frame per stage per episode (~2 % of frames), so with plain
+            CE its probability never wins the argmax in stage 1 and the closed-loop scan drives
+            past the bifurcation; the ``cpu`` preset's value was chosen on val (model card).
         augment: random shifts and gain on training frames of the CNNs.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on the shared, oversubscribed
@@ -68,11 +72,14 @@ class TrainPreset:
     weight_decay: float = 1e-3
     min_lr: float = 1e-6
     stop_imbalance: str = "smoothing"
+    e2e_stop_weight: float = 1.0
     augment: bool = False
     device: str = "auto"
     threads: int = 2
 
     def __post_init__(self) -> None:
+        if not self.e2e_stop_weight > 0:
+            raise ValueError(f"e2e_stop_weight must be positive, got {self.e2e_stop_weight!r}")
         if self.stop_imbalance not in STOP_IMBALANCE + ("auto",):
             raise ValueError(f"stop_imbalance must be one of {STOP_IMBALANCE + ('auto',)}, got {self.stop_imbalance!r}")
         lengths = tuple(sorted(set(self.lengths) | {1, self.seq_len}))
@@ -84,6 +91,11 @@ class TrainPreset:
     def recipe(self) -> dict[str, Any]:
         """The fields that change what is trained (not where: ``device`` and ``threads`` left out)."""
         return {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
+
+
+#: Preset fields added after runs were made, with the value that reproduces those runs: a saved
+#: run without the field was trained with it (so resuming it compares like with like).
+LEGACY_RECIPE: dict[str, Any] = {"e2e_stop_weight": 1.0}
 
 
 PRESETS: dict[str, TrainPreset] = {

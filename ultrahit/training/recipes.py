@@ -350,7 +350,8 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
             x = augment(x)
         logits, d = net(x.to(device), _t(table.stage[idx], device))
         y = _t(e2e_targets(table, idx), device)
-        loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device))
+        loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device),
+                          stop_weight=preset.e2e_stop_weight)
         return loss, int((logits.argmax(-1) == y).sum()), len(idx)
 
     def validate(m: nn.Module) -> dict[str, float]:
@@ -360,6 +361,7 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
 
     spec = FitSpec("e2e", out / "e2e", len(tr), preset.e2e_epochs, preset.batch_size, preset.cnn_lr,
                    preset.weight_decay, preset.min_lr, select="f1",
-                   train_config={**train_config, "model": "e2e", "distance_mean": dist_mean.tolist(),
+                   train_config={**train_config, "model": "e2e", "stop_weight": preset.e2e_stop_weight,
+                                 "distance_mean": dist_mean.tolist(),
                                  "distance_std": dist_std.tolist()})
     return fit(model, spec, step, validate, device, resume, on_step, log)

@@ -26,7 +26,7 @@ import torch
 from ..data.atomic import atomic_write_json
 from .data import FrameTable
 from .loop import dist_info, peak_rss_mb, pick_device
-from .presets import TrainPreset
+from .presets import LEGACY_RECIPE, TrainPreset
 from .recipes import encode_all, model_dirs, train_e2e, train_policy, train_stop, policy_config
 from .report import write_card, write_curves
 from .state import setting_changes
@@ -62,7 +62,7 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     run_json = out / "run.json"
     prev = json.loads(run_json.read_text()) if run_json.is_file() else None
     if prev:
-        saved = {k: v for k, v in prev["preset"].items() if k not in ("device", "threads")}
+        saved = {**LEGACY_RECIPE, **{k: v for k, v in prev["preset"].items() if k not in ("device", "threads")}}
         now = {**preset.recipe(), "lengths": list(preset.lengths)}
         diff = setting_changes(saved, now)
         if diff:
