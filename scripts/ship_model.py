@@ -13,6 +13,11 @@ folder instead (e.g. the ``T = 1`` heads that ``ultrahit-single`` needs, trained
 Stop Model's frozen encoder); the models already there are never touched or replaced. With
 ``--int8`` the added heads' large weight matrices are stored as int8 with one fp32 scale per
 row (a quarter of fp32; ``ultrahit.models.io`` dequantizes them on load).
+
+``--replace-e2e REASON`` swaps the shipped folder's E2E baseline for ``run``'s, once a better one
+is measured (the reason, with its figures, goes into ``SHIPPED.json``; the old weights stay in
+the git history). Nothing else in the folder changes; an E2E classifier on a frozen shared
+encoder must have been trained on the folder's own Stop Model.
 """
 from __future__ import annotations
 
@@ -86,6 +91,39 @@ def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False
     return names
 
 
+def replace_e2e(run: Path, out: Path, reason: str, fp16: bool = True) -> None:
+    """Put ``run``'s E2E baseline in place of ``out``'s, recording why in ``SHIPPED.json``."""
+    meta_path = out / "SHIPPED.json"
+    if not meta_path.is_file():
+        raise SystemExit(f"ship_model --replace-e2e: {out} is not a shipped model folder (no SHIPPED.json)")
+    if not reason.strip():
+        raise SystemExit("ship_model --replace-e2e: give the reason (the measured figures) it replaces the old one")
+    src = run / "e2e" / "pretrained_model"
+    if not (src / "config.json").is_file():
+        raise SystemExit(f"ship_model --replace-e2e: {src} is missing (train it with `ultrahit train --model e2e`)")
+    ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
+    if ref is not None and not _same_weights(src / ref / "model.safetensors",
+                                             out / "stop" / "pretrained_model" / "model.safetensors"):
+        raise SystemExit(f"ship_model --replace-e2e: {run}'s E2E classifier was not trained on {out}'s own Stop "
+                         f"Model encoder (its encoder_ref {ref!r}); train it on a copy of {out / 'stop'}")
+    tmp, old = out / "e2e.partial", out / "e2e.old"
+    shutil.rmtree(tmp, ignore_errors=True)
+    _copy_model(src, tmp / "pretrained_model", fp16)
+    if (out / "e2e").exists():
+        shutil.rmtree(old, ignore_errors=True)
+        (out / "e2e").rename(old)
+    tmp.rename(out / "e2e")
+    shutil.rmtree(old, ignore_errors=True)
+    meta = json.loads(meta_path.read_text())
+    if "e2e" not in meta.get("models", []):
+        meta["models"] = list(meta.get("models", [])) + ["e2e"]
+    meta.setdefault("replaced", []).append({"model": "e2e", "source_run": str(run), "reason": reason,
+                                            "dtype": "fp16" if fp16 else "fp32"})
+    tmp_meta = meta_path.with_suffix(".json.tmp")
+    tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
+    tmp_meta.replace(meta_path)
+
+
 def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
          held_back: str | None = None) -> int:
     """Write the shipped layout to ``out`` (must not exist); returns its size in bytes."""
@@ -130,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --add: store the large weight matrices as int8 (one scale per row), the rest fp16")
     ap.add_argument("--add", action="store_true",
                     help="add the gates and correctors of --lengths to the existing shipped folder --out")
+    ap.add_argument("--replace-e2e", metavar="REASON", default=None,
+                    help="put the run's E2E baseline in place of the shipped one (fp16), saying why")
     a = ap.parse_args(argv)
     try:
         lengths = [int(t) for t in a.lengths.split(",") if t]
@@ -137,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"ship_model: --lengths must be integers separated by commas, got {a.lengths!r}") from None
     if a.int8 and not a.add:
         raise SystemExit("ship_model: --int8 is for --add (the heads added to a shipped folder)")
+    if a.replace_e2e is not None:
+        replace_e2e(a.run, a.out, a.replace_e2e)
+        print(f"{a.out}: e2e replaced by {a.run}'s")
+        return 0
     if a.add:
         print(f"{a.out}: added {', '.join(add(a.run, a.out, lengths, a.fp16, a.int8))}")
         return 0

@@ -5,6 +5,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -64,3 +65,50 @@ def test_add_refuses_heads_trained_on_another_encoder(sim_run, tmp_path):
     assert not (out / "gate_s1_T1").exists()
     with pytest.raises(SystemExit, match="not a shipped model folder"):
         ship_model.add(sim_run, tmp_path, [1], fp16=True)
+
+
+def test_replace_e2e_with_a_classifier_on_the_shipped_encoder(sim_run, sim_data, tmp_path):
+    """A better E2E baseline (its classifier on the shipped Stop Model's frozen encoder) takes the
+    old one's place; nothing else changes, its weights hold no encoder copy, and e2e-single
+    loads it and decides on that encoder."""
+    from ultrahit.cli import main
+    from ultrahit.policies.learned import E2ESinglePolicy
+    out = tmp_path / "shipped"
+    ship_model.ship(sim_run, out, [5], fp16=True)
+    run = tmp_path / "e2e-run"
+    run.mkdir()
+    shutil.copytree(out / "stop", run / "stop")
+    with pytest.raises(SystemExit, match="give the reason"):
+        ship_model.replace_e2e(run, out, " ")
+    with pytest.raises(SystemExit, match="e2e/pretrained_model is missing"):
+        ship_model.replace_e2e(run, out, "better")
+    assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(run), "--model", "e2e",
+                 "--e2e-shared-encoder", "--e2e-stop-weight", "4"]) == 0
+    stored = load_file(str(run / "e2e" / "pretrained_model" / "model.safetensors"))
+    assert stored and not any(k.startswith("encoder.") for k in stored)  # the shared encoder is not duplicated
+    before = _digest(out)
+    assert ship_model.main([str(run), "--out", str(out), "--replace-e2e", "val 17 % vs 0 %"]) == 0
+    after = _digest(out)
+    assert {k for k in after if after[k] != before.get(k)} <= {k for k in after if k.startswith("e2e/")}
+    assert json.loads((out / "SHIPPED.json").read_text())["replaced"][0]["reason"] == "val 17 % vs 0 %"
+    policy = E2ESinglePolicy(run=out, device="cpu")
+    from ultrahit.models import StopModel, load_pretrained
+    shipped_stop = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+    for (k, a), b in zip(policy.models.e2e.encoder.state_dict().items(), shipped_stop.encoder.state_dict().values()):
+        assert torch.equal(a.float(), b.float()), k  # it reads the shipped Stop Model's features
+    policy.reset({"subject_id": "S", "seed": 0})
+    d = policy.act({"image": np.zeros((256, 256), np.uint8)}, None)
+    assert 0.0 <= d.extras["stop_prob"] <= 1.0
+    other = tmp_path / "other"
+    shutil.copytree(run, other)
+    w = other / "stop" / "pretrained_model" / "model.safetensors"
+    save_file({k: (v + 1.0 if v.is_floating_point() else v) for k, v in load_file(str(w)).items()}, str(w))
+    with pytest.raises(SystemExit, match="not trained on .* own Stop Model encoder"):
+        ship_model.replace_e2e(other, out, "x")
+
+
+def test_shared_encoder_e2e_needs_the_runs_stop_model(sim_data, tmp_path, capsys):
+    from ultrahit.cli import main
+    assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(tmp_path / "r"), "--model", "e2e",
+                 "--e2e-shared-encoder"]) == 2
+    assert "e2e_shared_encoder needs the run's Stop Model" in capsys.readouterr().err

@@ -31,6 +31,9 @@ class E2EConfig:
         num_distances: d1..d6.
         distance_weight: weight of the masked distance MSE (UltraBot 0.1).
         dropout: dropout on the pooled feature.
+        encoder_ref: ``None`` when the encoder's weights are part of this model; otherwise the
+            path, relative to this model's folder, of the model whose encoder it uses frozen
+            (the run's shared Stop Model encoder), whose weights are then not duplicated.
     """
 
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig("resnet18", 224))
@@ -39,6 +42,7 @@ class E2EConfig:
     num_distances: int = 6
     distance_weight: float = 0.1
     dropout: float = 0.1
+    encoder_ref: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.encoder, dict):

@@ -28,6 +28,9 @@ def build_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--e2e-stop-weight", type=float, default=None, metavar="W",
                    help="cross-entropy weight of the E2E baseline's stop class (default: the preset's; 1 is "
                         "UltraBot's plain CE); part of the run's preset")
+    p.add_argument("--e2e-shared-encoder", action=argparse.BooleanOptionalAction, default=None,
+                   help="train the E2E baseline's classifier on the run's frozen Stop Model encoder "
+                        "(default: the preset's); part of the run's preset")
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -55,6 +58,8 @@ def run_train(args: argparse.Namespace) -> int:
         preset = replace(preset, policy_epochs=args.policy_epochs)
     if args.e2e_stop_weight is not None:
         preset = replace(preset, e2e_stop_weight=args.e2e_stop_weight)  # __post_init__ checks it
+    if args.e2e_shared_encoder is not None:
+        preset = replace(preset, e2e_shared_encoder=args.e2e_shared_encoder)
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith(("ultrahit", "__main__.py")) \
         else None
     try:

@@ -40,6 +40,10 @@ class TrainPreset:
             plain CE). Stop is one frame per stage per episode (~2 % of frames), so with plain
             CE its probability never wins the argmax in stage 1 and the closed-loop scan drives
             past the bifurcation; the ``cpu`` preset's value was chosen on val (model card).
+        e2e_shared_encoder: the E2E baseline's classifier sits on the run's frozen Stop Model
+            encoder (as the gates and correctors do with ``frozen_shared_encoder``), so the
+            hierarchy and the flat 13-way head are compared on the same features; False: its
+            own ResNet from scratch (UltraBot).
         augment: random shifts and gain on training frames of the CNNs.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on the shared, oversubscribed
@@ -73,6 +77,7 @@ class TrainPreset:
     min_lr: float = 1e-6
     stop_imbalance: str = "smoothing"
     e2e_stop_weight: float = 1.0
+    e2e_shared_encoder: bool = False
     augment: bool = False
     device: str = "auto"
     threads: int = 2
@@ -95,7 +100,7 @@ class TrainPreset:
 
 #: Preset fields added after runs were made, with the value that reproduces those runs: a saved
 #: run without the field was trained with it (so resuming it compares like with like).
-LEGACY_RECIPE: dict[str, Any] = {"e2e_stop_weight": 1.0}
+LEGACY_RECIPE: dict[str, Any] = {"e2e_stop_weight": 1.0, "e2e_shared_encoder": False}
 
 
 PRESETS: dict[str, TrainPreset] = {
@@ -103,8 +108,8 @@ PRESETS: dict[str, TrainPreset] = {
     "cpu": TrainPreset(
         "cpu", img_size=48, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
         frozen_shared_encoder=True, aux_weight=1.0, d_image=128, d_action_embed=64, d_action=128,
-        policy_epochs=15, cnn_epochs=8, e2e_epochs=6, batch_size=64, lr=3e-4, cnn_lr=1e-3,
-        stop_imbalance="auto", augment=True, threads=1),
+        policy_epochs=15, cnn_epochs=8, e2e_epochs=30, batch_size=64, lr=3e-4, cnn_lr=1e-3,
+        stop_imbalance="auto", e2e_stop_weight=4.0, e2e_shared_encoder=True, augment=True, threads=1),
     "tiny": TrainPreset(
         "tiny", img_size=32, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
         frozen_shared_encoder=True, aux_weight=1.0, d_image=32, d_action_embed=16, d_action=32, n_layers=2,
@@ -120,12 +125,16 @@ CPU_DEVIATIONS = (
     "trained end to end) — a from-scratch DeiT-Tiny on this data volume learned nothing (brief §8)",
     "transformer width: image 128 + action 128 = 256-wide tokens, action embedding 64 (paper 256 + 256 = 512, "
     "embedding 128); 4 layers, 8 heads, MLP x4, causal, pre-LN as the paper",
-    "batch 64 and lr 3e-4 for the heads (15 epochs), 1e-3 for the CNNs (8 epochs Stop Model, 6 E2E), cosine to 1e-6 "
+    "batch 64 and lr 3e-4 for the heads (15 epochs), 1e-3 for the CNN and the E2E classifier (8 epochs Stop Model, "
+    "30 E2E), cosine to 1e-6 "
     "(paper: batch 256, lr 1e-4, 10 epochs): a few thousand frames give too few steps at batch 256",
     "random shift and gain augmentation on CNN training frames (not in the paper)",
     "models selected on val F1 (gate, stop) and macro F1 (corrector) (paper: val accuracy)",
-    "E2E baseline: the same small ResNet (UltraBot: ResNet-50), per-stage 13-way head, distances scaled "
-    "by their train std before the 0.1-weighted MSE",
+    "E2E baseline: its per-stage 13-way classifier (and the d1..d6 regression, distances scaled by their train std "
+    "before the 0.1-weighted MSE) on the run's frozen Stop Model encoder, the features the hierarchy uses (UltraBot: "
+    "its own ResNet-50), with the stop class weighted 4 in the cross-entropy (UltraBot's optional class "
+    "re-weighting): with plain CE on its own from-scratch ResNet, stop (~2 % of frames) never won the argmax in "
+    "stage 1 and 46 of 48 val scans ended in a complete deviation (0 % Final-ICA); shared encoder, weight 4: 17 %",
 )
 
 

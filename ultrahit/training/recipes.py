@@ -336,32 +336,49 @@ def e2e_targets(table: FrameTable, idx: np.ndarray) -> np.ndarray:
 def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
               train_config: dict[str, Any], log: Callable[[str], None] = print,
               on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """The UltraBot-style single-frame baseline, from scratch."""
+    """The UltraBot-style single-frame baseline: from scratch, or (``e2e_shared_encoder``) its
+    classifier on the run's frozen Stop Model encoder, on features cached once."""
     tr, va = table.indices("train"), table.indices("val")
     torch.manual_seed(0)
-    model = E2EModel(E2EConfig(EncoderConfig(preset.e2e_encoder, preset.img_size), dropout=preset.dropout))
+    shared = preset.e2e_shared_encoder
+    enc = EncoderConfig(preset.stop_encoder if shared else preset.e2e_encoder, preset.img_size)
+    model = E2EModel(E2EConfig(enc, dropout=preset.dropout, encoder_ref="../../stop/pretrained_model" if shared else None))
+    feats = None
+    if shared:
+        stop_dir = out / "stop" / "pretrained_model"
+        if not (stop_dir / "config.json").is_file():
+            raise ValueError(f"e2e_shared_encoder needs the run's Stop Model ({stop_dir} is missing): "
+                             f"train it first (--model stop) or use a preset without the shared encoder")
+        stop = load_pretrained(stop_dir, expected_type=StopModel.model_type)
+        model.encoder.load_state_dict(stop.encoder.state_dict())
+        model.encoder.requires_grad_(False)
+        feats = encode_all(stop.encoder.to(device).float(), table, device)
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
     dist_mean = np.nanmean(table.distances[tr], axis=0)
 
+    def inputs(idx: np.ndarray, train: bool) -> torch.Tensor:
+        if feats is not None:
+            return feats[_t(idx, device)]
+        x = table.tensor(idx)
+        return (augment(x) if train and preset.augment else x).to(device)
+
     def step(net: nn.Module, b: np.ndarray) -> tuple[torch.Tensor, int, int]:
         idx = tr[b]
-        x = table.tensor(idx)
-        if preset.augment:
-            x = augment(x)
-        logits, d = net(x.to(device), _t(table.stage[idx], device))
+        logits, d = net(inputs(idx, True), _t(table.stage[idx], device))
         y = _t(e2e_targets(table, idx), device)
         loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device),
                           stop_weight=preset.e2e_stop_weight)
         return loss, int((logits.argmax(-1) == y).sum()), len(idx)
 
     def validate(m: nn.Module) -> dict[str, float]:
-        logits = _logits_in_batches(lambda b: m(table.tensor(va[b], device), _t(table.stage[va[b]], device))[0], len(va))
+        logits = _logits_in_batches(lambda b: m(inputs(va[b], False), _t(table.stage[va[b]], device))[0], len(va))
         r = macro_metrics(e2e_targets(table, va), logits.argmax(-1), 13)
         return {k: r[k] for k in ("accuracy", "precision", "recall", "f1")}
 
     spec = FitSpec("e2e", out / "e2e", len(tr), preset.e2e_epochs, preset.batch_size, preset.cnn_lr,
                    preset.weight_decay, preset.min_lr, select="f1",
                    train_config={**train_config, "model": "e2e", "stop_weight": preset.e2e_stop_weight,
+                                 "encoder": "run's Stop Model, frozen" if shared else "own, from scratch",
                                  "distance_mean": dist_mean.tolist(),
                                  "distance_std": dist_std.tolist()})
     return fit(model, spec, step, validate, device, resume, on_step, log)
