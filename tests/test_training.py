@@ -160,3 +160,8 @@ def test_e2e_stop_weight_raises_the_stop_class_and_is_part_of_the_run(data, tmp_
     assert main(common + ["--resume"]) == 0  # a saved run without the field counts as weight 1
     assert main(common + ["--e2e-stop-weight", "0"]) == 2
     assert "e2e_stop_weight must be positive" in capsys.readouterr().err
+    # an E2E of an older cpu run (6 epochs, own encoder, plain CE) can still be continued
+    assert main(common + ["--resume", "--e2e-epochs", "2"]) == 2
+    assert "e2e_epochs (saved 1, now 2)" in capsys.readouterr().err
+    assert main(common + ["--e2e-epochs", "0"]) == 2
+    assert "--e2e-epochs must be a positive integer" in capsys.readouterr().err

@@ -25,6 +25,8 @@ def build_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy-epochs", type=int, default=None, metavar="N",
                    help="epochs of the gates and correctors (default: the preset's; e.g. fewer on a large "
                         "DAgger aggregate); part of the run's preset, so give it on every call for one run")
+    p.add_argument("--e2e-epochs", type=int, default=None, metavar="N",
+                   help="epochs of the E2E baseline (default: the preset's); part of the run's preset")
     p.add_argument("--e2e-stop-weight", type=float, default=None, metavar="W",
                    help="cross-entropy weight of the E2E baseline's stop class (default: the preset's; 1 is "
                         "UltraBot's plain CE); part of the run's preset")
@@ -56,6 +58,10 @@ def run_train(args: argparse.Namespace) -> int:
         if args.policy_epochs < 1:
             raise ValueError(f"--policy-epochs must be a positive integer, got {args.policy_epochs}")
         preset = replace(preset, policy_epochs=args.policy_epochs)
+    if args.e2e_epochs is not None:
+        if args.e2e_epochs < 1:
+            raise ValueError(f"--e2e-epochs must be a positive integer, got {args.e2e_epochs}")
+        preset = replace(preset, e2e_epochs=args.e2e_epochs)
     if args.e2e_stop_weight is not None:
         preset = replace(preset, e2e_stop_weight=args.e2e_stop_weight)  # __post_init__ checks it
     if args.e2e_shared_encoder is not None:

@@ -67,7 +67,8 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
         diff = setting_changes(saved, now)
         if diff:
             raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}): {', '.join(diff)}; "
-                             f"give the same options (--lengths, --epochs-scale, --policy-epochs) or use another --out")
+                             f"give the same options (--lengths, --epochs-scale, --policy-epochs, --e2e-epochs, --e2e-stop-weight, "
+                             f"--[no-]e2e-shared-encoder) or use another --out")
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None)
