@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from ultrahit.data.atomic import atomic_write_json
 from ultrahit.models.io import INT8_SCALE, quantize_int8
 
 KEEP_FILES = ("run.json", "README.md", "curves.png", "stop_refit.json", "stop_refit.png", "STOP_REFIT.md")
@@ -58,6 +59,13 @@ def _same_weights(a: Path, b: Path) -> bool:
                                                    sb[k].half() if sb[k].is_floating_point() else sb[k]) for k in sa)
 
 
+def _on_shipped_encoder(src: Path, out: Path) -> bool:
+    """Whether the model in ``src`` (a ``pretrained_model`` folder) reads ``out``'s own Stop Model encoder."""
+    ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
+    return ref is not None and _same_weights(src / ref / "model.safetensors",
+                                             out / "stop" / "pretrained_model" / "model.safetensors")
+
+
 def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False) -> list[str]:
     """Add ``run``'s gates and correctors of ``lengths`` to the shipped folder ``out``; returns
     their names. Refuses a model ``out`` already has, and heads whose encoder is not ``out``'s
@@ -72,8 +80,8 @@ def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False
             raise SystemExit(f"ship_model --add: {src} is missing (was T={lengths} trained?)")
         if (out / name).exists():
             raise SystemExit(f"ship_model --add: {out / name} already exists; the shipped models are never replaced")
-        ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
-        if ref is None or not _same_weights(src / ref / "model.safetensors", out / "stop" / "pretrained_model" / "model.safetensors"):
+        if not _on_shipped_encoder(src, out):
+            ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
             raise SystemExit(f"ship_model --add: {name} was not trained on {out}'s own Stop Model encoder "
                              f"(its encoder_ref {ref!r}); train it on a copy of {out / 'stop'}")
     for name in names:
@@ -85,9 +93,7 @@ def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False
     meta["models"] = list(meta.get("models", [])) + names
     meta.setdefault("added", []).append({"source_run": str(run), "models": names,
                                          "dtype": "int8" if int8 else "fp16" if fp16 else "fp32"})
-    tmp_meta = meta_path.with_suffix(".json.tmp")
-    tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
-    tmp_meta.replace(meta_path)
+    atomic_write_json(meta_path, meta)
     return names
 
 
@@ -102,8 +108,7 @@ def replace_e2e(run: Path, out: Path, reason: str, fp16: bool = True) -> None:
     if not (src / "config.json").is_file():
         raise SystemExit(f"ship_model --replace-e2e: {src} is missing (train it with `ultrahit train --model e2e`)")
     ref = json.loads((src / "config.json").read_text()).get("encoder_ref")
-    if ref is not None and not _same_weights(src / ref / "model.safetensors",
-                                             out / "stop" / "pretrained_model" / "model.safetensors"):
+    if ref is not None and not _on_shipped_encoder(src, out):
         raise SystemExit(f"ship_model --replace-e2e: {run}'s E2E classifier was not trained on {out}'s own Stop "
                          f"Model encoder (its encoder_ref {ref!r}); train it on a copy of {out / 'stop'}")
     tmp, old = out / "e2e.partial", out / "e2e.old"
@@ -119,9 +124,7 @@ def replace_e2e(run: Path, out: Path, reason: str, fp16: bool = True) -> None:
         meta["models"] = list(meta.get("models", [])) + ["e2e"]
     meta.setdefault("replaced", []).append({"model": "e2e", "source_run": str(run), "reason": reason,
                                             "dtype": "fp16" if fp16 else "fp32"})
-    tmp_meta = meta_path.with_suffix(".json.tmp")
-    tmp_meta.write_text(json.dumps(meta, indent=2) + "\n")
-    tmp_meta.replace(meta_path)
+    atomic_write_json(meta_path, meta)
 
 
 def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,

@@ -335,24 +335,22 @@ def e2e_targets(table: FrameTable, idx: np.ndarray) -> np.ndarray:
 
 def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
               train_config: dict[str, Any], log: Callable[[str], None] = print,
-              on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+              on_step: Callable[[int, int], None] | None = None, feats: torch.Tensor | None = None) -> dict[str, Any]:
     """The UltraBot-style single-frame baseline: from scratch, or (``e2e_shared_encoder``) its
-    classifier on the run's frozen Stop Model encoder, on features cached once."""
+    classifier on the run's frozen Stop Model encoder, on that encoder's cached ``feats``."""
     tr, va = table.indices("train"), table.indices("val")
     torch.manual_seed(0)
     shared = preset.e2e_shared_encoder
     enc = EncoderConfig(preset.stop_encoder if shared else preset.e2e_encoder, preset.img_size)
     model = E2EModel(E2EConfig(enc, dropout=preset.dropout, encoder_ref="../../stop/pretrained_model" if shared else None))
-    feats = None
     if shared:
-        stop_dir = out / "stop" / "pretrained_model"
-        if not (stop_dir / "config.json").is_file():
-            raise ValueError(f"e2e_shared_encoder needs the run's Stop Model ({stop_dir} is missing): "
-                             f"train it first (--model stop) or use a preset without the shared encoder")
-        stop = load_pretrained(stop_dir, expected_type=StopModel.model_type)
+        if feats is None:
+            raise ValueError("e2e_shared_encoder needs the cached features of the shared encoder")
+        stop = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
         model.encoder.load_state_dict(stop.encoder.state_dict())
         model.encoder.requires_grad_(False)
-        feats = encode_all(stop.encoder.to(device).float(), table, device)
+    else:
+        feats = None
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
     dist_mean = np.nanmean(table.distances[tr], axis=0)
 

@@ -24,10 +24,11 @@ from typing import Any, Callable
 import torch
 
 from ..data.atomic import atomic_write_json
+from ..models import EncoderConfig, load_pretrained
 from .data import FrameTable
 from .loop import dist_info, peak_rss_mb, pick_device
 from .presets import LEGACY_RECIPE, TrainPreset
-from .recipes import encode_all, model_dirs, train_e2e, train_policy, train_stop, policy_config
+from .recipes import encode_all, model_dirs, train_e2e, train_policy, train_stop
 from .report import write_card, write_curves
 from .state import setting_changes
 
@@ -98,31 +99,41 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
         if rank == 0:
             atomic_write_json(run_json, summary)
 
-    feats = None
+    feats: torch.Tensor | None = None
+
+    def shared_features(kind: str) -> torch.Tensor:
+        """The run's Stop Model encoder features of every frame, encoded once for every model on it."""
+        nonlocal feats
+        if feats is None:
+            stop_dir = out / "stop" / "pretrained_model"
+            if not (stop_dir / "config.json").is_file():
+                raise ValueError(f"e2e_shared_encoder needs the run's Stop Model ({stop_dir} is missing): train it "
+                                 f"first (--model stop) or use a preset without the shared encoder" if kind == "e2e" else
+                                 f"{out} has no trained Stop Model, whose encoder the {kind} uses: "
+                                 f"train it first (--model stop) or train all models")
+            enc = load_pretrained(stop_dir).encoder
+            want = EncoderConfig(preset.stop_encoder, preset.img_size)
+            if enc.config != want:
+                raise ValueError(f"the Stop Model in {out} has encoder {enc.config}, the preset needs {want}")
+            feats = encode_all(enc, table, device)
+        return feats
+
     for kind in todo:
         if kind == "stop":
             t = time.time()
             res = train_stop(table, preset, out, device, resume, base_cfg, log, on_step)
             record("stop", res, t, {"imbalance": res["imbalance"]})
         elif kind in ("gate", "corrector"):
-            if preset.frozen_shared_encoder and feats is None:
-                if not (out / "stop" / "pretrained_model" / "config.json").is_file():
-                    raise ValueError(f"{out} has no trained Stop Model, whose encoder the {kind} uses: "
-                                     f"train it first (--model stop) or train all models")
-                from ..models import load_pretrained
-                enc = load_pretrained(out / "stop" / "pretrained_model").encoder
-                want = policy_config(preset, kind, 1, 1).encoder
-                if enc.config != want:
-                    raise ValueError(f"the Stop Model in {out} has encoder {enc.config}, the preset needs {want}")
-                feats = encode_all(enc, table, device)
+            shared = shared_features(kind) if preset.frozen_shared_encoder else None
             for s in (1, 2):
                 for T in preset.lengths:
                     t = time.time()
-                    res = train_policy(table, preset, kind, s, T, out, device, resume, base_cfg, feats, log, on_step)
+                    res = train_policy(table, preset, kind, s, T, out, device, resume, base_cfg, shared, log, on_step)
                     record(f"{kind}_s{s}_T{T}", res, t)
         else:
             t = time.time()
-            res = train_e2e(table, preset, out, device, resume, base_cfg, log, on_step)
+            res = train_e2e(table, preset, out, device, resume, base_cfg, log, on_step,
+                            shared_features("e2e") if preset.e2e_shared_encoder else None)
             record("e2e", res, t)
     summary["wall_s_last_call"] = round(time.time() - t0, 1)
     summary["peak_rss_mb"] = round(peak_rss_mb(), 1)
