@@ -143,7 +143,9 @@ def test_one_click_scan_disabled_reasons_and_force_plot(tmp_path):
 
 
 def _viser_panel(srv):
-    return wait_until(lambda: next(iter(srv.viser.panels.values()), None), 60, what="a viser client panel")
+    """The newest connected tab's panel: a tab whose socket reconnects while it loads (software
+    WebGL on a loaded machine) gets a new client, and the old panel's messages go nowhere."""
+    return wait_until(lambda: next(reversed(list(srv.viser.panels.values())), None), 60, what="a viser client panel")
 
 
 def _settled(page, timeout: float = 90.0) -> None:
@@ -162,16 +164,25 @@ def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
     with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=5.0) as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
-        panel = _viser_panel(srv)
+        _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP'))",
                       timeout=60)
         _settled(page)
-        panel.token.value = TOKEN
-        panel._take()
-        assert panel.lease_id is not None
-        lease = srv.service.leases.current()
-        # The tab's own heartbeat renews it (software WebGL on a loaded machine: allow time to start).
-        wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 30, what="the tab's first heartbeat")
+        for attempt in range(3):
+            panel = _viser_panel(srv)  # (taken after the tab settled: see _viser_panel)
+            panel.token.value = TOKEN
+            panel._take()
+            assert panel.lease_id is not None
+            lease = srv.service.leases.current()
+            # The tab's own heartbeat renews it (software WebGL on a loaded machine: allow time to start).
+            try:
+                wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 30, what="the tab's first heartbeat")
+                break
+            except AssertionError:
+                # Only a tab that reconnected meanwhile (its lease went with the old client, by
+                # design) earns another try; a live tab that never heartbeats is the failure.
+                if panel.client.client_id in srv.viser.panels or attempt == 2:
+                    raise
         time.sleep(8.0)  # well past the lease timeout: the tab's heartbeat keeps it
         assert srv.service.leases.current() is not None and "viser" in srv.service.leases.holder()
         _shot(page, tmp_path, "viser.png")
@@ -189,10 +200,11 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
     with live_console(tmp_path, viser=True, viser_detail="light") as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
-        panel = _viser_panel(srv)
+        _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP') "
                       "&& b.dataset.uhStyled)", timeout=60)
         _settled(page)
+        panel = _viser_panel(srv)
         # One click in the viser tab too: Start scan's handler takes control and sets the mode.
         panel.token.value = TOKEN
         assert panel.go_btn.disabled is False and srv.service.state()["mode"] == "teleop"
