@@ -172,17 +172,18 @@ def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
             panel = _viser_panel(srv)  # (taken after the tab settled: see _viser_panel)
             panel.token.value = TOKEN
             panel._take()
-            assert panel.lease_id is not None
             lease = srv.service.leases.current()
-            # The tab's own heartbeat renews it (software WebGL on a loaded machine: allow time to start).
-            try:
-                wait_until(lambda: lease.last_seen > lease.acquired_at + 0.1, 30, what="the tab's first heartbeat")
+            assert lease is not None and lease.lease_id == panel.lease_id
+            # The tab's own heartbeat renews it. A tab still busy (software WebGL on a loaded
+            # machine) past the 5 s lease before its first heartbeat loses the lease, by design,
+            # as does a tab whose socket reconnected (its lease goes with the old client): it
+            # then takes control again; one that never keeps a lease in three tries fails.
+            got = wait_until(lambda lease=lease: "heartbeat" if lease.last_seen > lease.acquired_at + 0.1 else
+                             "lapsed" if srv.service.leases.current() is not lease else None, 30,
+                             what="the tab's first heartbeat or the lease's lapse")
+            if got == "heartbeat":
                 break
-            except AssertionError:
-                # Only a tab that reconnected meanwhile (its lease went with the old client, by
-                # design) earns another try; a live tab that never heartbeats is the failure.
-                if panel.client.client_id in srv.viser.panels or attempt == 2:
-                    raise
+            assert attempt < 2, "the viser tab lost its lease before its first heartbeat in 3 tries"
         time.sleep(8.0)  # well past the lease timeout: the tab's heartbeat keeps it
         assert srv.service.leases.current() is not None and "viser" in srv.service.leases.holder()
         _shot(page, tmp_path, "viser.png")
