@@ -80,6 +80,25 @@ def test_same_seed_same_scan(subject):
     assert np.allclose(ia["T_patient_probe"], ib["T_patient_probe"])
 
 
+def test_a_scan_does_not_depend_on_the_episodes_the_env_ran_before(subject):
+    """A worker process reuses its environment (Table I, generation, DAgger): a scan must give
+    the same frames as in a fresh one, or results depend on which worker ran what."""
+    def scan(env: ScanEnv) -> list[np.ndarray]:
+        obs, _ = env.reset(subject, "poor", motion="moderate", seed=7)
+        frames = [obs["image"]]
+        for act in ("right", "yaw+", "forward"):
+            frames.append(env.step(act)[0]["image"])
+        return frames
+
+    used = ScanEnv()
+    used.reset(subject, "good", seed=7)  # builds the renderer with the same seed
+    for act in ("forward", "left", "forward", "back", "yaw-"):
+        used.step(act)
+    fresh = scan(ScanEnv())
+    assert all(np.array_equal(a, b) for a, b in zip(scan(used), fresh))
+    assert all(np.array_equal(a, b) for a, b in zip(scan(used), fresh))  # and again
+
+
 def test_patient_motion_moves_the_neck_under_the_probe(env, subject):
     ev = MotionEvent(stage=1, after_steps=0, shift_mm=(0.0, 6.0, 0.0), rotate_deg=(0.0, 0.0, 0.0), duration_s=0.5)
     obs, info = env.reset(subject, "good", motion=MotionSchedule([ev]), seed=1)

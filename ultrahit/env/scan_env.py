@@ -123,6 +123,10 @@ class ScanEnv:
             self._targets = {1: standard_views(self.anatomy)["bifurcation_transverse"],
                              2: ica_target_view(self.anatomy, self.config.scoring)}
         self._subject = subject
+        # A kept renderer restarts its noise cycle, so an episode's images are a function of
+        # (subject, renderer seed, start, motion, seed) alone: a worker process that reuses its
+        # environment gives the same scan whatever it ran before (Table I, generation, DAgger).
+        self.renderer.restart()
         if isinstance(start, str):
             T_pp = start_pose(self.anatomy, start, rng)
             self.start_kind = start

@@ -339,6 +339,13 @@ class UltrasoundRenderer:
         return self._labels
 
     # ------------------------------------------------------------------ render
+    def restart(self) -> None:
+        """Start the noise cycle over, as for a new renderer with this seed.
+
+        An episode's frames then depend only on the seed and the poses rendered since, never on
+        how many frames earlier episodes on this instance drew (``ScanEnv.reset`` calls it)."""
+        self._frame_count = 0
+
     def render(self, T_patient_probe: np.ndarray, force_n: float = 3.0, indentation_m: float | None = None) -> Frame:
         """Render the B-mode frame seen from probe pose ``T_patient_probe`` (4x4, metres).
 
