@@ -83,20 +83,27 @@ def test_same_seed_same_scan(subject):
 def test_a_scan_does_not_depend_on_the_episodes_the_env_ran_before(subject):
     """A worker process reuses its environment (Table I, generation, DAgger): a scan must give
     the same frames as in a fresh one, or results depend on which worker ran what."""
-    def scan(env: ScanEnv) -> list[np.ndarray]:
-        obs, _ = env.reset(subject, "poor", motion="moderate", seed=7)
+    def scan(env: ScanEnv, render_seed: int | None = None) -> list[np.ndarray]:
+        obs, _ = env.reset(subject, "poor", motion="moderate", seed=7, render_seed=render_seed)
         frames = [obs["image"]]
         for act in ("right", "yaw+", "forward"):
             frames.append(env.step(act)[0]["image"])
         return frames
 
-    used = ScanEnv()
-    used.reset(subject, "good", seed=7)  # builds the renderer with the same seed
-    for act in ("forward", "left", "forward", "back", "yaw-"):
-        used.step(act)
+    def used(first_seed: int) -> ScanEnv:
+        env = ScanEnv()
+        env.reset(subject, "good", seed=first_seed)  # builds the renderer with first_seed
+        for act in ("forward", "left", "forward", "back", "yaw-"):
+            env.step(act)
+        return env
+
     fresh = scan(ScanEnv())
-    assert all(np.array_equal(a, b) for a, b in zip(scan(used), fresh))
-    assert all(np.array_equal(a, b) for a, b in zip(scan(used), fresh))  # and again
+    same = used(7)  # a kept renderer (same seed) restarts its noise cycle at every reset
+    assert all(np.array_equal(a, b) for a, b in zip(scan(same), fresh))
+    assert all(np.array_equal(a, b) for a, b in zip(scan(same), fresh))
+    other = used(5)  # render_seed rebuilds a renderer of another seed; None keeps it
+    assert all(np.array_equal(a, b) for a, b in zip(scan(other, render_seed=7), fresh))
+    assert other.renderer.seed == 7 and not np.array_equal(scan(used(5))[0], fresh[0])
 
 
 def test_patient_motion_moves_the_neck_under_the_probe(env, subject):

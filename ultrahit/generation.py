@@ -160,7 +160,8 @@ def run_job(job: Job, population_seed: int, population_size: int) -> dict[str, A
         state["obs"], state["info"] = obs, info
 
     res = run_scan(env, Expert(seed=job.seed), subject, job.start,
-                   None if job.motion == "still" else job.motion, job.seed, on_step=on_step, on_reset=on_reset)
+                   None if job.motion == "still" else job.motion, job.seed, on_step=on_step, on_reset=on_reset,
+                   render_seed=job.seed)  # (the same images whichever worker runs the job)
     success = res.final_ica if job.record_stage2 else (res.stage2_start_step is not None)
     return {"job": job, "frames": frames, "success": bool(success), "result": res.to_dict(),
             "subject_json": subject.to_json(indent=None), "motion_json": env.motion.to_json(),

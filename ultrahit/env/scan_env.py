@@ -106,11 +106,16 @@ class ScanEnv:
 
     # --- episode -------------------------------------------------------------------------
     def reset(self, subject: Subject, start: str | np.ndarray = "good",
-              motion: str | MotionSchedule | None = None, seed: int = 0) -> tuple[dict, dict]:
+              motion: str | MotionSchedule | None = None, seed: int = 0,
+              render_seed: int | None = None) -> tuple[dict, dict]:
         """Place the probe for a start condition and press it to ``press_force_n``.
 
         ``start``: 'good', 'poor' or a 4x4 ``T_patient_probe``; ``motion``: None/'still',
-        'moderate' or a ``MotionSchedule``.
+        'moderate' or a ``MotionSchedule``. ``render_seed``: the renderer's seed (scatterer
+        texture and noise). None keeps the current renderer (a new subject's is seeded with
+        ``seed``); another value than the current one's rebuilds it (~0.4 s). A process that
+        reuses one environment across jobs passes it, so that an episode's images depend on
+        its job alone and not on which jobs the process ran before.
         """
         if not isinstance(subject, Subject):
             raise ValueError(f"subject must be an ultrahit.anatomy.Subject, got {type(subject).__name__}")
@@ -118,10 +123,13 @@ class ScanEnv:
         if self._subject is None or subject.fingerprint() != self._subject.fingerprint():
             self.anatomy = subject.anatomy()
             self.robot = SimRobot(self.anatomy.skin_capsules(), config=self.config.sim_config())
-            self.renderer = UltrasoundRenderer(self.anatomy, self.config.probe, seed=seed)
+            self.renderer = UltrasoundRenderer(self.anatomy, self.config.probe,
+                                               seed=seed if render_seed is None else render_seed)
             self._T_wp0 = self.robot.T_world_patient.copy()
             self._targets = {1: standard_views(self.anatomy)["bifurcation_transverse"],
                              2: ica_target_view(self.anatomy, self.config.scoring)}
+        elif render_seed is not None and render_seed != self.renderer.seed:
+            self.renderer = UltrasoundRenderer(self.anatomy, self.config.probe, seed=render_seed)
         self._subject = subject
         # A kept renderer restarts its noise cycle, so an episode's images are a function of
         # (subject, renderer seed, start, motion, seed) alone: a worker process that reuses its

@@ -123,9 +123,11 @@ class ScanTally:
 def run_scan(env: ScanEnv, policy: Policy, subject: Subject, start: str = "good",
              motion: str | None = None, seed: int = 0,
              on_step: Callable[[dict, dict, Decision], None] | None = None,
-             on_reset: Callable[[dict, dict], None] | None = None) -> ScanResult:
-    """Run one scan to completion (stop in stage 2, timeout, or a manual-abort deviation)."""
-    obs, info = env.reset(subject, start=start, motion=motion, seed=seed)
+             on_reset: Callable[[dict, dict], None] | None = None,
+             render_seed: int | None = None) -> ScanResult:
+    """Run one scan to completion (stop in stage 2, timeout, or a manual-abort deviation).
+    ``render_seed``: see :meth:`ScanEnv.reset`."""
+    obs, info = env.reset(subject, start=start, motion=motion, seed=seed, render_seed=render_seed)
     if on_reset is not None:
         on_reset(obs, info)
     policy.reset({"subject_id": subject.subject_id, "start": start, "seed": seed, "anatomy": env.anatomy,
@@ -175,7 +177,9 @@ def _trial_job(job: tuple) -> ScanResult:
     policy_name, policy_kwargs, subject, start, motion, seed = job
     if _WORKER_ENV is None:
         _WORKER_ENV = ScanEnv()
-    return run_scan(_WORKER_ENV, _worker_policy(policy_name, policy_kwargs), subject, start, motion, seed)
+    # (The renderer seeded by the scan's own seed: the same images whichever worker runs it.)
+    return run_scan(_WORKER_ENV, _worker_policy(policy_name, policy_kwargs), subject, start, motion, seed,
+                    render_seed=seed)
 
 
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),
@@ -196,7 +200,7 @@ def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[s
         env = env or ScanEnv()
         policy = make_policy(policy_name, **policy_kwargs)
         for (_, _, subj, st, m, sd) in jobs:
-            results.append(run_scan(env, policy, subj, st, m, seed=sd))
+            results.append(run_scan(env, policy, subj, st, m, seed=sd, render_seed=sd))
             bar.update(1)
             bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
     else:

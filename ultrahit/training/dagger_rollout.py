@@ -74,7 +74,7 @@ def run_rollout(env: ScanEnv, policy: Any, job: RolloutJob, population: Populati
     """Roll one job out; returns its frames, the scan's outcome and labelling statistics."""
     subject = population.subject(job.subject_id)
     obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion,
-                          seed=job.seed)
+                          seed=job.seed, render_seed=job.seed)  # (whichever worker runs the job)
     expert = Expert(expert_config or ExpertConfig.labelling())
     expert.reset({"anatomy": env.anatomy, "seed": job.seed, "scoring": env.config.scoring})
     policy.reset({"subject_id": subject.subject_id, "start": job.start, "seed": job.seed})

@@ -109,7 +109,8 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
     """Roll ``job`` out with ``policy`` (whose stage-2 stop must be off) and record its stage 2;
     with ``image_size`` also each frame preprocessed as a Stop Model of that input size sees it."""
     subject = population.subject(job.subject_id)
-    obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion, seed=job.seed)
+    obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion, seed=job.seed,
+                          render_seed=job.seed)  # (whichever worker runs the job)
     policy.reset({"subject_id": subject.subject_id, "start": job.start, "seed": job.seed})
     key = policy.models.encoder_keys["stop"]
     tally = ScanTally()
