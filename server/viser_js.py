@@ -50,14 +50,14 @@ _HEARTBEAT = """
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const url = proto + "//" + location.hostname + ":" + %(port)d + "/api/ws?stream=false";
   let ws = null, stopped = false;
+  const beat = () => { if (ws && ws.readyState === 1) ws.send(JSON.stringify({type: "heartbeat", lease})); };
   const open = () => {
     ws = new WebSocket(url);
+    ws.onopen = beat;  // the first heartbeat as soon as the socket is up, not a period later
     ws.onclose = () => { if (!stopped) setTimeout(open, 500); };
   };
   open();
-  const timer = setInterval(() => {
-    if (ws && ws.readyState === 1) ws.send(JSON.stringify({type: "heartbeat", lease}));
-  }, %(period_ms)d);
+  const timer = setInterval(beat, %(period_ms)d);
   window[K] = {stop() { stopped = true; clearInterval(timer); if (ws) ws.close(); }};
 })();
 """

@@ -161,7 +161,9 @@ def _settled(page, timeout: float = 90.0) -> None:
 
 
 def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
-    with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=5.0) as srv, \
+    # The product's default lease (10 s): a tab on a starved machine (software WebGL beside the
+    # whole suite) can go silent for more than 5 s; the lapse is checked either way.
+    with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=10.0) as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
         _viser_panel(srv)
@@ -175,7 +177,7 @@ def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
             lease = srv.service.leases.current()
             assert lease is not None and lease.lease_id == panel.lease_id
             # The tab's own heartbeat renews it. A tab still busy (software WebGL on a loaded
-            # machine) past the 5 s lease before its first heartbeat loses the lease, by design,
+            # machine) past the lease before its first heartbeat loses the lease, by design,
             # as does a tab whose socket reconnected (its lease goes with the old client): it
             # then takes control again; one that never keeps a lease in three tries fails.
             got = wait_until(lambda lease=lease: "heartbeat" if lease.last_seen > lease.acquired_at + 0.1 else
@@ -184,13 +186,13 @@ def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
             if got == "heartbeat":
                 break
             assert attempt < 2, "the viser tab lost its lease before its first heartbeat in 3 tries"
-        time.sleep(8.0)  # well past the lease timeout: the tab's heartbeat keeps it
+        time.sleep(14.0)  # well past the lease timeout: the tab's heartbeat keeps it
         assert srv.service.leases.current() is not None and "viser" in srv.service.leases.holder()
         _shot(page, tmp_path, "viser.png")
         page.call("Debugger.enable")
         page.call("Debugger.pause")  # the tab freezes (its Javascript stops), the socket stays open
         try:
-            wait_until(lambda: srv.service.leases.current() is None, 15, what="the frozen tab's lease to lapse")
+            wait_until(lambda: srv.service.leases.current() is None, 25, what="the frozen tab's lease to lapse")
             assert srv.viser.panels  # still connected
         finally:
             page.call("Debugger.resume")
