@@ -166,7 +166,6 @@ def test_viser_tab_keeps_its_own_lease_and_loses_it_when_frozen(tmp_path):
     with live_console(tmp_path, viser=True, viser_detail="light", lease_timeout_s=10.0) as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
-        _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP'))",
                       timeout=60)
         _settled(page)
@@ -203,7 +202,6 @@ def test_viser_estop_keyboard_shortcut_and_colours(tmp_path):
     with live_console(tmp_path, viser=True, viser_detail="light") as srv, \
             HeadlessChromium(width=1300, height=900) as browser:
         page = browser.open(srv.viser_url + "/")
-        _viser_panel(srv)
         page.wait_for("[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP') "
                       "&& b.dataset.uhStyled)", timeout=60)
         _settled(page)
