@@ -144,8 +144,49 @@ def test_resume_after_a_partial_run_and_refuse_changed_settings(tmp_path, monkey
     changed = Table1Config(methods=parse_methods(METHODS), subjects=_subjects(1), seed=1, progress=False)
     with pytest.raises(ValueError, match="other settings.*seed"):
         run_table1(changed, out)
-    assert main(["table1", "--out", str(out), "--subject", cfg.subjects[0].subject_id,
-                 "--method", "rule-based"]) == 2  # fewer methods: refused by the CLI too
+    assert main(["table1", "--out", str(out), "--subject", cfg.subjects[0].subject_id, "--seed", "1",
+                 "--method", "rule-based"]) == 2  # refused by the CLI too
+
+
+def test_methods_join_an_existing_folder_and_the_report_covers_them_all(tmp_path, monkeypatch, capsys) -> None:
+    """A researcher adds a method to a finished report (same subjects, conditions and seeds: a
+    paired comparison) without rerunning the others; naming fewer methods continues the folder's;
+    the same label with another policy is refused."""
+    out = tmp_path / "report"
+    sid = _subjects(1)[0].subject_id
+    assert main(["table1", "--out", str(out), "--subject", sid, "--method", "rule-based", "--no-examples"]) == 0
+    first = (out / "scans" / "rule-based" / f"{sid}__good__still__r0.json").read_text()
+    ran = []
+    real_scan = t1.ScanWorker.scan
+    monkeypatch.setattr(t1.ScanWorker, "scan", lambda self, job, keep_frames=False: ran.append(job.method.name) or
+                        real_scan(self, job, keep_frames))
+    capsys.readouterr()
+    assert main(["table1", "--out", str(out), "--subject", sid, "--method", "rule-based-explore", "--no-examples"]) == 0
+    table = capsys.readouterr().out
+    assert ran == ["rule-based-explore"]  # only the new method's scan ran
+    assert "| rule-based-explore | ours |" in table and "| rule-based | ours |" in table
+    saved = json.loads((out / "settings.json").read_text())
+    assert [m["label"] for m in saved["methods"]] == ["rule-based", "rule-based-explore"]
+    assert (out / "scans" / "rule-based" / f"{sid}__good__still__r0.json").read_text() == first
+    summary = json.loads((out / "summary.json").read_text())
+    assert [m["method"] for m in summary["methods"]] == ["rule-based", "rule-based-explore"]
+    ran.clear()
+    assert main(["table1", "--out", str(out), "--subject", sid, "--method", "rule-based", "--no-examples"]) == 0
+    assert ran == [] and "| rule-based-explore | ours |" in capsys.readouterr().out  # fewer: the folder's, resumed
+    cfg = Table1Config(methods=[MethodSpec("rule-based-explore", label="rule-based")], subjects=_subjects(1),
+                       cohort="given", population=saved["population"], progress=False, examples=False)
+    with pytest.raises(ValueError, match="other settings.*methods: 'rule-based' has another policy"):
+        run_table1(cfg, out)
+    assert json.loads((out / "settings.json").read_text()) == saved  # nothing already saved is changed
+    (out / "scans" / "rule-based-explore" / f"{sid}__good__still__r0.json").unlink()
+    assert main(["table1", "--out", str(out), "--subject", sid, "--method", "rule-based", "--no-examples"]) == 0
+    assert ran == ["rule-based-explore"]  # a folder's method not named still completes its scans
+    ran.clear()
+    (out / "scans" / "rule-based-explore" / f"{sid}__good__still__r0.json").unlink()
+    stale = {**saved, "methods": [saved["methods"][0], {**saved["methods"][1], "run_runtime": {"x": 1}}]}
+    (out / "settings.json").write_text(json.dumps(stale))  # as if its run folder had changed since
+    assert main(["table1", "--out", str(out), "--subject", sid, "--method", "rule-based", "--no-examples"]) == 2
+    assert "'rule-based-explore' of the report folder has scans to run" in capsys.readouterr().err and ran == []
 
 
 def test_unknown_method_is_a_clear_error_naming_the_registered(capsys, tmp_path) -> None:

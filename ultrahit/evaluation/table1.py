@@ -6,7 +6,10 @@ conditions, seeds, encoder), one JSON per finished scan under ``scans/<method>/`
 atomically as each scan finishes, so a killed run continues from the scans already done), the
 expert's reference views under ``reference/`` (for the feature cosine similarity) and, once
 every scan is in, the report (:mod:`.table1_report`). Running again with other settings on the
-same folder is refused: results of different settings never mix.
+same folder is refused: results of different settings never mix. Methods are the exception: a
+run naming methods the folder lacks adds them (the same subjects, conditions, seeds and encoder
+make them a paired comparison), and a run naming fewer continues the folder's; either way the
+report covers every method the folder holds.
 
 Methods are registered policies (``ultrahit policies``), each optionally with a training run
 folder, ``ultrahit=runs/cpu``: the policy is built with ``make_policy(name, run=Path(folder))``.
@@ -20,7 +23,7 @@ import os
 import threading
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -229,22 +232,49 @@ def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, 
             "population": dict(cfg.population)}
 
 
-def open_folder(out: Path, settings: dict[str, Any]) -> None:
-    """Create the report folder, or check that an existing one was made with these settings."""
+def open_folder(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
+    """Create the report folder, or check that an existing one was made with these settings;
+    the folder's settings, returned, hold the union of its methods and these (see
+    :func:`merge_methods`)."""
     path = out / "settings.json"
     if path.is_file():
         try:
             old = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{path} is unreadable ({e}); use another --out") from None
-        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        diff = sorted(k for k in set(old) | set(settings) if k != "methods" and old.get(k) != settings.get(k))
         if diff:
             raise ValueError(f"{out} holds a Table-I run with other settings (differs in: {', '.join(diff)}); "
                              "its scans would mix with these: use another --out, or repeat the original options")
-        return
+        merged = {**old, "methods": merge_methods(out, old.get("methods") or [], settings["methods"])}
+        if merged != old:
+            atomic_write_json(path, merged)  # (the scans already saved stay; only methods are added)
+        return merged
     if out.exists() and any(p for p in out.iterdir() if not p.name.startswith(".")):
         raise ValueError(f"{out} exists and is not a Table-I report folder (no settings.json); use another --out")
     atomic_write_json(path, settings)
+    return settings
+
+
+def merge_methods(out: Path, old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The folder's methods, then the new ones it lacks. A method (by label) that both name must
+    be the same policy, run folder and options: otherwise its scans would mix."""
+    by_label = {m["label"]: m for m in old}
+    for m in new:
+        was = by_label.get(m["label"])
+        if was is not None and was != m:
+            keys = sorted(k for k in set(was) | set(m) if was.get(k) != m.get(k))
+            raise ValueError(f"{out} holds a Table-I run with other settings (differs in: methods: "
+                             f"{m['label']!r} has another {', '.join(keys)}); its scans would mix with these: "
+                             "use another --out, another label, or repeat the original options")
+    return list(old) + [m for m in new if m["label"] not in by_label]
+
+
+def method_from_settings(entry: dict[str, Any]) -> MethodSpec:
+    """The method a folder's ``settings.json`` entry describes (to continue or report it)."""
+    opts = entry.get("options")
+    return MethodSpec(entry["policy"], entry.get("run"), entry["label"],
+                      tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items())) if opts else ())
 
 
 def _read_done(job: ScanJob, out: Path) -> dict[str, Any] | None:
@@ -413,8 +443,26 @@ def _execute(tasks: list[tuple], cfg: Table1Config, encoder, out: Path) -> Itera
         yield from pool.imap_unordered(_do, tasks)
 
 
+def _check_rebuilt(cfg: Table1Config, encoder: FeatureEncoder | None, folder: dict[str, Any], asked: set[str],
+                   pending: set[str]) -> None:
+    """A folder's method that this run did not name but must still scan for has to decide as it
+    did when the folder was made (its run folder's runtime recommendation may have changed)."""
+    rebuilt = [m for m in cfg.methods if m.name in pending - asked]
+    if not rebuilt:
+        return
+    now = {e["label"]: e for e in settings_of(replace(cfg, methods=rebuilt), encoder)["methods"]}
+    for e in folder["methods"]:
+        if e["label"] in now and now[e["label"]] != e:
+            raise ValueError(f"method {e['label']!r} of the report folder has scans to run, but it no longer "
+                             "decides as when the folder was made (its run folder or options changed): name it "
+                             "on the command line to see the difference, or use another --out")
+
+
 def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | None = None) -> list[dict[str, Any]]:
     """Run (or continue) the scans of ``cfg`` into ``out``; every scan's record, job order.
+
+    A folder made with other methods keeps them: ``cfg.methods`` becomes the folder's methods
+    (theirs first, then those ``cfg`` adds), and the records cover all of them.
 
     ``encoder`` overrides ``cfg.encoder_run`` (tests, or an encoder made elsewhere).
     """
@@ -426,7 +474,12 @@ def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | Non
         enc_arg = cfg.encoder_run
     for m in cfg.methods:
         m.make()  # fail fast on a policy that cannot be built (bad run folder, missing model)
-    open_folder(out, settings_of(cfg, encoder))
+    folder = open_folder(out, settings_of(cfg, encoder))
+    asked = {m.name for m in cfg.methods}
+    # The folder's other methods join the run (their saved scans resume, nothing reruns) and
+    # the report; ``cfg.methods`` becomes the folder's, in its order.
+    cfg.methods = [next(m for m in cfg.methods if m.name == e["label"]) if e["label"] in asked
+                   else method_from_settings(e) for e in folder["methods"]]
     for p in out.rglob("*"):
         if is_temp_file(p):
             p.unlink()  # a write a kill interrupted; its file was never renamed into place
@@ -442,6 +495,7 @@ def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | Non
         if rec is not None:
             records[j.method.name, j.key] = rec
     todo = [("scan", j) for j in jobs if (j.method.name, j.key) not in records]
+    _check_rebuilt(cfg, encoder, folder, asked, {j.method.name for _, j in todo})
     bar = tqdm(total=len(jobs), initial=len(records), desc="Table I scans", unit="scan", disable=not cfg.progress)
     for _, job, rec, _ in _execute(todo, cfg, enc_arg, out):
         atomic_write_bytes(job.path(out), json.dumps(rec, indent=1).encode())
