@@ -56,6 +56,46 @@ def test_generate_resumes_and_writes_labelled_episodes(tmp_path):
     assert summary_png(s, tmp_path / "s.png").stat().st_size > 10_000
 
 
+def test_consistent_labels_keep_the_trajectory_and_label_it_by_the_labelling_mode(tmp_path):
+    """``labels="consistent"``: the same demonstration (executed actions, frames, stops), with
+    ``label.gate`` / ``label.action`` from the expert's deterministic labelling mode, which a
+    fresh labelling-mode expert replayed over the recorded states reproduces; a resume with the
+    other label mode is refused before anything is written."""
+    from ultrahit.anatomy import Population
+    from ultrahit.env import ScanEnv
+    from ultrahit.policies.expert import Expert, ExpertConfig
+    from ultrahit.robot.actions import ACTIONS
+    sub = {"train": 1, "val": 0}
+    plain, cons = tmp_path / "plain", tmp_path / "cons"
+    generate(plain, GenerateConfig.preset("tiny", subjects=sub), progress=False)
+    generate(cons, GenerateConfig.preset("tiny", subjects=sub, labels="consistent"), progress=False)
+    a, b = DatasetReader(plain), DatasetReader(cons)
+    for k in ("action", "label.stop", "label.stage", "observation.state"):
+        assert np.array_equal(a.column(k), b.column(k)), k
+    assert "label.action" not in a.schema.features and "label.action" in b.schema.features
+    label_action, gate, demo_gate = b.column("label.action").ravel(), b.column("label.gate").ravel(), a.column("label.gate").ravel()
+    assert (gate != demo_gate).any() or (label_action != a.column("action").ravel()).any()  # some labels change
+    assert "labels:consistent" in b.episodes[0]["notes"]
+    # Replay the labelling mode along the recorded scan: the same labels.
+    job = make_jobs(GenerateConfig.preset("tiny", subjects=sub))[0]
+    env = ScanEnv()
+    obs, info = env.reset(Population().subject(job.subject_id), start=job.start,
+                          motion=None if job.motion == "still" else job.motion, seed=job.seed, render_seed=job.seed)
+    lab = Expert(ExpertConfig.labelling())
+    lab.reset({"anatomy": env.anatomy, "seed": job.seed, "scoring": env.config.scoring})
+    acts, stops = a.column("action").ravel(), a.column("label.stop").ravel()
+    names = [x.name for x in ACTIONS]
+    for i in range(len(acts)):
+        d = lab.act(obs, info)
+        if not stops[i]:
+            assert gate[i] == (0 if d.action == "stop" else d.gate), i
+            assert label_action[i] == (-1 if d.action == "stop" else names.index(d.action)), i
+        obs, info = env.step("stop" if stops[i] else names[acts[i]])
+    with pytest.raises(ValueError, match="labels=consistent.*--labels consistent"):
+        generate(cons, GenerateConfig.preset("tiny", subjects={"train": 1, "val": 1}), progress=False)
+    assert DatasetReader(cons).num_episodes == 1
+
+
 def test_cli_dataset_info_rejects_a_non_dataset(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ultrahit.cli", "dataset", "info", str(tmp_path)],
                          capture_output=True, text=True)

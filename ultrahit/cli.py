@@ -359,6 +359,10 @@ def _build_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion-share", type=float, help="share of scans with patient motion (0..1)")
     p.add_argument("--workers", type=int, help="worker processes (default 2)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--labels", choices=["executed", "consistent"], default="executed",
+                   help="executed: the demonstrating expert's own decisions (default); consistent: the same "
+                        "trajectories, labelled by the expert's deterministic labelling mode at each state "
+                        "(label.action beside the executed action, as in DAgger rollouts)")
     _add_population(p)
 
 
@@ -378,7 +382,7 @@ def _run_generate(args: argparse.Namespace) -> int:
                       ("motion_share", "motion_share"), ("workers", "workers"), ("seed", "seed")):
         if getattr(args, name) is not None:
             over[key] = getattr(args, name)
-    cfg = GenerateConfig.preset(args.preset, **over)
+    cfg = GenerateConfig.preset(args.preset, labels=args.labels, **over)
     s = generate(args.out, cfg)
     print(f"{args.out}: {s['new']} new scans ({s['skipped']} already there), {s['frames']} frames, "
           f"{s['successes']} successful, {s['minutes']:.1f} min: {s['scans_per_min']:.1f} scans/min, "

@@ -15,7 +15,21 @@ Presets:
 - ``cpu``: 48 train / 8 val subjects, two scans each (~11k frames): four times the first cpu
   preset (12 train subjects left the learned models far below the paper's Table II); about 10-15
   minutes on 2 cores.
+
+Labels (``GenerateConfig.labels``):
+
+- ``executed`` (default): the labels are the demonstrating expert's own decisions, human-like
+  variability included (noisy error estimates, hesitations, overshoots).
+- ``consistent``: the trajectory is the same demonstration (the executed ``action`` keeps its
+  variability, so the data still covers recoveries), but ``label.gate`` and ``label.action``
+  are what the expert's deterministic labelling mode (the one DAgger asks) would do at each
+  recorded state, so the same state always gets the same label, as in DAgger's rollouts. The
+  stop label stays the demonstration's. Why: measured on the ``cpu`` preset's 112 scans, the
+  labelling mode agrees with the demonstrations' own labels only to gate F1 0.69 / 0.71 and
+  corrector macro F1 0.52 / 0.60 (stage 1 / 2): variability the images and the action history
+  only partly explain.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,10 +45,13 @@ import numpy as np
 from tqdm import tqdm
 
 from .anatomy import Population
-from .data import DEFAULT_SCHEMA, DatasetReader, DatasetWriter
+from .data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
 from .env.recording import scan_frame
 
 JOB_TAG = "job:"
+
+
+LABEL_MODES = ("executed", "consistent")
 
 
 @dataclass(frozen=True)
@@ -50,8 +67,11 @@ class GenerateConfig:
     seed: int = 0
     population_seed: int = Population().seed
     population_size: int = Population().size
+    labels: str = "executed"  # or "consistent" (see the module docstring)
 
     def __post_init__(self) -> None:
+        if self.labels not in LABEL_MODES:
+            raise ValueError(f"labels must be one of {', '.join(LABEL_MODES)}, got {self.labels!r}")
         for k, v in self.subjects.items():
             if k not in ("train", "val", "test"):
                 raise ValueError(f"unknown split {k!r} in subjects; allowed: train, val, test")
@@ -138,25 +158,44 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run_job(job: Job, population_seed: int, population_size: int) -> dict[str, Any]:
+def consistent_labels(frame: dict[str, Any], label: Any) -> dict[str, Any]:
+    """A demonstration frame relabelled by the expert's labelling-mode decision ``label`` at the
+    same state (``labels="consistent"``): gate and action from it, the stop label kept."""
+    from .robot.actions import STOP, get_action
+    frame[LABEL_ACTION_KEY] = frame["action"].copy()
+    if int(frame["label.stop"][0]):
+        return frame  # the demonstration stopped here: its labels stand
+    stop = label.action == STOP
+    frame["label.gate"] = np.array([0 if stop else int(label.gate)], dtype=np.int64)
+    frame[LABEL_ACTION_KEY] = np.array([NO_ACTION if stop else get_action(label.action).index], dtype=np.int64)
+    return frame
+
+
+def run_job(job: Job, population_seed: int, population_size: int, labels: str = "executed") -> dict[str, Any]:
     """Simulate one expert scan in this process; returns its frames and metadata."""
     # Imported here so that worker processes pay for the heavy modules themselves.
     from .env import ScanEnv
     from .evaluation.trials import run_scan
-    from .policies.expert import Expert
+    from .policies.expert import Expert, ExpertConfig
     env = _worker_env()
     pop = Population(seed=population_seed, size=population_size)
     subject = pop.subject(job.subject_id)
     frames: list[dict[str, Any]] = []
     state = {"obs": None, "info": None}
+    labeller = Expert(ExpertConfig.labelling()) if labels == "consistent" else None
 
     def on_reset(obs, info):
         state["obs"], state["info"] = obs, info
+        if labeller is not None:
+            labeller.reset({"anatomy": env.anatomy, "seed": job.seed, "scoring": env.config.scoring})
 
     def on_step(obs, info, dec):
         # A frame pairs the observation a decision was taken on with that decision.
+        if labeller is not None:  # asked at every decision, so its stage follows the scan's
+            label = labeller.act(state["obs"], state["info"])
         if job.record_stage2 or state["obs"]["stage"] == 1:
-            frames.append(scan_frame(state["obs"], state["info"], dec))
+            frame = scan_frame(state["obs"], state["info"], dec)
+            frames.append(frame if labeller is None else consistent_labels(frame, label))
         state["obs"], state["info"] = obs, info
 
     res = run_scan(env, Expert(seed=job.seed), subject, job.start,
@@ -193,12 +232,17 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
     root = Path(root)
     jobs = make_jobs(cfg)
     fps = 1.0 / 0.667
+    schema = rollout_schema() if cfg.labels == "consistent" else DEFAULT_SCHEMA
     if (root / "meta" / "info.json").exists():
+        has = LABEL_ACTION_KEY in json.loads((root / "meta" / "info.json").read_text()).get("features", {})
+        if has != (cfg.labels == "consistent"):
+            raise ValueError(f"{root} holds labels={'consistent' if has else 'executed'} demonstrations; "
+                             f"resume it with --labels {'consistent' if has else 'executed'}, or use another --out")
         # Opening finishes a save that a kill interrupted (roll forward) and drops an episode
         # killed while recording; only then are the episodes the finished jobs.
-        writer = DatasetWriter.open(root, DEFAULT_SCHEMA, fps, on_incomplete="discard")
+        writer = DatasetWriter.open(root, schema, fps, on_incomplete="discard")
     else:
-        writer = DatasetWriter(root, DEFAULT_SCHEMA, fps, robot_type="panda-sim-probe")
+        writer = DatasetWriter(root, schema, fps, robot_type="panda-sim-probe")
     try:
         finished = jobs_in(writer.rows)
     except BaseException:
@@ -208,7 +252,7 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
     t0 = time.time()
     n_frames, n_ok, peak_rss = 0, 0, 0.0
     errors: list[str] = []
-    args = [(j, cfg.population_seed, cfg.population_size) for j in todo]
+    args = [(j, cfg.population_seed, cfg.population_size, cfg.labels) for j in todo]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="expert scans", unit="scan",
                disable=not progress)
     try:
@@ -229,7 +273,7 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
                                  start_condition=job.start, motion_json=out["motion_json"],
                                  operator="expert-sim", split=job.split,
                                  notes=f"{JOB_TAG}{job.job_id} stages:{'1,2' if job.record_stage2 else '1'} "
-                                       f"failure:{out['result']['failure']}")
+                                       f"failure:{out['result']['failure']} labels:{cfg.labels}")
             stage2 = None
             for i, fr in enumerate(out["frames"]):
                 if stage2 is None and int(fr["label.stage"][0]) == 2:

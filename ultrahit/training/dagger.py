@@ -206,7 +206,8 @@ def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> Datase
             for i in range(int(row["length"])):
                 frame = {k: (v[i][:, :, None] if v.ndim == 3 else v[i]) if k == "observation.images.ultrasound"
                          else np.atleast_1d(v[i]) for k, v in fr.items() if k in base.schema.features}
-                frame["label.action"] = np.atleast_1d(fr["action"][i]).astype(np.int64)
+                if "label.action" not in frame:  # (demonstrations with consistent labels have their own)
+                    frame["label.action"] = np.atleast_1d(fr["action"][i]).astype(np.int64)
                 writer.add_frame(frame)
             s2 = row.get("stage2_start_frame")
             writer.save_episode(success=bool(row.get("success", True)),
