@@ -76,6 +76,8 @@ def test_consistent_labels_keep_the_trajectory_and_label_it_by_the_labelling_mod
     label_action, gate, demo_gate = b.column("label.action").ravel(), b.column("label.gate").ravel(), a.column("label.gate").ravel()
     assert (gate != demo_gate).any() or (label_action != a.column("action").ravel()).any()  # some labels change
     assert "labels:consistent" in b.episodes[0]["notes"]
+    differs = int((label_action != a.column("action").ravel()).sum())
+    assert dataset_summary(cons)["label_action_differs"] == differs and dataset_summary(plain)["label_action_differs"] is None
     # Replay the labelling mode along the recorded scan: the same labels.
     job = make_jobs(GenerateConfig.preset("tiny", subjects=sub))[0]
     env = ScanEnv()
@@ -110,7 +112,7 @@ def test_cli_dataset_info_rejects_a_non_dataset(tmp_path):
 # journal's removal and the trash deletion.
 FAKE_JOB = '''
 import numpy as np
-def fake_run_job(job, population_seed, population_size):
+def fake_run_job(job, population_seed, population_size, labels="executed"):
     rng = np.random.default_rng(job.seed % 1000)
     frames = []
     for i in range(5):

@@ -150,6 +150,10 @@ def dataset_summary(root: str | Path) -> dict[str, Any]:
         "length_mean": float(np.mean(lengths)) if lengths else 0.0,
         "length_min": int(min(lengths)) if lengths else 0, "length_max": int(max(lengths)) if lengths else 0,
         "lengths": lengths, "stage_lengths": stage_lengths, "stage": stage, "gate": gate, "action": action,
+        # DAgger rollouts and consistently labelled demonstrations: the expert's label beside
+        # what was executed (how many frames the two differ on says how much relabelling did).
+        "label_action_differs": (int((r.column("label.action").ravel() != action.ravel()).sum())
+                                 if "label.action" in r.schema.all_features() else None),
     }
 
 
@@ -166,6 +170,9 @@ def format_summary(s: dict[str, Any]) -> str:
                  f"({ratio:.0%} routine); stop frames: {s['stop_frames']}")
     lines.append("actions: " + ", ".join(f"{k} {v}" for k, v in s["action_histogram"].items()))
     lines.append(f"trajectory length (frames): mean {s['length_mean']:.1f}, min {s['length_min']}, max {s['length_max']}")
+    if s.get("label_action_differs") is not None:
+        lines.append(f"label.action (the expert's label beside the executed action): differs on "
+                     f"{s['label_action_differs']} of {s['frames']} frames")
     return "\n".join(lines)
 
 
