@@ -47,6 +47,15 @@ def test_a_bad_subject_file_is_a_clear_error(tmp_path, capsys, text, message):
     assert code == 2 and message in err
 
 
+def test_saving_a_subject_onto_a_folder_is_a_clear_error_and_leaves_nothing(tmp_path, capsys):
+    folder = tmp_path / "subjects"
+    (folder / "kept.json").parent.mkdir()
+    (folder / "kept.json").write_text("{}")
+    code, out, err = run(capsys, "subject", "S0007", "--save", str(folder))
+    assert code == 2 and "is a folder" in err and "S0007.json" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["kept.json", "subjects"]  # no stray .tmp
+
+
 def test_an_edited_population_subject_belongs_to_no_split(tmp_path, capsys):
     pop = Population()
     s7 = pop.subject("S0007")

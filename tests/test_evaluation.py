@@ -72,3 +72,12 @@ def test_ground_truth_stop_fires_exactly_when_the_view_counts_as_reached() -> No
     assert ex.act({"stage": 1}, _info(0.0, 0.0, stage1=0.55)).action == "stop"
     with pytest.raises(ValueError, match="info"):
         ex.act({"stage": 2}, None)
+
+
+@pytest.mark.parametrize("kwargs, message", [({"repeats": 0}, "repeats must be"), ({"repeats": -1}, "repeats must be"),
+                                             ({"workers": 0}, "workers must be"), ({"workers": -2}, "workers must be")])
+def test_trials_refuse_a_count_below_one_before_any_scan(kwargs, message) -> None:
+    from ultrahit.anatomy import Subject
+    from ultrahit.evaluation.trials import run_trials
+    with pytest.raises(ValueError, match=message):
+        run_trials("rule-based", [Subject.standard()], progress=False, **kwargs)

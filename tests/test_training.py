@@ -55,7 +55,12 @@ def test_a_run_killed_mid_epoch_resumes_to_the_same_weights(data, tmp_path):
 
     with pytest.raises(Kill):
         train_run(data, preset, tmp_path / "a", "stop", on_step=kill, log=lambda s: None)
-    assert not (tmp_path / "a" / "run.json").exists() or True
+    # The run's card waits for a finished model; the epoch finished before the kill is readable.
+    assert not (tmp_path / "a" / "run.json").exists()
+    latest = list((tmp_path / "a" / "stop").rglob("latest.json"))
+    assert latest
+    for p in latest:
+        assert load_file(str(p.parent / json.loads(p.read_text())["epoch_dir"] / "model.safetensors"))
     with pytest.raises(Exception, match="--resume"):
         train_run(data, preset, tmp_path / "a", "stop", log=lambda s: None)
     train_run(data, preset, tmp_path / "a", "stop", resume=True, log=lambda s: None)
@@ -72,6 +77,7 @@ def test_bad_input_gives_one_line_errors(data, tmp_path, capsys):
                                 drop=("label.gate",))
     assert main(["train", "--data", str(no_gate), "--preset", "tiny", "--out", str(tmp_path / "r1")]) == 2
     assert "lacks the feature(s) label.gate" in capsys.readouterr().err
+    assert not (tmp_path / "r1").exists()  # a refused dataset leaves no empty run folder behind
     small = synthetic_dataset(tmp_path / "small", size=16, episodes={"train": 1}, frames_per_stage=3)
     with pytest.raises(TrainingDataError, match="16x16x1 images"):
         FrameTable.load(small, 32)

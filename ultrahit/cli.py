@@ -577,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command][2](args)
-    except (ValueError, FileExistsError) as e:  # bad input: a message, not a traceback
+    except (ValueError, OSError) as e:  # bad input (or a path that cannot be written): a message, not a traceback
         print(f"ultrahit {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -83,10 +83,15 @@ class Subject:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"{path} is a folder; give the file to write, e.g. {path / (self.subject_id + '.json')}")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(self.to_json())
-        tmp.replace(path)
+        try:
+            tmp.write_text(self.to_json())
+            tmp.replace(path)  # atomic: an existing file is either kept whole or replaced whole
+        finally:
+            tmp.unlink(missing_ok=True)
         return path
 
     @classmethod

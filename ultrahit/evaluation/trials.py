@@ -190,6 +190,10 @@ def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[s
 
     ``workers > 1`` runs scans in that many processes; results keep the job order.
     """
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be an integer of at least 1, got {repeats!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
+        raise ValueError(f"workers must be an integer in [1, 64], got {workers!r}")
     policy_kwargs = dict(policy_kwargs or {})
     make_policy(policy_name, **policy_kwargs)  # fail fast on a bad name or argument
     combos = [(s, st, m, r) for s in subjects for st in starts for m in motions for r in range(repeats)]

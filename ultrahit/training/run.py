@@ -59,7 +59,6 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = pick_device(preset.device)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     run_json = out / "run.json"
     prev = json.loads(run_json.read_text()) if run_json.is_file() else None
     if prev:
@@ -73,6 +72,7 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None)
+    out.mkdir(parents=True, exist_ok=True)  # only once the data loads: a bad --data leaves no empty run folder
     log(f"dataset {data}: {len(table.frames)} frames, fingerprint {table.fingerprint}, "
         f"train subjects {len(table.subjects_by_split().get('train', ()))}, val {len(table.subjects_by_split().get('val', ()))}"
         f" | device {device} | peak RSS {peak_rss_mb():.0f} MiB")
