@@ -31,20 +31,26 @@ KNOWN_CYCLES: dict[frozenset[str], str] = {
 #   datasets, policies, environment and backends all speak it;
 # - the policy interface (Decision, Policy) sits below the environment, which records
 #   decisions; the policies themselves (which read the environment's scoring) sit above it;
-# - a robot backend wraps the simulated environment, so it sits above the environment.
+# - a robot backend wraps the simulated environment, so it sits above the environment;
+# - the model families are below the policies that run them; the training core (datasets as
+#   tensors, the loop, recipes, cards) is below offline evaluation, which scores its models;
+# - what rolls policies out closed loop (DAgger, the stop refit and its replay) sits beside the
+#   trials it runs; the training CLI is at the top with the CLI.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("ultrahit.robot.actions",),
     ("ultrahit.data", "ultrahit.anatomy"),
+    ("ultrahit.models",),
     ("ultrahit.ultrasound",),
     ("ultrahit.policies.base",),
     ("ultrahit.robot",),
     ("ultrahit.env",),
     ("ultrahit.robot.backend",),
     ("ultrahit.policies",),
+    ("ultrahit.training",),
     ("ultrahit.evaluation", "ultrahit.generation", "ultrahit.training.dagger", "ultrahit.training.dagger_rollout",
-     "ultrahit.training.dagger_report"),
+     "ultrahit.training.dagger_report", "ultrahit.training.stop_refit", "ultrahit.training.stop_replay"),
     ("server",),
-    ("ultrahit.cli", "ultrahit.__main__"),
+    ("ultrahit.cli", "ultrahit.__main__", "ultrahit.training.cli"),
 )
 
 
@@ -198,6 +204,12 @@ def test_lower_layers_never_import_higher_ones():
             if lm is not None and lt is not None and lt > lm:
                 bad.append(f"{mod} -> {t}")
     assert not bad, "imports from a lower layer into a higher one:\n" + "\n".join(bad)
+
+
+def test_every_module_has_a_layer():
+    """A module outside every layer would escape the check above."""
+    unplaced = [m for m in module_files() if m != "ultrahit" and _layer(m) is None]
+    assert not unplaced, f"modules in no layer of LAYERS: {unplaced}"
 
 
 def test_the_expert_is_a_policy_and_the_action_vocabulary_lives_with_the_actions():
