@@ -5,7 +5,8 @@ import json
 import pytest
 
 from ultrahit.anatomy import Population, Subject
-from ultrahit.cli import _trial_subjects, main, population_split, resolve_subject, resolve_subjects
+from ultrahit.anatomy.specs import population_split, resolve_subject, resolve_subjects
+from ultrahit.cli import _trial_subjects, main
 
 
 def run(capsys, *argv):
