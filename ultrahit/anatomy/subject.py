@@ -82,6 +82,7 @@ class Subject:
         return cls.from_dict(d)
 
     def save(self, path: str | Path) -> Path:
+        """Write the subject's JSON to ``path`` (a file; its folder is created) atomically."""
         path = Path(path)
         if path.is_dir():
             raise ValueError(f"{path} is a folder; give the file to write, e.g. {path / (self.subject_id + '.json')}")
