@@ -86,13 +86,8 @@ class Subject:
         path = Path(path)
         if path.is_dir():
             raise ValueError(f"{path} is a folder; give the file to write, e.g. {path / (self.subject_id + '.json')}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        try:
-            tmp.write_text(self.to_json())
-            tmp.replace(path)  # atomic: an existing file is either kept whole or replaced whole
-        finally:
-            tmp.unlink(missing_ok=True)
+        from ..data.atomic import atomic_write_bytes  # (lazy: the data package loads pyarrow)
+        atomic_write_bytes(path, self.to_json().encode("utf-8"))
         return path
 
     @classmethod

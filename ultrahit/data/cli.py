@@ -18,11 +18,10 @@ def default_summary_png(path: Path) -> Path:
 def run_dataset(args: argparse.Namespace) -> int:
     """`ultrahit dataset ACTION`; bad input is a ValueError (one line from the CLI)."""
     if args.action == "import-ultrabot":
-        from . import import_ultrabot_csv
+        from . import DatasetLockedError, IncompleteEpisodeError, import_ultrabot_csv
         size = None if args.keep_size else tuple(args.image_size)
         if size is not None and min(size) < 1:
             raise ValueError(f"--image-size must be positive, got {size}")
-        from . import DatasetLockedError, IncompleteEpisodeError
         try:
             saved = import_ultrabot_csv(args.csv, args.dest, split=args.split, image_size=size, fps=args.fps,
                                         image_root=Path(args.image_root) if args.image_root else None)
