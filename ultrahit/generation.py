@@ -47,6 +47,7 @@ from tqdm import tqdm
 from .anatomy import Population
 from .data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
 from .env.recording import scan_frame
+from .evaluation.trials import check_counts
 
 JOB_TAG = "job:"
 
@@ -81,8 +82,7 @@ class GenerateConfig:
             raise ValueError("poor_start_share and motion_share must be in [0, 1]")
         if self.trajectories_per_subject <= 0:
             raise ValueError("trajectories_per_subject must be positive")
-        if not 1 <= self.workers <= 64:
-            raise ValueError(f"workers must be in [1, 64], got {self.workers}")
+        check_counts(workers=self.workers)
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "GenerateConfig":

@@ -9,7 +9,7 @@ every scan is in, the report (:mod:`.table1_report`). Running again with other s
 same folder is refused: results of different settings never mix. Methods are the exception: a
 run naming methods the folder lacks adds them (the same subjects, conditions, seeds and encoder
 make them a paired comparison), and a run naming fewer continues the folder's; either way the
-report covers every method the folder holds.
+report covers every method the folder holds. The folder's files are :mod:`.table1_folder`.
 
 Methods are registered policies (``ultrahit policies``), each optionally with a training run
 folder, ``ultrahit=runs/cpu``: the policy is built with ``make_policy(name, run=Path(folder))``.
@@ -31,19 +31,21 @@ import numpy as np
 from tqdm import tqdm
 
 from ..anatomy import Subject
-from ..data.atomic import atomic_write_bytes, atomic_write_json, is_temp_file
 from ..env import ScanEnv
 from ..policies import available_policies, make_policy
 from ..policies.registry import takes_run_folder
 from .features import FeatureEncoder, load_run_encoder
 from .stats import cosine_max, scan_force_figures
-from .trials import run_scan
+# The folder's bookkeeping lives in .table1_folder; its names stay importable from here.
+from .table1_folder import (SETTINGS_SCHEMA, merge_methods, open_folder, read_reference,  # noqa: F401
+                            read_scan, reference_path, remove_interrupted_writes, safe_name, write_reference,
+                            write_scan)
+from .trials import check_counts, run_scan
 
 #: The paper's Table I rows, in its order, plus the privileged expert as the upper bound.
 PAPER_METHODS = ("rule-based", "rule-based-explore", "e2e-single", "ultrahit-single", "ultrahit", "expert")
 STARTS = ("good", "poor")
 MOTIONS = ("still", "moderate")
-SETTINGS_SCHEMA = 1
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,7 @@ def parse_options(specs: Sequence[str]) -> dict[str, Any]:
     for the learned methods; an unknown field or a bad value is a one-line error."""
     from dataclasses import fields
 
-    from ..policies.learned import LearnedPolicyConfig
+    from ..policies.learned_config import LearnedPolicyConfig
     allowed = [f.name for f in fields(LearnedPolicyConfig) if f.name not in ("run", "device", "threads")]
     out: dict[str, Any] = {}
     for spec in specs:
@@ -163,8 +165,7 @@ class Table1Config:
             if bad or not vals:
                 raise ValueError(f"{name} must be among {list(allowed)}, got {list(vals)}")
         self.starts, self.motions = tuple(dict.fromkeys(self.starts)), tuple(dict.fromkeys(self.motions))
-        if self.repeats < 1 or self.workers < 1:
-            raise ValueError(f"repeats and workers must be at least 1, got {self.repeats}, {self.workers}")
+        check_counts(repeats=self.repeats, workers=self.workers)
         if self.encoder_run is None:
             self.encoder_run = next((m.run for m in self.methods if m.run), None)
         elif str(self.encoder_run).lower() in ("", "none"):  # asked for no encoder: the column is n/a
@@ -190,11 +191,7 @@ class ScanJob:
         return f"{self.subject.subject_id}__{self.start}__{self.motion}__r{self.repeat}"
 
     def path(self, out: Path) -> Path:
-        return out / "scans" / _safe(self.method.name) / f"{self.key}.json"
-
-
-def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_.+" else "_" for c in name)
+        return out / "scans" / safe_name(self.method.name) / f"{self.key}.json"
 
 
 def scan_seed(base: int, subject_id: str, start: str, motion: str, repeat: int) -> int:
@@ -212,7 +209,7 @@ def make_jobs(cfg: Table1Config) -> list[ScanJob]:
 def _learned_options(options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
     """The learned policies' runtime decision options (force guard, loop escape, thresholds),
     with a method's ``--option`` overrides."""
-    from ..policies.learned import LearnedPolicyConfig
+    from ..policies.learned_config import LearnedPolicyConfig
     return LearnedPolicyConfig(**dict(options)).decision_options()
 
 
@@ -232,60 +229,11 @@ def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, 
             "population": dict(cfg.population)}
 
 
-def open_folder(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
-    """Create the report folder, or check that an existing one was made with these settings;
-    the folder's settings, returned, hold the union of its methods and these (see
-    :func:`merge_methods`)."""
-    path = out / "settings.json"
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is unreadable ({e}); use another --out") from None
-        diff = sorted(k for k in set(old) | set(settings) if k != "methods" and old.get(k) != settings.get(k))
-        if diff:
-            raise ValueError(f"{out} holds a Table-I run with other settings (differs in: {', '.join(diff)}); "
-                             "its scans would mix with these: use another --out, or repeat the original options")
-        merged = {**old, "methods": merge_methods(out, old.get("methods") or [], settings["methods"])}
-        if merged != old:
-            atomic_write_json(path, merged)  # (the scans already saved stay; only methods are added)
-        return merged
-    if out.exists() and any(p for p in out.iterdir() if not p.name.startswith(".")):
-        raise ValueError(f"{out} exists and is not a Table-I report folder (no settings.json); use another --out")
-    atomic_write_json(path, settings)
-    return settings
-
-
-def merge_methods(out: Path, old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The folder's methods, then the new ones it lacks. A method (by label) that both name must
-    be the same policy, run folder and options: otherwise its scans would mix."""
-    by_label = {m["label"]: m for m in old}
-    for m in new:
-        was = by_label.get(m["label"])
-        if was is not None and was != m:
-            keys = sorted(k for k in set(was) | set(m) if was.get(k) != m.get(k))
-            raise ValueError(f"{out} holds a Table-I run with other settings (differs in: methods: "
-                             f"{m['label']!r} has another {', '.join(keys)}); its scans would mix with these: "
-                             "use another --out, another label, or repeat the original options")
-    return list(old) + [m for m in new if m["label"] not in by_label]
-
-
 def method_from_settings(entry: dict[str, Any]) -> MethodSpec:
     """The method a folder's ``settings.json`` entry describes (to continue or report it)."""
     opts = entry.get("options")
     return MethodSpec(entry["policy"], entry.get("run"), entry["label"],
                       tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items())) if opts else ())
-
-
-def _read_done(job: ScanJob, out: Path) -> dict[str, Any] | None:
-    p = job.path(out)
-    if not p.is_file():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        p.replace(p.with_suffix(".json.unreadable"))  # kept aside, never deleted; the scan reruns
-        return None
 
 
 class ScanWorker:
@@ -376,27 +324,6 @@ class ScanWorker:
         return img, {"kind": "ICA target view (the expert did not end on an ICA view)", "expert_failure": res.failure}
 
 
-def reference_path(out: Path, subject_id: str) -> Path:
-    return out / "reference" / f"{_safe(subject_id)}.png"
-
-
-def read_reference(out: Path, subject_id: str) -> np.ndarray:
-    import cv2
-    img = cv2.imread(str(reference_path(out, subject_id)), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"reference view of {subject_id} is missing or unreadable: {reference_path(out, subject_id)}")
-    return img
-
-
-def _write_reference(out: Path, subject_id: str, img: np.ndarray, meta: dict[str, Any]) -> None:
-    import cv2
-    ok, buf = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError(f"could not encode the reference view of {subject_id}")
-    atomic_write_json(reference_path(out, subject_id).with_suffix(".json"), meta)
-    atomic_write_bytes(reference_path(out, subject_id), buf.tobytes())  # last: marks it complete
-
-
 _WORKER: ScanWorker | None = None
 
 
@@ -480,25 +407,23 @@ def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | Non
     # the report; ``cfg.methods`` becomes the folder's, in its order.
     cfg.methods = [next(m for m in cfg.methods if m.name == e["label"]) if e["label"] in asked
                    else method_from_settings(e) for e in folder["methods"]]
-    for p in out.rglob("*"):
-        if is_temp_file(p):
-            p.unlink()  # a write a kill interrupted; its file was never renamed into place
+    remove_interrupted_writes(out)
     if encoder is not None:
         todo = [("ref", (s, cfg.seed, cfg.seed)) for s in cfg.subjects if not reference_path(out, s.subject_id).is_file()]
         for _, sid, img, meta in tqdm(_execute(todo, cfg, enc_arg, out), total=len(todo),
                                       desc="expert reference views", unit="subject", disable=not cfg.progress or not todo):
-            _write_reference(out, sid, img, meta)
+            write_reference(out, sid, img, meta)
     jobs = make_jobs(cfg)
     records: dict[tuple[str, str], dict[str, Any]] = {}
     for j in jobs:
-        rec = _read_done(j, out)
+        rec = read_scan(j.path(out))
         if rec is not None:
             records[j.method.name, j.key] = rec
     todo = [("scan", j) for j in jobs if (j.method.name, j.key) not in records]
     _check_rebuilt(cfg, encoder, folder, asked, {j.method.name for _, j in todo})
     bar = tqdm(total=len(jobs), initial=len(records), desc="Table I scans", unit="scan", disable=not cfg.progress)
     for _, job, rec, _ in _execute(todo, cfg, enc_arg, out):
-        atomic_write_bytes(job.path(out), json.dumps(rec, indent=1).encode())
+        write_scan(job.path(out), rec)
         records[job.method.name, job.key] = rec
         bar.update(1)
         bar.set_postfix(method=job.method.name, final="ok" if rec["final_ica"] else rec["failure"])

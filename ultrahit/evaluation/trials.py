@@ -22,6 +22,7 @@ from ..policies.rule_based import OPPOSITE, ROUTINE
 FAILURE_CLASSES = ("complete deviation", "mis-targeted vessel", "ICA not fully aligned", "timeout",
                    "motion loop")
 LOST_ABORT_STEPS = 12  # consecutive decisions without any carotid in view = manual abort
+MAX_WORKERS = 64  # worker processes one run may ask for (trials, Table I, generation)
 
 
 @dataclass
@@ -182,6 +183,17 @@ def _trial_job(job: tuple) -> ScanResult:
                     render_seed=seed)
 
 
+def check_counts(*, repeats: int = 1, workers: int = 1) -> None:
+    """Refuse a ``repeats`` below 1 or a ``workers`` outside ``[1, MAX_WORKERS]`` before any scan
+    runs, saying which was wrong and what is allowed. The trials, ``ultrahit table1`` and
+    ``ultrahit generate`` share it, so one count means the same everywhere; each default is
+    valid, so a caller passes only the counts it has."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be an integer of at least 1, got {repeats!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= MAX_WORKERS:
+        raise ValueError(f"workers must be an integer in [1, {MAX_WORKERS}], got {workers!r}")
+
+
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),
                motions: Iterable[str | None] = (None,), repeats: int = 1, seed: int = 0,
                env: ScanEnv | None = None, progress: bool = True,
@@ -190,10 +202,7 @@ def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[s
 
     ``workers > 1`` runs scans in that many processes; results keep the job order.
     """
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ValueError(f"repeats must be an integer of at least 1, got {repeats!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
-        raise ValueError(f"workers must be an integer in [1, 64], got {workers!r}")
+    check_counts(repeats=repeats, workers=workers)
     policy_kwargs = dict(policy_kwargs or {})
     make_policy(policy_name, **policy_kwargs)  # fail fast on a bad name or argument
     combos = [(s, st, m, r) for s in subjects for st in starts for m in motions for r in range(repeats)]
