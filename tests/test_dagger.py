@@ -206,3 +206,15 @@ def test_bad_dagger_input_is_a_clear_error(tmp_path, capsys):
         DaggerConfig(history_dropout=1.0)
     with pytest.raises(ValueError, match="loop_escape_steps"):
         DaggerConfig(loop_escape_steps=0)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("workers", 0, "workers must be an integer of at least 1, got 0"),
+    ("workers", 65, "workers must be an integer in [1, 64], got 65"),
+    ("rounds", -1, "rounds must be an integer of at least 0, got -1"),
+    ("epochs", True, "epochs must be an integer of at least 1, got True"),
+])
+def test_dagger_config_names_the_bad_count_and_what_is_allowed(field, value, message):
+    with pytest.raises(ValueError) as e:
+        DaggerConfig(**{field: value})
+    assert message in str(e.value)

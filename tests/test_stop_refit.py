@@ -163,3 +163,14 @@ def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_
 def test_stop_refit_config_refuses_values_outside_their_range_and_says_what_is_allowed(bad):
     with pytest.raises(ValueError, match="must"):
         StopRefitConfig(**bad)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("workers", 0, "workers must be an integer in [1, 64], got 0"),
+    ("val_subjects", -1, "val_subjects must be an integer of at least 0, got -1"),
+    ("scans_per_subject", 0, "scans_per_subject must be an integer of at least 1, got 0"),
+])
+def test_stop_refit_config_names_the_bad_count_and_what_is_allowed(field, value, message):
+    with pytest.raises(ValueError) as e:
+        StopRefitConfig(**{field: value})
+    assert message in str(e.value)

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from ..anatomy import Population
 from ..data import DatasetReader, DatasetWriter, EpisodeMeta, rollout_schema
 from ..data.atomic import atomic_write_json
+from ..evaluation.trials import check_counts
 from ..generation import JOB_TAG, jobs_in
 from ..models import StopModel, load_pretrained, save_pretrained
 from ..models.stop import select_stage
@@ -126,9 +127,10 @@ class DaggerConfig:
         object.__setattr__(self, "stages", tuple(sorted(stages)))
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
                   "workers", "threads"):
-            v = getattr(self, k)
-            if not isinstance(v, int) or v < (0 if k in ("rounds", "val_subjects") else 1):
-                raise ValueError(f"DaggerConfig.{k} must be a positive integer, got {v!r}")
+            v, lo = getattr(self, k), (0 if k in ("rounds", "val_subjects") else 1)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"DaggerConfig.{k} must be an integer of at least {lo}, got {v!r}")
+        check_counts(workers=self.workers)  # the same [1, 64] as every other trial runner
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"DaggerConfig.beta0 must be in [0, 1], got {self.beta0!r}")
         if not 0.0 <= self.history_dropout < 1.0:

@@ -40,6 +40,7 @@ import torch.nn.functional as F
 
 from ..anatomy import Population
 from ..data.atomic import atomic_write_json
+from ..evaluation.trials import check_counts
 from ..models import StopConfig, StopModel, load_pretrained, save_pretrained
 from ..policies.learned import LearnedPolicyConfig
 from ..policies.learned_run import resolve_run
@@ -95,8 +96,11 @@ class StopRefitConfig:
     def __post_init__(self) -> None:
         if self.train_subjects is not None and self.train_subjects < 1:
             raise ValueError(f"train_subjects must be at least 1 (or None: all), got {self.train_subjects}")
-        if self.scans_per_subject < 1 or self.val_subjects < 0 or self.workers < 1 or self.epochs < 1:
-            raise ValueError("scans_per_subject, workers and epochs must be >= 1 and val_subjects >= 0")
+        for k, lo in (("scans_per_subject", 1), ("val_subjects", 0), ("epochs", 1)):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{k} must be an integer of at least {lo}, got {v!r}")
+        check_counts(workers=self.workers)
         if self.fine_tune_epochs < 0 or self.fine_tune_lr <= 0:
             raise ValueError("fine_tune_epochs must be >= 0 and fine_tune_lr > 0")
         if self.fine_tune_img_size is not None and not 32 <= self.fine_tune_img_size <= 512:
