@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from ultrahit.robot.actions import get_action
 
@@ -12,12 +12,15 @@ SEED = Field(0, ge=0, lt=2**31, description="random seed of the start pose / mot
 
 
 class _Body(BaseModel):
+    # Booleans are strict: only JSON true / false. Pydantic's lax mode would take "yes", 1 or
+    # "on" as true, and a deliberate act (resetting the e-stop, taking control by force) must
+    # not be triggered by a value the client never meant as a yes.
     model_config = ConfigDict(extra="forbid")
 
 
 class AcquireBody(_Body):
     client: str = Field(..., min_length=1, max_length=64, description="who takes control (shown to everyone)")
-    force: bool = Field(False, description="take control from another client deliberately")
+    force: StrictBool = Field(False, description="take control from another client deliberately")
 
 
 class ModeBody(_Body):
@@ -27,7 +30,7 @@ class ModeBody(_Body):
 class ActionBody(_Body):
     action: str = Field(..., description="action name ('forward', 'yaw+', ...), UltraBot key ('i', '9', ...) "
                                          "or 'stop' / 'x' to end the current stage")
-    wait: bool = Field(False, description="return only when the decision has finished (~0.67 s)")
+    wait: StrictBool = Field(False, description="return only when the decision has finished (~0.67 s)")
 
     @field_validator("action")
     @classmethod
@@ -64,7 +67,7 @@ class ScanBody(EpisodeBody):
     run: Optional[str] = Field(None, min_length=1, max_length=500,
                                description="run folder of a learned policy (written by `ultrahit train --out`; "
                                            "default: the console's model)")
-    record: bool = Field(False, description="record the scan into the dataset (saved when it ends)")
+    record: StrictBool = Field(False, description="record the scan into the dataset (saved when it ends)")
     operator: Optional[str] = Field(None, max_length=80)
     notes: str = Field("", max_length=2000)
 
@@ -89,4 +92,4 @@ class EstopBody(_Body):
 
 
 class EstopResetBody(_Body):
-    confirm: bool = Field(..., description="must be true: resetting the emergency stop is deliberate")
+    confirm: StrictBool = Field(..., description="must be true: resetting the emergency stop is deliberate")

@@ -46,6 +46,10 @@ BAD = [
     ("post", "/api/trials", {"policy": "nope", "split": "test"}, "unknown policy"),
     ("post", "/api/control/acquire", {"client": ""}, "client"),
     ("post", "/api/estop/reset", {}, "confirm"),
+    ("post", "/api/estop/reset", {"confirm": "yes"}, "confirm"),
+    ("post", "/api/estop/reset", {"confirm": 1}, "confirm"),
+    ("post", "/api/estop/reset", {"confirm": "true"}, "confirm"),
+    ("post", "/api/control/acquire", {"client": "x", "force": "on"}, "force"),
 ]
 
 
