@@ -171,3 +171,37 @@ def test_e2e_stop_weight_raises_the_stop_class_and_is_part_of_the_run(data, tmp_
     assert "e2e_epochs (saved 1, now 2)" in capsys.readouterr().err
     assert main(common + ["--e2e-epochs", "0"]) == 2
     assert "--e2e-epochs must be a positive integer" in capsys.readouterr().err
+
+
+def test_a_finished_model_or_another_dataset_is_never_trained_over(data, tmp_path, capsys):
+    """A shipped or DAgger run keeps its weights but no training state; training into it, or
+    into a run made from other data, is refused before anything is written."""
+    preset = get_preset("tiny", **FAST)
+    out = tmp_path / "r"
+    train_run(data, preset, out, "stop", log=lambda s: None)
+    weights = (out / "stop" / "pretrained_model" / "model.safetensors").read_bytes()
+    card = (out / "run.json").read_bytes()
+    other = synthetic_dataset(tmp_path / "other", size=32, episodes={"train": 2, "val": 1}, frames_per_stage=3,
+                              seed=5)
+    assert main(["train", "--data", str(other), "--preset", "tiny", "--out", str(out), "--model", "stop",
+                 "--lengths", "1,2"]) == 2
+    err = capsys.readouterr().err
+    assert "is another dataset" in err and "use another --out" in err and err.count("\n") == 1
+    import shutil
+    shutil.rmtree(out / "stop" / "training_state")  # as in a shipped model folder
+    with pytest.raises(ValueError, match="already holds a trained model"):
+        train_run(data, preset, out, "stop", resume=True, log=lambda s: None)
+    assert (out / "stop" / "pretrained_model" / "model.safetensors").read_bytes() == weights
+    assert (out / "run.json").read_bytes() == card
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--device", "foo"], "unknown device 'foo'"),
+    (["--epochs-scale", "0"], "--epochs-scale must be a positive number"),
+    (["--lengths", "0,5"], "lengths (window lengths T) must be integers of at least 1"),
+])
+def test_bad_training_options_are_one_line_errors(data, tmp_path, capsys, args, message):
+    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(tmp_path / "r"), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "r").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 from dataclasses import replace
@@ -43,6 +44,8 @@ def run_train(args: argparse.Namespace) -> int:
     from .run import train_run
     preset = get_preset(args.preset)
     if args.device:
+        from .loop import pick_device
+        pick_device(args.device)  # an unknown or absent device is refused before the data loads
         preset = replace(preset, device=args.device)
     if args.lengths:
         try:
@@ -50,6 +53,8 @@ def run_train(args: argparse.Namespace) -> int:
         except ValueError:
             raise ValueError(f"--lengths must be comma-separated integers like 1,5; got {args.lengths!r}") from None
         preset = replace(preset, lengths=lengths)
+    if not (math.isfinite(args.epochs_scale) and args.epochs_scale > 0):
+        raise ValueError(f"--epochs-scale must be a positive number, got {args.epochs_scale}")
     if args.epochs_scale != 1.0:
         sc = lambda n: max(1, round(n * args.epochs_scale))  # noqa: E731
         preset = replace(preset, policy_epochs=sc(preset.policy_epochs), cnn_epochs=sc(preset.cnn_epochs),

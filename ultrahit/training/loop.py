@@ -43,9 +43,15 @@ def pick_device(name: str = "auto") -> torch.device:
     """``auto``: CUDA (this rank's GPU under torchrun) when present, else CPU."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"unknown device {name!r}: use auto, cpu or cuda (cuda:N for one GPU)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but no CUDA device is available (use auto or cpu)")
     if name == "cuda":
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    return torch.device(name)
+    return dev
 
 
 @dataclass
@@ -109,8 +115,14 @@ def fit(model: nn.Module, spec: FitSpec, step: StepFn, validate: ValFn, device: 
     torch.set_flush_denormal(True)
     out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)
-    if not resume and (out / "training_state" / "latest.json").exists():
+    has_state = (out / "training_state" / "latest.json").exists()
+    if not resume and has_state:
         raise CheckpointError(f"{out} already holds a training run; pass --resume to continue it or use another --out")
+    if not has_state and (out / "pretrained_model" / "model.safetensors").exists():
+        # A shipped or DAgger model keeps its weights but not its training state: training
+        # here would replace a finished model that nothing could bring back.
+        raise CheckpointError(f"{out} already holds a trained model (pretrained_model/) and no training state to "
+                              f"resume; training would replace it: use another --out (or delete {out} yourself)")
     _check_resume_config(out, model)
     model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]

@@ -87,6 +87,9 @@ class TrainPreset:
             raise ValueError(f"e2e_stop_weight must be positive, got {self.e2e_stop_weight!r}")
         if self.stop_imbalance not in STOP_IMBALANCE + ("auto",):
             raise ValueError(f"stop_imbalance must be one of {STOP_IMBALANCE + ('auto',)}, got {self.stop_imbalance!r}")
+        bad = [t for t in self.lengths if isinstance(t, bool) or not isinstance(t, int) or t < 1]
+        if bad:
+            raise ValueError(f"lengths (window lengths T) must be integers of at least 1, got {list(self.lengths)}")
         lengths = tuple(sorted(set(self.lengths) | {1, self.seq_len}))
         object.__setattr__(self, "lengths", lengths)
 

@@ -72,12 +72,15 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None)
+    if prev and prev.get("dataset_fingerprint") not in (None, table.fingerprint):
+        # One run's card names one dataset: a model trained on other data beside the others
+        # would be described as trained on this one.
+        raise ValueError(f"{out} was trained on {prev.get('dataset')} (fingerprint {prev['dataset_fingerprint']}); "
+                         f"{data} is another dataset (fingerprint {table.fingerprint}): use another --out")
     out.mkdir(parents=True, exist_ok=True)  # only once the data loads: a bad --data leaves no empty run folder
     log(f"dataset {data}: {len(table.frames)} frames, fingerprint {table.fingerprint}, "
         f"train subjects {len(table.subjects_by_split().get('train', ()))}, val {len(table.subjects_by_split().get('val', ()))}"
         f" | device {device} | peak RSS {peak_rss_mb():.0f} MiB")
-    if prev and prev["dataset_fingerprint"] != table.fingerprint:
-        log(f"warning: {data} differs from the dataset this run started on ({prev['dataset_fingerprint']})")
     summary: dict[str, Any] = prev or {"models": {}}
     summary.update({"preset": preset.to_dict(), "dataset": str(Path(data).resolve()),
                     "dataset_fingerprint": table.fingerprint, "source_size": list(table.source_size),
