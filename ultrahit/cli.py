@@ -108,6 +108,24 @@ _RUN_HELP = ("trained run folder (`ultrahit train --out`) for the learned polici
              "e2e-single); default: the shipped models/ultrahit-cpu/")
 
 
+def _output_file(path: str, suffix: str, option: str, overwrite: bool) -> Path:
+    """``path`` as the file a command will write, checked before any work is done: not a folder,
+    ending in ``suffix`` (added when it has none), and, unless ``overwrite``, not an existing file
+    (results already saved are never replaced)."""
+    if not path.strip():
+        raise ValueError(f"{option} is empty: give the {suffix} file to write")
+    out = Path(path)
+    if out.is_dir():
+        raise ValueError(f"{option} {path} is a folder; give the file to write, e.g. {out / ('result' + suffix)}")
+    if not out.suffix:
+        out = out.with_suffix(suffix)
+    if out.suffix.lower() != suffix:
+        raise ValueError(f"{option} {path} must be a {suffix} file")
+    if not overwrite and out.exists():
+        raise ValueError(f"{option} {out} already exists; give a new path (results already saved are never replaced)")
+    return out
+
+
 def _build_scan(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rule-based", help="registered policy name (see `ultrahit policies`)")
     p.add_argument("--subject", default="standard", help="subject spec (see `ultrahit subject --help`)")
@@ -125,6 +143,7 @@ def _run_scan(args: argparse.Namespace) -> int:
     from .evaluation.plots import key_steps, scan_report
     from .evaluation.trials import policy_kwargs_for, run_scan
     from .policies import make_policy
+    report = _output_file(args.out, ".png", "--out", overwrite=True)  # a report PNG is redrawn, like a plot
     subj = resolve_subject(args.subject, _population(args))
     policy = make_policy(args.policy, **policy_kwargs_for([args.policy], args.run)[args.policy])
     env = ScanEnv()
@@ -135,7 +154,7 @@ def _run_scan(args: argparse.Namespace) -> int:
     title = (f"{args.policy} on {subj.subject_id} ({args.start} start, {args.motion}): "
              f"{'SUCCESS' if res.final_ica else 'failed: ' + str(res.failure)}, {res.scan_time_s:.0f} s, "
              f"{res.corrections} corrections")
-    out = scan_report(env.anatomy, env.trace, frames, title, args.out,
+    out = scan_report(env.anatomy, env.trace, frames, title, report,
                       safe_force_n=env.config.sim.impedance.safe_force_n)
     print(title)
     print(f"report: {out}")
@@ -164,6 +183,7 @@ def _build_trials(p: argparse.ArgumentParser) -> None:
 @command("trials", "closed-loop trials of policies over a subject split; prints Table-I metrics")(_build_trials)
 def _run_trials(args: argparse.Namespace) -> int:
     from .evaluation.trials import format_table, policy_kwargs_for, run_trials, save_results, summarize
+    save = _output_file(args.save, ".json", "--save", overwrite=False) if args.save is not None else None
     pop = _population(args)
     subjects = _trial_subjects(args, pop)
     motions = [None if m == "still" else m for m in (args.motion or ["still"])]
@@ -179,9 +199,9 @@ def _run_trials(args: argparse.Namespace) -> int:
     for s in summaries:
         fails = ", ".join(f"{k}: {v}" for k, v in s["failures"].items() if v)
         print(f"{s['policy']}: failures {fails or 'none'}")
-    if args.save:
-        save_results(all_results, args.save)
-        print(f"results: {args.save}")
+    if save is not None:
+        save_results(all_results, save)
+        print(f"results: {save}")
     return 0
 
 
@@ -363,7 +383,6 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
                    help="3-D detail: 'light' for browsers without a GPU (coarse robot meshes)")
     p.add_argument("--public-host", default=None, help="host name the operator page links the 3-D console with")
     p.add_argument("--dataset", default="datasets/console", help="where recordings are saved")
-    p.add_argument("--checkpoints", default="checkpoints", help="where learned policies look for checkpoints")
     p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
     p.add_argument("--policy", default=None,
                    help="default autonomous policy (default: ultrahit when its model folder loads, else expert)")
@@ -384,7 +403,7 @@ def _run_serve(args: argparse.Namespace) -> int:
     cfg = ConsoleConfig(host=args.host, api_port=args.port, viser_port=args.viser_port, viser=not args.no_viser,
                         viser_detail=args.viser_detail,
                         public_host=args.public_host, dataset_root=Path(args.dataset),
-                        checkpoints_root=Path(args.checkpoints), population_seed=args.population_seed,
+                        population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,
                         display_fps=args.display_fps, log_level=args.log_level,
                         allowed_origins=tuple(args.allow_origin), policy=args.policy,

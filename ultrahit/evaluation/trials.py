@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
@@ -260,6 +261,9 @@ def format_table(summaries: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
-def save_results(results: list[ScanResult], path: str) -> None:
-    with open(path, "w") as f:
-        json.dump([r.to_dict() for r in results], f, indent=1)
+def save_results(results: list[ScanResult], path: str | Path) -> None:
+    """Per-scan results as JSON, written atomically (a kill never leaves half a file)."""
+    from ..data.atomic import atomic_write_bytes
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, json.dumps([r.to_dict() for r in results], indent=1).encode())

@@ -65,7 +65,8 @@ def resolve_run(run: str | os.PathLike[str] | None) -> Path:
         return path
     path = Path(run).expanduser()
     if not path.is_dir():
-        raise RunFolderError(f"run folder {path} does not exist (a folder written by `ultrahit train --out`)")
+        what = "is a file, not a run folder" if path.exists() else "does not exist"
+        raise RunFolderError(f"run folder {path} {what} (a folder written by `ultrahit train --out`)")
     return path
 
 
