@@ -35,7 +35,10 @@ def test_generate_resumes_and_writes_labelled_episodes(tmp_path):
     root = tmp_path / "ds"
     first = generate(root, GenerateConfig.preset("tiny", subjects={"train": 1, "val": 0}), progress=False)
     assert first["new"] == 1 and not first["errors"]
-    again = generate(root, cfg, progress=False)  # the train job is already there
+    # Resuming with settings that would redefine the scan already saved is refused, before any scan.
+    with pytest.raises(ValueError, match=r"other settings \(seed \(saved 0, now 7\)\)"):
+        generate(root, GenerateConfig.preset("tiny", subjects={"train": 1, "val": 0}, seed=7), progress=False)
+    again = generate(root, cfg, progress=False)  # the train job is already there; adding a val subject is fine
     assert again["skipped"] == 1 and again["new"] == 1
     assert done_jobs(root) == {j.job_id for j in make_jobs(cfg)}
     r = DatasetReader(root)
@@ -202,3 +205,12 @@ def test_resume_after_a_kill_at_every_step_of_a_save_records_each_job_once(tmp_p
         assert r.num_frames == 5 * len(jobs) and r.info["total_episodes"] == len(jobs)
         assert done_jobs(root) == set(jobs)
     assert {"commit.parquet", "writer.json", "journal.remove", "trash.rmtree"} <= set(killed_in)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"subjects": {"train": 0, "val": 0}}, "no subjects to scan"),
+    ({"trajectories_per_subject": float("nan")}, "trajectories_per_subject must be a positive number"),
+])
+def test_a_config_that_would_scan_nothing_is_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        GenerateConfig.preset("tiny", **overrides)

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from .anatomy import Population
 from .data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
+from .data.atomic import atomic_write_json
 from .env.recording import scan_frame
 from .evaluation.trials import check_counts
 
@@ -80,8 +81,10 @@ class GenerateConfig:
                 raise ValueError(f"subjects[{k!r}] must be a non-negative integer, got {v!r}")
         if not 0.0 <= self.poor_start_share <= 1.0 or not 0.0 <= self.motion_share <= 1.0:
             raise ValueError("poor_start_share and motion_share must be in [0, 1]")
-        if self.trajectories_per_subject <= 0:
-            raise ValueError("trajectories_per_subject must be positive")
+        if not (math.isfinite(self.trajectories_per_subject) and self.trajectories_per_subject > 0):
+            raise ValueError(f"trajectories_per_subject must be a positive number, got {self.trajectories_per_subject!r}")
+        if sum(self.subjects.values()) < 1:
+            raise ValueError(f"no subjects to scan: subjects {self.subjects} (give at least one train or val subject)")
         check_counts(workers=self.workers)
 
     @classmethod
@@ -226,6 +229,35 @@ def _run_job_star(args: tuple) -> dict[str, Any]:
         return {"job": args[0], "error": f"{type(e).__name__}: {e}"}
 
 
+RECIPE_FILE = "meta/ultrahit_generation.json"  # the settings and job list a dataset was generated with
+
+
+def _recipe(cfg: GenerateConfig, jobs: list[Job]) -> dict[str, Any]:
+    """The settings (the worker count aside) and every job's definition."""
+    settings = json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
+    return {"settings": settings,
+            "jobs": {j.job_id: [j.split, j.start, j.motion, j.seed, j.record_stage2] for j in jobs}}
+
+
+def _check_recipe(root: Path, cfg: GenerateConfig, jobs: list[Job]) -> dict[str, Any] | None:
+    """Refuse to resume ``root`` when a job it already holds would now be defined otherwise
+    (another seed, start or motion share, population): job ids match, so the new settings would
+    silently apply to some scans and not others. Adding subjects or scans keeps the old jobs as
+    they were and is allowed. Returns the recipe to record (old and new jobs), or None for a
+    dataset generated before recipes were recorded."""
+    path = root / RECIPE_FILE
+    if not path.is_file():
+        return None
+    saved, now = json.loads(path.read_text()), _recipe(cfg, jobs)
+    changed = [i for i, d in now["jobs"].items() if i in saved["jobs"] and saved["jobs"][i] != d]
+    if changed:
+        a, b = saved["settings"], now["settings"]
+        diff = [f"{k} (saved {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        raise ValueError(f"{root} was generated with other settings ({', '.join(diff)}): {len(changed)} of its "
+                         f"jobs would change (e.g. {changed[0]}); resume it with the same options, or use another --out")
+    return {"settings": now["settings"], "jobs": {**saved["jobs"], **now["jobs"]}}
+
+
 def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> dict[str, Any]:
     """Generate (or resume) a dataset at ``root``; returns a summary with throughput."""
     import time
@@ -240,9 +272,13 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
                              f"resume it with --labels {'consistent' if has else 'executed'}, or use another --out")
         # Opening finishes a save that a kill interrupted (roll forward) and drops an episode
         # killed while recording; only then are the episodes the finished jobs.
+        recipe = _check_recipe(root, cfg, jobs)
         writer = DatasetWriter.open(root, schema, fps, on_incomplete="discard")
     else:
         writer = DatasetWriter(root, schema, fps, robot_type="panda-sim-probe")
+        recipe = _recipe(cfg, jobs)
+    if recipe is not None:
+        atomic_write_json(root / RECIPE_FILE, recipe)
     try:
         finished = jobs_in(writer.rows)
     except BaseException:
