@@ -41,4 +41,4 @@ EXPOSE 8000 8080
 # Container-internal bind address is 0.0.0.0; docker-compose.yml publishes the ports on the
 # host's loopback only. The token comes from ULTRAHIT_TOKEN (generated and logged if unset).
 CMD ["ultrahit", "serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080", \
-     "--dataset", "/data/datasets/console", "--checkpoints", "/data/checkpoints"]
+     "--dataset", "/data/datasets/console"]

@@ -14,7 +14,7 @@ services:
     stop_grace_period: 20s     # time to release the dataset (an unsaved episode stays journaled)
     restart: unless-stopped
     command: ["ultrahit", "serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080",
-              "--dataset", "/data/datasets/console", "--checkpoints", "/data/checkpoints"]
+              "--dataset", "/data/datasets/console"]
     ports:
       - "127.0.0.1:8000:8000"  # REST API, /docs, operator page, WebSocket /api/ws
       - "127.0.0.1:8080:8080"  # viser 3-D console
@@ -23,7 +23,7 @@ services:
       ULTRAHIT_TOKEN: "${ULTRAHIT_TOKEN:?set ULTRAHIT_TOKEN to the console token}"
     volumes:
       - ./datasets:/data/datasets        # recordings land in ./datasets/console
-      - ./checkpoints:/data/checkpoints  # learned policies' checkpoints (read)
+      - ./checkpoints:/data/checkpoints  # run folders of your own models: add "--run", "/data/checkpoints/NAME" to command (read)
     healthcheck:
       test: ["CMD", "python", "-c",
              "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=3).status != 200)"]

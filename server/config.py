@@ -41,7 +41,6 @@ class ConsoleConfig:
         token: control token for motion and recording endpoints (None: ``ULTRAHIT_TOKEN``,
             else generated at start).
         dataset_root: where recordings are saved (``datasets/console``).
-        checkpoints_root: where learned policies' checkpoints are looked for (``checkpoints``).
         population_seed, population_size: the subject population (ids S0000.., splits).
         default_subject: the subject loaded at start, so teleop works at once (``standard``).
         display_fps: ultrasound display frames rendered per second (20; >= 15 required).
@@ -77,7 +76,6 @@ class ConsoleConfig:
     public_host: str | None = None
     token: str | None = None
     dataset_root: Path = Path("datasets/console")
-    checkpoints_root: Path = Path("checkpoints")
     population_seed: int = 2025
     population_size: int = 200
     default_subject: str = "standard"
@@ -118,6 +116,13 @@ class ConsoleConfig:
                 isinstance(o, str) and o.startswith(("http://", "https://")) for o in self.allowed_origins):
             raise ValueError("ConsoleConfig.allowed_origins must be a tuple of origins like 'https://host:port', "
                              f"got {self.allowed_origins!r}")
+        root = Path(self.dataset_root)
+        blocker = next((q for q in (root, *root.parents) if q.exists()), None)
+        if blocker is not None and not blocker.is_dir():
+            # Found at start, not at the first recording: a session's demonstrations must have
+            # somewhere to go before the operator records them.
+            raise ValueError(f"dataset folder {root}: {blocker} is a file; give a folder for the recordings "
+                             "(created if missing)")
         if not isinstance(self.max_trial_scans, int) or self.max_trial_scans < 1:
             raise ValueError(f"ConsoleConfig.max_trial_scans must be a positive integer, got {self.max_trial_scans!r}")
 
