@@ -251,3 +251,16 @@ def test_the_registry_lists_the_built_in_policies_and_takes_new_ones():
         assert make_policy("test-still").act({}).action == "stop"
     finally:
         registry._EXTRA.pop("test-still", None)
+
+
+def test_building_the_cli_parser_imports_no_heavy_library():
+    """``ultrahit --help`` and every parser are built without torch, MuJoCo, numba or the web stack
+    (each sub-command imports what it runs): help stays instant, and a command that never trains
+    keeps working whatever state the training code is in."""
+    import subprocess
+    import sys
+    code = ("import sys, ultrahit.cli as c; c.build_parser(); "
+            "print(' '.join(m for m in ('torch', 'mujoco', 'numba', 'pinocchio', 'timm', 'matplotlib', 'viser', "
+            "'fastapi') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.strip() == "", f"imported at parser build: {out.stdout.strip()}"

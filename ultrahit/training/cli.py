@@ -99,12 +99,12 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def build_dagger(p: argparse.ArgumentParser) -> None:
-    from .dagger import DAGGER_PRESETS
     p.add_argument("--run", required=True, help="behaviour-cloned run folder to start from (`ultrahit train --out`)")
     p.add_argument("--out", default=None, help="DAgger folder (default: RUN-dagger); continued when it exists")
     p.add_argument("--rounds", type=int, default=None, help="DAgger rounds (default: the preset's)")
-    p.add_argument("--preset", default="cpu", choices=list(DAGGER_PRESETS),
-                   help="cpu (this machine), paper (GPU-sized), tiny (tests)")
+    # (no argparse choices: listing them would import the DAgger module, and torch with it, at
+    # parser build; get_dagger_preset refuses an unknown name listing the three)
+    p.add_argument("--preset", default="cpu", help="cpu (this machine, the default), paper (GPU-sized), tiny (tests)")
     p.add_argument("--data", default=None, help="the run's expert dataset (default: the one named in its run.json)")
     p.add_argument("--train-subjects", type=int, default=None, help="train subjects rolled out per round")
     p.add_argument("--val-subjects", type=int, default=None, help="val subjects of the closed-loop check per round")
