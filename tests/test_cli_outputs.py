@@ -48,3 +48,22 @@ def test_console_refuses_a_file_as_its_dataset_folder(tmp_path):
             ConsoleConfig(dataset_root=root)
     assert (tmp_path / "notes.txt").read_text() == "keep me"
     ConsoleConfig(dataset_root=tmp_path / "new" / "console")  # a missing folder is created later
+
+
+def test_subject_save_never_replaces_a_file_and_refuses_an_empty_path(tmp_path, capsys):
+    edited = tmp_path / "mine.json"
+    edited.write_text('{"edited": true}')
+    assert main(["subject", "S0007", "--save", str(edited)]) == 2
+    capsys.readouterr()
+    assert edited.read_text() == '{"edited": true}'
+    assert main(["subject", "S0007", "--save", ""]) == 2
+    assert "--save is empty" in capsys.readouterr().err
+    assert main(["subject", "S0007", "--save", str(tmp_path / "new.json")]) == 0
+    assert (tmp_path / "new.json").is_file()
+
+
+def test_population_seed_and_size_are_checked(capsys):
+    assert main(["population", "--population-seed", "-1"]) == 2
+    assert "population seed must be a non-negative integer" in capsys.readouterr().err
+    assert main(["subject", "S0001", "--population-size", "100000"]) == 2
+    assert "population size must be an integer in [3, 10000]" in capsys.readouterr().err

@@ -26,8 +26,10 @@ def command(name: str, help: str):
 
 
 def _add_population(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--population-seed", type=int, default=Population().seed)
-    p.add_argument("--population-size", type=int, default=Population().size)
+    p.add_argument("--population-seed", type=int, default=Population().seed,
+                   help="seed of the simulated population (subjects and their train/val/test split; default %(default)s)")
+    p.add_argument("--population-size", type=int, default=Population().size,
+                   help="subjects in the population, S0000.. (default %(default)s)")
 
 
 def _population(args: argparse.Namespace) -> Population:
@@ -64,6 +66,12 @@ def _build_subject(p: argparse.ArgumentParser) -> None:
 
 @command("subject", "print a subject's JSON (every parameter explicit)")(_build_subject)
 def _run_subject(args: argparse.Namespace) -> int:
+    if args.save is not None:
+        if not args.save.strip():
+            raise ValueError("--save is empty: give the .json file to write")
+        if Path(args.save).is_file():
+            raise ValueError(f"--save {args.save} already exists; give a new path (a saved subject, perhaps edited "
+                             "by hand, is never replaced)")
     pop = _population(args)
     subj = resolve_subject(args.subject, pop)
     d = subj.to_dict()
@@ -74,7 +82,7 @@ def _run_subject(args: argparse.Namespace) -> int:
         print(f"note: {subj.subject_id} here differs from population subject {subj.subject_id} "
               "(edited parameters); it belongs to no split", file=sys.stderr)
     print(json.dumps(d, indent=2))
-    if args.save:
+    if args.save is not None:
         print(f"saved {subj.save(args.save)}", file=sys.stderr)
     return 0
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import numbers
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,6 +113,9 @@ class Subject:
         return anat
 
 
+MAX_POPULATION = 10_000
+
+
 @dataclass(frozen=True)
 class Population:
     """A reproducible population of ``size`` subjects with disjoint train/val/test splits.
@@ -126,8 +130,13 @@ class Population:
     fractions: tuple[float, float, float] = (0.7, 0.15, 0.15)
 
     def __post_init__(self) -> None:
-        if self.size < 3:
-            raise ValueError(f"population size must be at least 3 (one per split), got {self.size}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
+            raise ValueError(f"population seed must be a non-negative integer, got {self.seed!r}")
+        # Ids are S + four digits (S0000..S9999): a larger population would name subjects no
+        # subject spec can address.
+        if isinstance(self.size, bool) or not isinstance(self.size, numbers.Integral) or not 3 <= self.size <= MAX_POPULATION:
+            raise ValueError(f"population size must be an integer in [3, {MAX_POPULATION}] (at least one subject per "
+                             f"split; ids S0000..S{MAX_POPULATION - 1}), got {self.size!r}")
         if len(self.fractions) != 3 or any(f <= 0 for f in self.fractions) or abs(sum(self.fractions) - 1) > 1e-6:
             raise ValueError(f"fractions must be three positive numbers summing to 1 (train, val, test), "
                              f"got {self.fractions}")
