@@ -75,7 +75,15 @@ def validation_detail(errors: Iterable[dict[str, Any]]) -> tuple[str, list[dict[
         inp = e.get("input")
         if isinstance(inp, float) and not math.isfinite(inp):
             msg = f"must be a finite number, got {inp} (NaN and Infinity are not allowed)"
-        parts.append(f"{loc}: {msg}" if loc else msg)
+        if e.get("type") == "json_invalid":
+            # (pydantic's loc here is the character offset, and its message "JSON decode error")
+            err = (e.get("ctx") or {}).get("error", "")
+            parts.append(f"the body is not valid JSON (at character {loc or '?'}{': ' + str(err) if err else ''}); "
+                         "send a JSON object with Content-Type: application/json")
+        elif e.get("type") == "model_attributes_type" or (e.get("type") == "dict_type" and not loc):
+            parts.append("the body must be a JSON object with Content-Type: application/json")
+        else:
+            parts.append(f"{loc}: {msg}" if loc else msg)
         safe.append(finite_safe({k: v for k, v in e.items() if k in ("type", "loc", "msg", "input")}))
     return "; ".join(parts) or "invalid request", safe
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from ultrahit.robot.actions import get_action
 
@@ -85,6 +85,20 @@ class TrialBody(_Body):
                                                         max_length=2)
     repeats: int = Field(1, ge=1, le=20)
     seed: int = SEED
+
+    @model_validator(mode="after")
+    def _one_cohort(self) -> "TrialBody":
+        # A split beside explicit subjects (or a count without a split) would be silently
+        # ignored, and a condition listed twice would run every scan twice (use repeats).
+        if self.subjects is not None and (self.split is not None or self.count is not None):
+            raise ValueError("give either subjects or a split (with an optional count), not both")
+        if self.count is not None and self.split is None:
+            raise ValueError("count needs a split (the first N subjects of it)")
+        for name in ("starts", "motions"):
+            values = getattr(self, name)
+            if len(set(values)) != len(values):
+                raise ValueError(f"{name} lists a condition twice ({values}); use repeats for more scans")
+        return self
 
 
 class EstopBody(_Body):

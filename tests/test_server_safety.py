@@ -230,3 +230,13 @@ def test_annotated_image_has_depth_scale(api):
     assert (ann[:, -2, :] > 200).all(axis=1).mean() > 0.9  # the white depth axis on the right edge
     ticks = (ann[:, -12:-4, :] > 200).all(axis=2).all(axis=1)  # tick rows: white across the tick length
     assert 4 <= ticks.sum() <= 40  # one per 5 mm over 40 mm (anti-aliased: a row or two each)
+
+
+@pytest.mark.parametrize("body, content_type, words", [
+    (b'{"mode": "teleop"', "application/json", "not valid JSON"),
+    (b'{"mode": "teleop"}', "text/plain", "must be a JSON object"),
+])
+def test_a_body_that_is_not_a_json_object_says_so(api, body, content_type, words):
+    r = api.http.request("PUT", "/api/mode", content=body, headers={**api.headers(), "Content-Type": content_type})
+    assert r.status_code == 422, r.text
+    assert words in r.json()["detail"], r.json()["detail"]
