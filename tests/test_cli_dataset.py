@@ -132,6 +132,8 @@ def test_import_and_export_ultrabot_commands_refuse_a_duplicate_import(tmp_path,
     assert len(lines) == 1 + len(ROWS)
     code, out, err = run(capsys, "dataset", "export-ultrabot", str(dest), str(tmp_path / "out"))
     assert code == 2 and "not empty" in err
+    code, out, err = run(capsys, "dataset", "export-ultrabot", str(dest), str(tmp_path / "none"), "--split", "test")
+    assert code == 2 and "no episodes in split(s) test" in err and not (tmp_path / "none").exists()
     # the exported CSV is a different file: importing it into a second dataset works
     code, out, err = run(capsys, "dataset", "import-ultrabot", str(tmp_path / "out" / "meta.csv"),
                          str(tmp_path / "ds2"))

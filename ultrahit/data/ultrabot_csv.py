@@ -243,6 +243,10 @@ def export_ultrabot_csv(dataset: str | os.PathLike[str], out_dir: str | os.PathL
     for need in ("action", "label.stage", image_key):
         if need not in feats:
             raise KeyError(f"dataset has no {need!r} feature; UltraBot's CSV needs it")
+    if not reader.episode_indices:
+        have = sorted({str(r.get("split")) for r in reader.all_episode_rows})
+        raise ValueError(f"{dataset} has no episodes in split(s) {', '.join(splits or ())}; "
+                         f"its episodes are in: {', '.join(have) or 'none'} (nothing written)")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
