@@ -67,3 +67,14 @@ def test_population_seed_and_size_are_checked(capsys):
     assert "population seed must be a non-negative integer" in capsys.readouterr().err
     assert main(["subject", "S0001", "--population-size", "100000"]) == 2
     assert "population size must be an integer in [3, 10000]" in capsys.readouterr().err
+
+
+def test_help_states_the_defaults_and_the_version_is_printed(capsys):
+    with pytest.raises(SystemExit):
+        main(["scan", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for said in ("(default: rule-based)", "(default: standard)", "(default: outputs/scan.png)", "(default: good)"):
+        assert said in text
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out.startswith("ultrahit ")

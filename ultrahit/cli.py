@@ -27,7 +27,8 @@ def command(name: str, help: str):
 
 def _add_population(p: argparse.ArgumentParser) -> None:
     p.add_argument("--population-seed", type=int, default=Population().seed,
-                   help="seed of the simulated population (subjects and their train/val/test split; default %(default)s)")
+                   help="seed of the simulated population (its subjects and their train/val/test split; "
+                        "default %(default)s)")
     p.add_argument("--population-size", type=int, default=Population().size,
                    help="subjects in the population, S0000.. (default %(default)s)")
 
@@ -137,9 +138,10 @@ def _output_file(path: str, suffix: str, option: str, overwrite: bool) -> Path:
 def _build_scan(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rule-based", help="registered policy name (see `ultrahit policies`)")
     p.add_argument("--subject", default="standard", help="subject spec (see `ultrahit subject --help`)")
-    p.add_argument("--start", default="good", choices=["good", "poor"])
-    p.add_argument("--motion", default="still", choices=["still", "moderate"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start", default="good", choices=["good", "poor"],
+                   help="start pose: good, or poor (CCA faint, near the edge)")
+    p.add_argument("--motion", default="still", choices=["still", "moderate"], help="patient motion during the scan")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose, motion and image noise")
     p.add_argument("--out", default="outputs/scan.png", help="PNG report path")
     p.add_argument("--run", default=None, help=_RUN_HELP)
     _add_population(p)
@@ -175,13 +177,15 @@ _SUBJECT_HELP = ("subject(s) to run instead of a split: any subject spec (see `u
 
 def _build_trials(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", action="append", default=None, help="policy name(s); default rule-based")
-    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="population split of the subjects")
     p.add_argument("--subjects", type=int, default=None, help="first N subjects of the split (default all)")
     p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
-    p.add_argument("--start", action="append", default=None, choices=["good", "poor"])
-    p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"])
-    p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start", action="append", default=None, choices=["good", "poor"],
+                   help="start condition(s), repeatable (default good)")
+    p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"],
+                   help="patient motion(s), repeatable (default still)")
+    p.add_argument("--repeats", type=int, default=1, help="scans per subject x start x motion")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose, motion and image noise")
     p.add_argument("--save", help="write per-scan results as JSON here")
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     p.add_argument("--run", default=None, help=_RUN_HELP)
@@ -229,13 +233,13 @@ def _build_table1(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", action="append", default=None, metavar="POLICY[=RUN]",
                    help="registered policy, optionally with its training run folder (ultrahit=runs/cpu); "
                         "repeat for more (default: every registered method of the paper's Table I + expert)")
-    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="population split of the subjects")
     p.add_argument("--subjects", type=int, default=None, help="first N subjects of the split (default all)")
     p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
     p.add_argument("--start", action="append", default=None, choices=["good", "poor"], help="default good")
     p.add_argument("--motion", action="append", default=None, choices=["still", "moderate"], help="default still")
     p.add_argument("--repeats", type=int, default=1, help="scans per subject x start x motion")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose, motion and image noise")
     p.add_argument("--encoder", default=None, metavar="RUN",
                    help="run folder whose Stop Model encodes frames for the cosine similarity "
                         "(default: the first --method run folder; none: the column is n/a)")
@@ -279,11 +283,12 @@ def _run_table1(args: argparse.Namespace) -> int:
 
 
 def _build_executor(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="population split of the subjects")
     p.add_argument("--subjects", type=int, default=None, help="first N subjects (default all)")
     p.add_argument("--subject", action="append", default=None, help=_SUBJECT_HELP)
-    p.add_argument("--start", default="good", choices=["good", "poor"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start", default="good", choices=["good", "poor"],
+                   help="start pose: good, or poor (CCA faint, near the edge)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start pose, motion and image noise")
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     _add_population(p)
 
@@ -466,12 +471,33 @@ def _run_stop_refit(args: argparse.Namespace) -> int:
     return run_stop_refit_cli(args)
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Help that states each option's default, unless its help already says it or it has none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if ("default" in text or d is None or d is False or d == [] or d is argparse.SUPPRESS
+                or not action.option_strings or action.nargs == 0):
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ultrahit", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (help_, build, _) in COMMANDS.items():
-        build(sub.add_parser(name, help=help_, description=help_))
+        build(sub.add_parser(name, help=help_, description=help_, formatter_class=_DefaultsFormatter))
     return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("ultrahit")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def main(argv: list[str] | None = None) -> int:
