@@ -329,6 +329,8 @@ def _build_generate(p: argparse.ArgumentParser) -> None:
 @command("generate", "record expert demonstrations into a LeRobot v3.0 dataset (resumable)")(_build_generate)
 def _run_generate(args: argparse.Namespace) -> int:
     from .generation import GenerateConfig, generate
+    if not args.out.strip():
+        raise ValueError("--out is empty: give the dataset folder to create or resume")
     over: dict = {"population_seed": args.population_seed, "population_size": args.population_size}
     base = GenerateConfig.preset(args.preset)
     if args.train_subjects is not None or args.val_subjects is not None:

@@ -45,6 +45,8 @@ def run_dataset(args: argparse.Namespace) -> int:
     path = Path(args.path)
     if not path.is_dir():
         raise ValueError(f"{args.path} is not a folder (a dataset is a folder with meta/info.json)")
+    if args.png is not None and Path(args.png).is_dir():
+        raise ValueError(f"--png {args.png} is a folder; give the PNG file to write, e.g. {Path(args.png) / 'summary.png'}")
     if args.png is not None and Path(args.png).exists():
         raise ValueError(f"{args.png} exists; a summary never overwrites a file: pass another --png or remove it")
     problems, notes = check_dataset(path)
