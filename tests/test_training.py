@@ -205,3 +205,18 @@ def test_bad_training_options_are_one_line_errors(data, tmp_path, capsys, args, 
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_the_run_card_reads_a_dagger_rounds_model_metrics(tiny_run, tmp_path):
+    """A DAgger round's run.json lists each model's metrics directly (not under "best"); a card
+    written for such a folder (e.g. after training a missing model into it) must not fail."""
+    import shutil
+
+    from ultrahit.training.report import write_card
+    run = tmp_path / "round"
+    shutil.copytree(tiny_run, run)
+    s = json.loads((run / "run.json").read_text())
+    name = next(iter(s["models"]))
+    s["models"][name] = dict(s["models"][name]["best"])  # the DAgger shape
+    card = write_card(run, s).read_text()
+    assert f"| {name} |" in card

@@ -71,8 +71,9 @@ def write_card(run: Path, s: dict[str, Any]) -> Path:
           "| model | epoch | accuracy | precision | recall | F1 | wall s | samples/s | peak RSS MiB |",
           "|---|---|---|---|---|---|---|---|---|"]
     for name, m in sorted(s.get("models", {}).items()):
-        b, t = m["best"], s["timings"].get(name, {})
-        if not b:
+        # (a DAgger round's run.json lists each model's metrics directly, not under "best")
+        b, t = (m.get("best", m) if isinstance(m, dict) else {}), s.get("timings", {}).get(name, {})
+        if not b or not all(k in b for k in ("accuracy", "precision", "recall", "f1")):
             continue
         L.append(f"| {name} | {b.get('epoch', '')} | {b['accuracy']:.3f} | {b['precision']:.3f} | {b['recall']:.3f} | "
                  f"{b['f1']:.3f} | {t.get('wall_s', '')} | {t.get('samples_per_s', '')} | {t.get('peak_rss_mb', '')} |")
