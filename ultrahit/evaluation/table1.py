@@ -33,7 +33,7 @@ from tqdm import tqdm
 from ..anatomy import Subject
 from ..env import ScanEnv
 from ..policies import available_policies, make_policy
-from ..policies.registry import LEARNED_POLICIES, takes_run_folder
+from ..policies.registry import LEARNED_POLICIES, refuses_run_folder, takes_run_folder
 from .features import FeatureEncoder, load_run_encoder
 from .stats import cosine_max, scan_force_figures
 # The folder's bookkeeping lives in .table1_folder; its names stay importable from here.
@@ -102,12 +102,12 @@ def parse_methods(specs: Sequence[str]) -> list[MethodSpec]:
             raise ValueError(f"method {name!r} is not a registered policy; registered: {', '.join(known)}"
                              + (" (the learned policies register when their package is installed)"
                                 if name in PAPER_METHODS else ""))
-        if run is not None and not takes_run_folder(name):
-            raise ValueError(f"method {name!r} takes no run folder (only the learned policies do: "
-                             f"{', '.join(LEARNED_POLICIES)}); write it as {name!r} alone")
         if run is not None and not Path(run).is_dir():
             raise ValueError(f"run folder {run!r} of method {name!r} "
                              + ("is a file, not a folder" if Path(run).exists() else "does not exist"))
+        if run is not None and refuses_run_folder(name):
+            raise ValueError(f"method {name!r} takes no run folder (of the built-in policies only the learned ones "
+                             f"do: {', '.join(LEARNED_POLICIES)}); write it as {name!r} alone")
         out.append(MethodSpec(name, run))
     names = [m.policy for m in out]
     out = [MethodSpec(m.policy, m.run, f"{m.policy}[{Path(m.run).name}]" if names.count(m.policy) > 1 and m.run

@@ -43,6 +43,12 @@ def takes_run_folder(name: str) -> bool:
     return name in LEARNED_POLICIES
 
 
+def refuses_run_folder(name: str) -> bool:
+    """True for the built-in policies that take no run folder (the rule-based ones, the
+    expert); a policy registered elsewhere may take one, so it is never refused here."""
+    return name in _builtin() and not takes_run_folder(name)
+
+
 def _builtin() -> dict[str, tuple[str, Factory]]:
     """The built-in policies: name -> (description, factory)."""
     from .expert import Expert
