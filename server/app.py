@@ -86,6 +86,10 @@ class ConsoleServer:
                 self.stop()
                 raise RuntimeError(f"the API server did not start on {self.config.host}:{self.config.api_port}")
             time.sleep(0.02)
+        st = self.service.loop.call("mark_ready")
+        log.info("console ready after %d ticks; start-up ran %d ticks late and dropped %d (before the REST API was up; "
+                 "the console's figures count from now)", st["ticks"], st["late_ticks"],
+                 st["dropped_ticks"])
         return self
 
     def stop(self) -> None:

@@ -85,6 +85,10 @@ class SimulationLoop(SimulationCommands):
         #: and the largest lag of a tick (seconds) since the current scan started.
         self.late_ticks = 0
         self.max_tick_lag_s = 0.0
+        #: The counters when the console became ready (subject loaded, 3-D scene built, API up):
+        #: the snapshot reports lateness from then on, and these start-up figures beside it.
+        self.startup: dict[str, Any] | None = None
+        self._late_base = self._dropped_base = 0
         self._frame: tuple[int, np.ndarray | None] = (0, None)
         self._frame_labels: np.ndarray | None = None
         self.snapshot: dict[str, Any] = {"seq": 0, "message": "starting"}
@@ -94,6 +98,7 @@ class SimulationLoop(SimulationCommands):
             "policy_decision": self._cmd_policy_decision, "policy_error": self._cmd_policy_error,
             "reset_estop": self._cmd_reset_estop, "probe_pose": self._cmd_probe_pose,
             "check_motion": self._cmd_check_motion, "episode_result": self._cmd_episode_result,
+            "mark_ready": self._cmd_mark_ready,
         }
 
     # --- other threads ---------------------------------------------------------------------

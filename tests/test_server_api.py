@@ -31,6 +31,11 @@ def test_health_and_state(api):
     assert rob["safe_force_n"] == pytest.approx(10.0)
     assert s["rtf"] > 0 and s["display"]["frame"] > 0
     assert s["tick"] > 0 and s["sim_time_s"] > 0
+    # Start-up lateness (loading the subject and kernels, before the API is up) is kept apart:
+    # the console's counters start at zero when it is ready.
+    st = s["startup"]
+    assert set(st) == {"late_ticks", "dropped_ticks", "ticks"} and 0 < st["ticks"] <= s["tick"]
+    assert s["late_ticks"] >= 0 and s["dropped_ticks"] >= 0
 
 
 def test_openapi_lists_the_endpoints(api):
