@@ -44,8 +44,6 @@ class SimulationCommands:
     late_ticks: int
     dropped_ticks: int
     startup: dict[str, Any] | None
-    _late_base: int
-    _dropped_base: int
 
     def _cmd_check_motion(self, purpose: str = "motion") -> dict[str, Any]:
         """Fail fast, before an expensive preparation, when motion would be refused."""
@@ -172,6 +170,5 @@ class SimulationCommands:
         """The console is ready: keep the start-up lateness (loading the subject, building the
         3-D scene, compiling kernels, before the REST API is up) apart from operation's."""
         self.startup = {"late_ticks": self.late_ticks, "dropped_ticks": self.dropped_ticks, "ticks": self.ticks}
-        self._late_base, self._dropped_base = self.late_ticks, self.dropped_ticks
         self.max_tick_lag_s = 0.0
         return dict(self.startup)

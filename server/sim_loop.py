@@ -88,7 +88,6 @@ class SimulationLoop(SimulationCommands):
         #: The counters when the console became ready (subject loaded, 3-D scene built, API up):
         #: the snapshot reports lateness from then on, and these start-up figures beside it.
         self.startup: dict[str, Any] | None = None
-        self._late_base = self._dropped_base = 0
         self._frame: tuple[int, np.ndarray | None] = (0, None)
         self._frame_labels: np.ndarray | None = None
         self.snapshot: dict[str, Any] = {"seq": 0, "message": "starting"}

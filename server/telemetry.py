@@ -158,8 +158,8 @@ def build_snapshot(loop: SnapshotSource, obs: dict[str, Any] | None, sim_time: f
         "sim_time_s": round(sim_time, 3),
         "rtf": round(rtf, 3),
         # Since the console became ready; what start-up cost is in "startup".
-        "dropped_ticks": loop.dropped_ticks - getattr(loop, "_dropped_base", 0),
-        "late_ticks": getattr(loop, "late_ticks", 0) - getattr(loop, "_late_base", 0),
+        "dropped_ticks": loop.dropped_ticks - (getattr(loop, "startup", None) or {}).get("dropped_ticks", 0),
+        "late_ticks": getattr(loop, "late_ticks", 0) - (getattr(loop, "startup", None) or {}).get("late_ticks", 0),
         "startup": getattr(loop, "startup", None),
         "max_tick_lag_ms": round(1e3 * getattr(loop, "max_tick_lag_s", 0.0), 2),
         "mode": loop.mode,

@@ -251,8 +251,8 @@ def _check_recipe(root: Path, cfg: GenerateConfig, jobs: list[Job]) -> dict[str,
     saved, now = json.loads(path.read_text()), _recipe(cfg, jobs)
     changed = [i for i, d in now["jobs"].items() if i in saved["jobs"] and saved["jobs"][i] != d]
     if changed:
-        a, b = saved["settings"], now["settings"]
-        diff = [f"{k} (saved {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        from .training.presets import setting_changes  # (torch-free)
+        diff = setting_changes(saved["settings"], now["settings"])
         raise ValueError(f"{root} was generated with other settings ({', '.join(diff)}): {len(changed)} of its "
                          f"jobs would change (e.g. {changed[0]}); resume it with the same options, or use another --out")
     return {"settings": now["settings"], "jobs": {**saved["jobs"], **now["jobs"]}}

@@ -264,6 +264,4 @@ def format_table(summaries: list[dict[str, Any]]) -> str:
 def save_results(results: list[ScanResult], path: str | Path) -> None:
     """Per-scan results as JSON, written atomically (a kill never leaves half a file)."""
     from ..data.atomic import atomic_write_bytes
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, json.dumps([r.to_dict() for r in results], indent=1).encode())
+    atomic_write_bytes(Path(path), json.dumps([r.to_dict() for r in results], indent=1).encode())

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from ..policies.learned_run import pick_device as resolve_device
 from ..models.io import CheckpointError, config_to_dict, read_config, save_pretrained
 from .state import load_state, save_state
 
@@ -41,15 +42,8 @@ def dist_info() -> tuple[int, int]:
 
 def pick_device(name: str = "auto") -> torch.device:
     """``auto``: CUDA (this rank's GPU under torchrun) when present, else CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"unknown device {name!r}: use auto, cpu or cuda (cuda:N for one GPU)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but no CUDA device is available (use auto or cpu)")
-    if name == "cuda":
+    dev = resolve_device(name)  # the policies' check: an unknown or absent device is a ValueError
+    if dev.type == "cuda" and dev.index is None:
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     return dev
 

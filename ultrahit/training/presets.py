@@ -10,6 +10,13 @@ from typing import Any
 STOP_IMBALANCE = ("none", "weights", "sampling", "smoothing", "dense")
 
 
+def setting_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """``"name (saved X, now Y)"`` for every setting that differs between a saved run and the
+    call continuing it (a key missing on one side counts as ``None``), sorted by name."""
+    return [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
+            if saved.get(k) != now.get(k)]
+
+
 @dataclass(frozen=True)
 class TrainPreset:
     """Everything ``ultrahit train`` needs besides the data.

@@ -16,13 +16,7 @@ import torch
 from safetensors.torch import load_file, save as save_bytes
 
 from ..data.atomic import atomic_write_bytes, atomic_write_json
-
-
-def setting_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
-    """``"name (saved X, now Y)"`` for every setting that differs between a saved run and the
-    call continuing it (a key missing on one side counts as ``None``), sorted by name."""
-    return [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
-            if saved.get(k) != now.get(k)]
+from .presets import setting_changes  # noqa: F401  (re-exported: its home is torch-free)
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
