@@ -35,3 +35,19 @@ def test_metrics_match_hand_counts():
     c = copycat_rate([3, 3, 3, -1], [3, 3, 3, 4], [3, 4, 5, 4])
     assert c["n"] == 3 and c["model_repeats"] == 1.0 and abs(c["expert_repeats"] - 1 / 3) < 1e-9
     assert c["acc_when_expert_changes"] == 0.0
+
+
+def test_evaluate_offline_leaves_a_shipped_models_own_card_alone(tiny_run, tmp_path, capsys):
+    """A shipped model or a DAgger round has its own README (no `ultrahit train` summary in its
+    run.json): the offline figures go to offline/, the card is not replaced (it crashed before)."""
+    import shutil
+    run = tmp_path / "shipped"
+    shutil.copytree(tiny_run, run)
+    info = json.loads((run / "run.json").read_text())
+    del info["command"]
+    (run / "run.json").write_text(json.dumps(info))
+    (run / "README.md").write_text("# hand-written model card\n")
+    assert main(["evaluate-offline", str(run), "--split", "val"]) == 0
+    capsys.readouterr()
+    assert (run / "README.md").read_text() == "# hand-written model card\n"
+    assert (run / "offline" / "table2.md").is_file()

@@ -157,7 +157,9 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
     atomic_write_bytes(outdir / "table2.md", res["markdown"].encode())
     atomic_write_json(outdir / "table2.json", {k: v for k, v in res.items() if k != "markdown"})
     _ablation_png(res, preset, outdir / "ablation_seq_len.png")
-    if (run / "run.json").is_file():
+    if "command" in info:
+        # Only an `ultrahit train` run's card is regenerated; a shipped model's or a DAgger
+        # round's README is its own card (written by hand or by the round) and is left alone.
         write_card(run, info)
     return res
 
