@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-slow bench clean
+.PHONY: setup run lint test test-slow bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -19,7 +19,11 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(BIN)/ultrahit serve --subject standard
 
-test: $(STAMP)
+# Static checks (ruff: pyflakes, pycodestyle, import order, bugbear); part of `make test`.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: $(STAMP) lint
 	bash scripts/install_test_deps.sh
 	$(BIN)/pytest -q
 

@@ -16,7 +16,7 @@ so that the robot moves and decisions execute, and measures while it runs:
 
 Figures are printed; nothing is asserted (the tests check behaviour, not speed).
 
-    .venv/bin/python bench/bench_console.py --fuzz /work/venv-fuzz/bin/schemathesis \
+    .venv/bin/python bench/bench_console.py --fuzz ../venv-fuzz/bin/schemathesis \
         [--fuzz-examples 150] [--fuzz-seconds 420]
 
     .venv/bin/python bench/bench_console.py --learned-run RUN_DIR [--scans 2] [--policy-nice 10]
@@ -138,7 +138,7 @@ def main() -> int:
                 rtfs: list[float] = []
                 stop = threading.Event()
 
-                def sample() -> None:
+                def sample(stop: threading.Event = stop, rtfs: list[float] = rtfs) -> None:
                     while not stop.wait(0.5):
                         rtfs.append(b.state()["rtf"])
                 t = threading.Thread(target=sample, daemon=True)
@@ -218,8 +218,9 @@ def _timed_scans(b: Bench, policy: str | None, scans: int, idle_s: float = 8.0) 
                     wait.append(float(d["wait_ms"]))
             if sc.get("scan_id") == scan_id and sc["state"] != "running":
                 decisions += sc["decisions"]
-                outcomes.append(sc["state"] + ("" if not sc.get("result") else
-                                               f" ({'Final-ICA' if sc['result']['final_ica'] else sc['result']['failure']})"))
+                res = sc.get("result")
+                outcomes.append(sc["state"] + ("" if not res else
+                                               f" ({'Final-ICA' if res['final_ica'] else res['failure']})"))
                 lag = max(lag, st["max_tick_lag_ms"])
                 break
             time.sleep(0.05)
@@ -239,7 +240,8 @@ def _rss_of_serve(run: str | None, policy: str) -> str:
     port, vport = free_port(), free_port()
     env = dict(os.environ, ULTRAHIT_TOKEN=TOKEN)
     p = subprocess.Popen([sys.executable, "-m", "ultrahit", "serve", "--policy", policy,
-                          *(["--run", run] if run else []), "--port", str(port), "--viser-port", str(vport), "--log-level", "warning",
+                          *(["--run", run] if run else []), "--port", str(port), "--viser-port", str(vport),
+                          "--log-level", "warning",
                           "--dataset", tempfile.mkdtemp(prefix="ultrahit-bench-")],
                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -330,7 +332,8 @@ def fuzz(schemathesis: str, examples: int, seconds: int) -> int:
     srv = ConsoleServer(cfg).start()
     try:
         lease = Bench(srv).h["X-Lease"]
-        cmd = [schemathesis, "run", srv.api_url + "/openapi.json", "--checks", "not_a_server_error",
+        exe = str(Path(schemathesis).resolve()) if "/" in schemathesis else schemathesis  # runs with cwd=tmp
+        cmd = [exe, "run", srv.api_url + "/openapi.json", "--checks", "not_a_server_error",
                "--max-examples", str(examples), "--max-time", str(seconds), "-H", f"Authorization: Bearer {TOKEN}",
                "-H", f"X-Lease: {lease}", "--request-timeout", "20", "--continue-on-failure", "--report", "har",
                "--report-dir", str(tmp / "report"), "--seed", "10", "-w", "1", "--no-color"]

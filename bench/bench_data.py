@@ -20,8 +20,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ultrahit.data import DEFAULT_SCHEMA, DatasetReader, DatasetWriter, EpisodeMeta, SequenceConfig, SequenceSampler
-from ultrahit.data import WriterConfig
+from ultrahit.data import (
+    DEFAULT_SCHEMA,
+    DatasetReader,
+    DatasetWriter,
+    EpisodeMeta,
+    SequenceConfig,
+    SequenceSampler,
+    WriterConfig,
+)
 
 
 def synthetic_frames(n: int, seed: int = 0, size: int = 256) -> np.ndarray:

@@ -29,12 +29,19 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ultrahit.data.atomic import atomic_write_json  # noqa: E402
-from ultrahit.models import (CausalTransformerPolicy, E2EConfig, E2EModel, EncoderConfig, StopConfig,  # noqa: E402
-                             StopModel, save_pretrained)
-from ultrahit.policies.learned import UltraHiTPolicy  # noqa: E402
-from ultrahit.policies.learned_run import default_run_dir  # noqa: E402
-from ultrahit.robot.actions import ACTIONS, ROUTINE, STOP  # noqa: E402
+from ultrahit.core.actions import ACTIONS, ROUTINE, STOP  # noqa: E402
+from ultrahit.core.atomic import atomic_write_json  # noqa: E402
+from ultrahit.models import (  # noqa: E402
+    CausalTransformerPolicy,
+    E2EConfig,
+    E2EModel,
+    EncoderConfig,
+    StopConfig,
+    StopModel,
+    save_pretrained,
+)
+from ultrahit.policies.learned.policy import UltraHiTPolicy  # noqa: E402
+from ultrahit.policies.learned.run import default_run_dir  # noqa: E402
 from ultrahit.training.presets import get_preset  # noqa: E402
 from ultrahit.training.recipes import AUX_DIMS, policy_config  # noqa: E402
 
@@ -44,14 +51,16 @@ def untrained_run(preset_name: str, root: Path) -> Path:
     p = get_preset(preset_name)
     tc = {"preset": p.name, "source_size": [256, 256], "img_size": p.img_size, "note": "untrained: timing only"}
     torch.manual_seed(0)
-    save_pretrained(StopModel(StopConfig(EncoderConfig(p.stop_encoder, p.img_size),
-                                         aux_dims=AUX_DIMS if p.aux_weight else 0)), root / "stop" / "pretrained_model", tc)
+    stop = StopModel(StopConfig(EncoderConfig(p.stop.encoder, p.img_size),
+                                aux_dims=AUX_DIMS if p.stop.aux_weight else 0))
+    save_pretrained(stop, root / "stop" / "pretrained_model", tc)
     for task in ("gate", "corrector"):
         for s in (1, 2):
             for T in sorted({1, p.seq_len}):
                 m = CausalTransformerPolicy(policy_config(p, task, s, T))
                 save_pretrained(m, root / f"{task}_s{s}_T{T}" / "pretrained_model", tc)
-    save_pretrained(E2EModel(E2EConfig(EncoderConfig(p.e2e_encoder, p.img_size))), root / "e2e" / "pretrained_model", tc)
+    e2e = E2EModel(E2EConfig(EncoderConfig(p.e2e.encoder, p.img_size)))
+    save_pretrained(e2e, root / "e2e" / "pretrained_model", tc)
     atomic_write_json(root / "run.json", {"preset": p.to_dict(), "source_size": [256, 256]})
     return root
 

@@ -51,7 +51,8 @@ def scan_path(anat, sweep_step_m: float = 2.5e-4, yaw_step_deg: float = 1.0) -> 
     return poses
 
 
-def run_pass(renderer: UltrasoundRenderer, path: list[tuple[np.ndarray, float]]) -> tuple[float, np.ndarray, dict[str, float]]:
+def run_pass(renderer: UltrasoundRenderer,
+             path: list[tuple[np.ndarray, float]]) -> tuple[float, np.ndarray, dict[str, float]]:
     """Render the path once; returns (seconds, per-frame ms, mean stage ms)."""
     stage_sum: dict[str, float] = {}
     per_frame = np.empty(len(path))

@@ -76,7 +76,8 @@ def main() -> None:
         n = count_subnormal(model)
         rows.append((flush, n, steps_per_s(model, flush, a.steps)))
     torch.set_flush_denormal(False)
-    print(f"cpu-preset gate (T = 5), batch 64, forward + backward, 1 CPU thread, {a.steps} steps; {a.fraction:.0%} of each weight subnormal")
+    print(f"cpu-preset gate (T = 5), batch 64, forward + backward, 1 CPU thread, {a.steps} steps; "
+          f"{a.fraction:.0%} of each weight subnormal")
     print(f"{'subnormals':>12} {'flushed':>8} {'samples/s':>10}")
     for flush, n, sps in rows:
         print(f"{n:>12,} {str(flush):>8} {sps:>10.0f}")

@@ -1,6 +1,9 @@
 """Training-throughput benchmark: how much encoding each frame once saves, in one run.
 
-    .venv/bin/python bench/bench_train.py [--data /work/data/dev-cpu] [--preset cpu] [--steps 6]
+    .venv/bin/python bench/bench_train.py [--data datasets/expert] [--preset cpu] [--steps 6]
+
+``--data`` is a dataset of expert demonstrations; the default, ``datasets/expert`` in the
+repository, is what ``ultrahit generate --preset cpu --out datasets/expert`` writes.
 
 Trains a Corrective Gate (stage 1, T = seq_len) for a few optimizer steps on batches drawn the
 way ``ultrahit train`` draws them, three ways, and prints samples/s of each and the ratios:
@@ -44,7 +47,7 @@ def run(table: FrameTable, preset, mode: str, order: str, steps: int, epochs_amo
     y = torch.from_numpy(table.gate[ws.step])
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     rng = np.random.default_rng(0)
-    B = preset.batch_size
+    B = preset.optimiser.batch_size
     t0 = time.perf_counter()
     feats = None
     if mode == "cached":
@@ -77,22 +80,28 @@ def run(table: FrameTable, preset, mode: str, order: str, steps: int, epochs_amo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="/work/data/dev-cpu")
+    ap.add_argument("--data", default="datasets/expert",
+                    help="dataset of expert demonstrations (default: datasets/expert, made by "
+                         "`ultrahit generate --preset cpu --out datasets/expert`)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--batch", type=int, default=None, help="override the preset's batch size")
     args = ap.parse_args()
     preset = get_preset(args.preset)
     if args.batch:
-        preset = replace(preset, batch_size=args.batch)
+        preset = get_preset(args.preset, {"optimiser.batch_size": args.batch})
     torch.set_num_threads(preset.threads)
+    if not Path(args.data).is_dir():
+        sys.exit(f"bench_train: no dataset at {args.data}; make one with "
+                 f"`ultrahit generate --preset cpu --out {args.data}` or pass --data")
     table = FrameTable.load(args.data, preset.img_size)
     print(f"dataset {args.data}: {len(table.frames)} frames | preset {preset.name}: {preset.img_size} px, "
-          f"T={preset.seq_len}, batch {preset.batch_size}, encoder {policy_config(preset, 'gate', 1, 5).encoder.kind}")
+          f"T={preset.seq_len}, batch {preset.optimiser.batch_size}, "
+          f"encoder {policy_config(preset, 'gate', 1, 5).encoder.kind}")
     for order in ("contiguous", "shuffled"):
-        naive = run(table, preset, "naive", order, args.steps, preset.policy_epochs)
-        once = run(table, preset, "batch-once", order, args.steps, preset.policy_epochs)
-        cached = run(table, preset, "cached", order, args.steps, preset.policy_epochs)
+        naive = run(table, preset, "naive", order, args.steps, preset.heads.epochs)
+        once = run(table, preset, "batch-once", order, args.steps, preset.heads.epochs)
+        cached = run(table, preset, "cached", order, args.steps, preset.heads.epochs)
         print(f"{order:>10}: naive {naive:8.1f} samples/s | batch-once {once:8.1f} samples/s "
               f"(x{once / naive:.2f}) | cached features {cached:8.1f} samples/s (x{cached / naive:.1f})")
 

@@ -80,7 +80,7 @@ def main() -> int:
 
     def acquire() -> None:
         # Each cycle: GET polling while a scan runs sends no heartbeat, so the lease may lapse.
-        # The current X-Lease goes along: only its id renews a live lease (issue 10).
+        # The current X-Lease goes along: only its id renews a live lease.
         h["X-Lease"] = http.post("/api/control/acquire", json={"client": "soak"}, headers=h).json()["lease_id"]
     acquire()
     reader, frames = StateStreamReader(srv.api_url), FrameReader(srv.api_url)

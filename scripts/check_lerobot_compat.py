@@ -3,14 +3,14 @@
 
 lerobot is NOT a dependency of this project: run this in a side virtual environment, e.g.::
 
-    python3 -m venv /tmp/lerobot-venv
-    /tmp/lerobot-venv/bin/pip install "lerobot==0.4.*"
+    python3 -m venv ../venv-lerobot        # any folder outside the repository
+    ../venv-lerobot/bin/pip install "lerobot==0.4.*"
 
     # 1. make a small synthetic dataset with the project's interpreter
-    .venv/bin/python scripts/check_lerobot_compat.py --make /tmp/uh-compat
+    .venv/bin/python scripts/check_lerobot_compat.py --make outputs/uh-compat
     # 2. load it with LeRobot (the side venv also finds ultrahit.data through this repo,
     #    which lets it compare every value with ultrahit's own reader)
-    /tmp/lerobot-venv/bin/python scripts/check_lerobot_compat.py /tmp/uh-compat
+    ../venv-lerobot/bin/python scripts/check_lerobot_compat.py outputs/uh-compat
 
 With both packages importable, ``--make`` followed by the check runs in one call. Exit status
 0 means LeRobot loaded the dataset and every compared value matched.

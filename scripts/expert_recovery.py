@@ -20,8 +20,8 @@ import numpy as np
 from ultrahit.anatomy import Population
 from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.env.conditions import perturb_in_probe_frame, start_pose
-from ultrahit.evaluation.trials import run_scan
 from ultrahit.policies.expert import Expert, ExpertConfig
+from ultrahit.rollout.scan import run_scan
 
 # name -> (shift in the probe frame, mm; roll/pitch/yaw, degrees; press force, N)
 PERTURBATIONS = {
@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {ok}/{len(ids)} Final-ICA", file=sys.stderr)
     a.out.mkdir(parents=True, exist_ok=True)
     md = ["| perturbation from the good start | scans | Final-ICA | decisions, mean |", "|---|---|---|---|"]
-    md += [f"| {r['perturbation']} | {r['scans']} | {r['final_ica']}/{r['scans']} | {r['mean_decisions']:.0f} |" for r in rows]
+    md += [f"| {r['perturbation']} | {r['scans']} | {r['final_ica']}/{r['scans']} | {r['mean_decisions']:.0f} |"
+           for r in rows]
     (a.out / "expert_recovery.md").write_text("\n".join(md) + "\n")
     (a.out / "expert_recovery.json").write_text(json.dumps(rows, indent=2))
     import matplotlib

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Test dependencies that are not Python packages: headless Chromium for tests/test_browser.py.
+# Test dependencies that are not Python packages: headless Chromium for tests/server/test_browser.py.
 # Idempotent: does nothing when /usr/bin/chromium is already there. Needs root (apt-get).
 set -euo pipefail
 
@@ -8,13 +8,13 @@ if [ -x /usr/bin/chromium ]; then
     exit 0
 fi
 if ! command -v apt-get >/dev/null 2>&1; then
-    echo "install_test_deps: apt-get not found; install Chromium by hand (tests/test_browser.py skips without it)" >&2
+    echo "install_test_deps: apt-get not found; install Chromium by hand (tests/server/test_browser.py skips without it)" >&2
     exit 0
 fi
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then
     if command -v sudo >/dev/null 2>&1; then SUDO="sudo"; else
-        echo "install_test_deps: not root and no sudo; tests/test_browser.py will skip" >&2; exit 0; fi
+        echo "install_test_deps: not root and no sudo; tests/server/test_browser.py will skip" >&2; exit 0; fi
 fi
 export DEBIAN_FRONTEND=noninteractive
 $SUDO apt-get update -qq

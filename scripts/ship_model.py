@@ -4,7 +4,9 @@ Only what the runtime policies read travels: each chosen model's ``pretrained_mo
 weights, train config), plus the run's ``run.json``, model card and curves. Weights can be
 stored as fp16 (``--fp16``) to meet the 50 MB budget; they are cast back to the model's fp32
 parameters when loaded (``load_state_dict`` copies with a cast), so only the rounding differs.
-Training state (optimiser moments) is never shipped.
+Training state (optimiser moments) is never shipped. The folder is committed, so ``SHIPPED.json``
+names the source run, and the copied JSON files their datasets and base runs, by paths relative
+to the repository, never absolute ones of the machine it was shipped on.
 
     python scripts/ship_model.py runs/cpu --out models/ultrahit-cpu --lengths 5 --fp16
 
@@ -30,16 +32,38 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from ultrahit.data.atomic import atomic_write_json
+from ultrahit.core.atomic import atomic_write_json
+from ultrahit.core.paths import recorded_path
 from ultrahit.models.io import INT8_SCALE, quantize_int8
 
 KEEP_FILES = ("run.json", "README.md", "curves.png", "stop_refit.json", "stop_refit.png", "STOP_REFIT.md")
+#: Keys of a run's JSON files that name a folder. A shipped folder is committed, so its copies
+#: record them relative to the repository (``ultrahit.core.paths``), as new runs do already.
+PATH_KEYS = ("dataset", "base_run", "source_run")
+
+
+def _copy_json(src: Path, dst: Path) -> None:
+    """Copy a run's JSON file with its folder paths relative to the repository (runs made before
+    recorded them absolute); a file with nothing to change is copied byte for byte."""
+    data = json.loads(src.read_text())
+
+    def portable(obj):
+        if isinstance(obj, dict):
+            return {k: recorded_path(v) if k in PATH_KEYS and isinstance(v, str) and Path(v).is_absolute()
+                    else portable(v) for k, v in obj.items()}
+        return [portable(v) for v in obj] if isinstance(obj, list) else obj
+
+    new = portable(data)
+    if new == data:
+        shutil.copy2(src, dst)
+    else:
+        dst.write_text(json.dumps(new, indent=4) + "\n")
 
 
 def _copy_model(src: Path, dst: Path, fp16: bool, int8: bool = False) -> None:
     dst.mkdir(parents=True)
     shutil.copy2(src / "config.json", dst / "config.json")
-    shutil.copy2(src / "train_config.json", dst / "train_config.json")
+    _copy_json(src / "train_config.json", dst / "train_config.json")
     state = load_file(str(src / "model.safetensors"))
     if int8:
         state = quantize_int8(state)
@@ -91,7 +115,7 @@ def add(run: Path, out: Path, lengths: list[int], fp16: bool, int8: bool = False
         tmp.rename(out / name)
     meta = json.loads(meta_path.read_text())
     meta["models"] = list(meta.get("models", [])) + names
-    meta.setdefault("added", []).append({"source_run": str(run), "models": names,
+    meta.setdefault("added", []).append({"source_run": recorded_path(run), "models": names,
                                          "dtype": "int8" if int8 else "fp16" if fp16 else "fp32"})
     atomic_write_json(meta_path, meta)
     return names
@@ -122,7 +146,7 @@ def replace_e2e(run: Path, out: Path, reason: str, fp16: bool = True) -> None:
     meta = json.loads(meta_path.read_text())
     if "e2e" not in meta.get("models", []):
         meta["models"] = list(meta.get("models", [])) + ["e2e"]
-    meta.setdefault("replaced", []).append({"model": "e2e", "source_run": str(run), "reason": reason,
+    meta.setdefault("replaced", []).append({"model": "e2e", "source_run": recorded_path(run), "reason": reason,
                                             "dtype": "fp16" if fp16 else "fp32"})
     atomic_write_json(meta_path, meta)
 
@@ -134,7 +158,8 @@ def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
         raise SystemExit(f"ship_model: {run} is not a run folder (no run.json); train one with `ultrahit train`")
     if out.exists():
         raise SystemExit(f"ship_model: {out} already exists; remove it first (the old model stays in git history)")
-    names = ["stop"] + (["stop_s2"] if (run / "stop_s2" / "pretrained_model").is_dir() else []) + (["e2e"] if e2e else [])
+    names = (["stop"] + (["stop_s2"] if (run / "stop_s2" / "pretrained_model").is_dir() else [])
+             + (["e2e"] if e2e else []))
     names += [f"{task}_s{s}_T{T}" for T in lengths for s in (1, 2) for task in ("gate", "corrector")]
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -146,10 +171,10 @@ def ship(run: Path, out: Path, lengths: list[int], fp16: bool, e2e: bool = True,
         _copy_model(src, dst, fp16)
     for f in KEEP_FILES:
         if (run / f).is_file():
-            shutil.copy2(run / f, tmp / f)
+            (_copy_json if f.endswith(".json") else shutil.copy2)(run / f, tmp / f)
     if (run / "offline").is_dir():
         shutil.copytree(run / "offline", tmp / "offline", ignore=shutil.ignore_patterns("*.json"))
-    meta = {"source_run": str(run), "models": names, "fp16": fp16, "console_default": held_back is None}
+    meta = {"source_run": recorded_path(run), "models": names, "fp16": fp16, "console_default": held_back is None}
     if held_back:
         meta["console_default_reason"] = held_back
     (tmp / "SHIPPED.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -17,9 +17,9 @@ import json
 import numpy as np
 
 from ultrahit.anatomy import Population
-from ultrahit.evaluation.table1 import parse_options
-from ultrahit.training.dagger import val_scans
-from ultrahit.training.dagger_rollout import CONDITIONS
+from ultrahit.closed_loop.dagger.loop import val_scans
+from ultrahit.closed_loop.dagger.rollout import CONDITIONS
+from ultrahit.evaluation.table1.run import parse_options
 
 
 def main() -> None:
@@ -39,8 +39,10 @@ def main() -> None:
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
     res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False)
-    summary = {"options": kw, "n": len(res), "final": sum(r.final_ica for r in res), "pass": sum(r.pass_ica for r in res),
-               "by": {f"{s}/{m}": sum(r.final_ica for r in res if r.start == s and r.motion == m) for s, m in CONDITIONS},
+    summary = {"options": kw, "n": len(res), "final": sum(r.final_ica for r in res),
+               "pass": sum(r.pass_ica for r in res),
+               "by": {f"{s}/{m}": sum(r.final_ica for r in res if r.start == s and r.motion == m)
+                      for s, m in CONDITIONS},
                "failures": dict(collections.Counter(r.failure for r in res if r.failure)),
                "scan_time_s": float(np.mean([r.scan_time_s for r in res])),
                "corrections": float(np.mean([r.corrections for r in res]))}

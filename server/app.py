@@ -12,7 +12,7 @@ import threading
 import time
 from typing import Any
 
-from .api import create_app
+from .api.app import create_app
 from .config import TOKEN_ENV, ConsoleConfig
 from .console import ConsoleService
 
@@ -65,7 +65,7 @@ class ConsoleServer:
         self.service.start()
         try:
             if self.config.viser:
-                from .viser_console import ViserConsole
+                from .viser.console import ViserConsole
                 self.viser = ViserConsole(self.service, self.config.host, self.config.viser_port,
                                           detail=self.config.viser_detail)
                 self.service.viser_port = self.viser.port

@@ -18,9 +18,9 @@ import time
 from typing import Any
 
 from ultrahit.anatomy import Population
+from ultrahit.core.actions import get_action
 from ultrahit.env import EnvConfig
-from ultrahit.robot.actions import get_action
-from ultrahit.robot.backend import EpisodeSpec, SimBackend
+from ultrahit.env.backend import EpisodeSpec, SimBackend
 
 from .config import ConsoleConfig
 from .control import ControlLeases, Lease, check_token

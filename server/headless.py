@@ -4,7 +4,7 @@ screenshots (no selenium/playwright: Chromium + the ``websockets`` package).
     with HeadlessChromium() as browser:
         page = browser.open("http://127.0.0.1:8000/")
         page.wait_for("document.readyState === 'complete'")
-        page.screenshot("/tmp/page.png")
+        page.screenshot("outputs/page.png")
 
 Every wait is bounded. Chromium runs with a fresh profile directory and without any network
 service of its own (no sync, updates or background fetches); it only loads what it is told.

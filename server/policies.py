@@ -12,7 +12,7 @@ Loading a learned run folder takes a second or more, so :class:`PolicyPool` keep
 instances: a scan takes one out and the scan's policy thread gives it back when it exits (two
 scans never share an instance, so a late ``act`` of an aborted scan cannot touch the history of
 the next one). A missing or mismatched run folder is a
-:class:`~ultrahit.policies.learned_run.RunFolderError` (a ``ValueError`` with one line), which
+:class:`~ultrahit.policies.learned.run.RunFolderError` (a ``ValueError`` with one line), which
 the REST API answers with 422 and the CLI with exit status 2.
 """
 from __future__ import annotations
@@ -117,7 +117,7 @@ class PolicyPool:
         want = getattr(models, "source_size", None)
         if self.image_size is None or want is None or tuple(want) == self.image_size:
             return
-        from ultrahit.policies.learned_run import RunFolderError
+        from ultrahit.policies.learned.run import RunFolderError
         raise RunFolderError(f"the run {models.root} was trained on {want[0]}x{want[1]} images, this console's "
                              f"simulator renders {self.image_size[0]}x{self.image_size[1]}")
 
@@ -147,13 +147,13 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
         except InvalidRequest as e:
             raise ValueError(e.message) from None
         if takes_run_folder(policy):
-            from ultrahit.policies.learned_run import default_run_dir  # torch: only for a learned policy
+            from ultrahit.policies.learned.run import default_run_dir  # torch: only for a learned policy
             inst, k = pool.take(policy, run)  # RunFolderError (a ValueError) when it cannot load
             pool.give_back(k, inst)
             where = k[1] or str(default_run_dir())
             return AutonomyChoice(policy, where, f"named by --policy; model loaded from {where}", "operator", True)
         return AutonomyChoice(policy, None, "named by --policy", "operator", False)
-    from ultrahit.policies.learned_run import default_run_dir  # torch: only for a learned policy
+    from ultrahit.policies.learned.run import default_run_dir  # torch: only for a learned policy
     try:
         inst, k = pool.take(PREFERRED, run)
     except ValueError as e:  # RunFolderError: no (usable) model, the expert scans instead

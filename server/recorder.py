@@ -20,11 +20,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ultrahit.anatomy import Subject
+from ultrahit.core.decisions import Decision
 from ultrahit.data import DEFAULT_SCHEMA, DatasetLockedError, DatasetWriter
 from ultrahit.data.layout import INFO_PATH
 from ultrahit.data.meta import read_episode_rows
 from ultrahit.env.recording import EpisodeRecorder
-from ultrahit.policies.base import Decision
 
 from .errors import Conflict, ConsoleError, InvalidRequest
 from .subjects import public_subject_id

@@ -6,8 +6,8 @@ the probe meanwhile (as the real robot's control box does). The worker receives 
 after each decision and answers by posting its :class:`~ultrahit.policies.Decision` to the
 simulation thread's command queue.
 
-The result uses the paper's metrics exactly as :func:`ultrahit.evaluation.trials.run_scan`
-computes them: both count with a :class:`~ultrahit.evaluation.ScanTally` (Final-ICA, Pass-ICA,
+The result uses the paper's metrics exactly as :func:`ultrahit.rollout.scan.run_scan`
+computes them: both count with a :class:`~ultrahit.rollout.scan.ScanTally` (Final-ICA, Pass-ICA,
 corrections, failure class, the 12-decision lost abort).
 """
 from __future__ import annotations
@@ -20,9 +20,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from ultrahit.evaluation import ScanTally
+from ultrahit.env.backend import EpisodeSpec
 from ultrahit.policies import Decision, Policy
-from ultrahit.robot.backend import EpisodeSpec
+from ultrahit.rollout.scan import ScanTally
 
 from .subjects import public_subject_id
 
@@ -83,7 +83,7 @@ class ScanRun:
 
 
 #: Keys of ``Decision.extras`` the console shows (the learned policies fill them; see
-#: :mod:`ultrahit.policies.learned`); other policies' extras are shown as they come.
+#: :mod:`ultrahit.policies.learned.policy`); other policies' extras are shown as they come.
 LEARNED_VIEW_KEYS = ("stage", "stop_prob", "gate_prob", "corrector_top", "T", "infer_ms")
 
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
+from ultrahit.env.backend import EpisodeSpec, SimBackend
 from ultrahit.policies import Decision
-from ultrahit.robot.backend import EpisodeSpec, SimBackend
 
 from .errors import Conflict, InvalidRequest
 from .scan_run import PolicyWorker, ScanRun

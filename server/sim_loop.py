@@ -21,15 +21,16 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ultrahit.core.actions import STOP
+from ultrahit.env.backend import DecisionResult, SimBackend
 from ultrahit.policies import Decision
-from ultrahit.robot.actions import STOP
-from ultrahit.robot.backend import DecisionResult, SimBackend
 
 from .config import ConsoleConfig
 from .control import ControlLeases
 from .errors import Conflict, ConsoleError, InvalidRequest, Unavailable
 from .recorder import RecorderService
 from .scan_run import PolicyWorker, ScanRun, build_result
+
 # MODES is re-exported: the console and the API import it from here.
 from .sim_commands import MODES, SimulationCommands  # noqa: F401
 from .telemetry import RateMeter, RealTimeFactor, SignalHistory, build_snapshot, total_force

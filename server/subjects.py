@@ -3,8 +3,8 @@
 Unlike the CLI's resolver, never a file path. Every id the console *shows* (in the state, a
 scan, the recordings list) is one this catalog *accepts*: the simulator calls the default
 subject ``standard-X`` and a sampled one ``seed-7``; the console shows ``standard`` and
-accepts ``standard-X``, ``seed:7`` and ``seed-7`` alike (issue 10: "Continue from here" sent
-the state's ``standard-X`` back and was refused).
+accepts ``standard-X``, ``seed:7`` and ``seed-7`` alike, so "Continue from here", which sends
+the state's ``standard-X`` back, is never refused.
 
 This module sits below :mod:`server.console` and :mod:`server.trial_jobs`, which both use it
 (it used to live in ``console.py``, and ``trial_jobs`` importing it from there was a cycle).

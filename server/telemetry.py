@@ -17,8 +17,8 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from ultrahit.core.actions import ROUTINE
 from ultrahit.env.scan_env import pose_to_vec
-from ultrahit.robot.actions import ROUTINE
 
 from .subjects import public_subject_id
 

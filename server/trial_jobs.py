@@ -1,7 +1,7 @@
 """Scripted trials: batches of closed-loop scans over many subjects, in the background.
 
 A batch never touches the live robot: it runs on one worker thread with its own
-:class:`~ultrahit.env.ScanEnv`, using :func:`ultrahit.evaluation.trials.run_scan` (so the
+:class:`~ultrahit.env.ScanEnv`, using :func:`ultrahit.rollout.scan.run_scan` (so the
 numbers are the same as ``ultrahit trials``). Batches run one at a time in submission order;
 each reports progress, a results table (one row per scan) and the Table-I summary, and can be
 cancelled between two decisions.
@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ultrahit.env import EnvConfig, ScanEnv
-from ultrahit.evaluation.trials import run_scan, summarize
+from ultrahit.evaluation.trials import summarize
+from ultrahit.rollout.scan import run_scan
+
 from .errors import Conflict, InvalidRequest, NotFound
 from .policies import PolicyPool
 from .subjects import SubjectCatalog
@@ -200,6 +202,6 @@ class TrialManager:
         with self._lock:
             job.state, job.current, job.ended_at = state, None, time.time()
             if job.results:
-                from ultrahit.evaluation.trials import ScanResult
+                from ultrahit.rollout.scan import ScanResult
                 rs = [ScanResult(**{k: v for k, v in r.items() if k != "n_actions"}) for r in job.results]
                 job.summary = summarize(rs)

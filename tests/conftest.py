@@ -26,7 +26,7 @@ def learn_data(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_run(learn_data, tmp_path_factory):
     """One `ultrahit train --preset tiny` run, shared by the training and offline-evaluation tests."""
-    from ultrahit.cli import main
+    from ultrahit.cli.main import main
     out = tmp_path_factory.mktemp("runs") / "tiny"
     assert main(["train", "--data", str(learn_data), "--preset", "tiny", "--out", str(out)]) == 0
     return out
@@ -43,7 +43,7 @@ def sim_data(tmp_path_factory):
 def sim_run(sim_data, tmp_path_factory):
     """`ultrahit train --preset tiny` on 256 px frames, so the run can drive the simulated probe
     (the learned-policy and DAgger tests share it)."""
-    from ultrahit.cli import main
+    from ultrahit.cli.main import main
     out = tmp_path_factory.mktemp("runs") / "tiny256"
     assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
     return out

@@ -1,6 +1,6 @@
 """Shared helpers of the console tests: a live console on 127.0.0.1 and an HTTP client.
 
-Imported by tests/test_server_*.py and tests/test_browser.py (pytest puts tests/ on sys.path).
+Imported by tests/server/ (pyproject's pytest `pythonpath` puts tests/ on sys.path).
 """
 from __future__ import annotations
 

@@ -20,38 +20,36 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("ultrahit", "server")
 
-# Cycles being broken on other branches (issue 10): the coordinator removes an entry once the
-# branch that fixes it is merged. Each is matched by the exact set of modules in the cycle.
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-}
-
-# Layers from the bottom: a module may import its own layer and the ones below, never above.
-# Names are module prefixes; the most specific prefix of a module decides its layer.
-# - the action vocabulary (12 motions, STOP, the routine action of each stage) is the bottom:
-#   datasets, policies, environment and backends all speak it;
-# - the policy interface (Decision, Policy) sits below the environment, which records
-#   decisions; the policies themselves (which read the environment's scoring) sit above it;
-# - a robot backend wraps the simulated environment, so it sits above the environment;
-# - the model families are below the policies that run them; the training core (datasets as
-#   tensors, the loop, recipes, cards) is below offline evaluation, which scores its models;
-# - what rolls policies out closed loop (DAgger, the stop refit and its replay) sits beside the
-#   trials it runs; the training CLI is at the top with the CLI.
+# Layers from the bottom, one folder (package) each: a module may import its own layer and the
+# ones below, never above. A module's layer is its folder's: no module is placed by name.
+# - core: the action vocabulary, the decision and policy types, atomic writes, saved settings --
+#   what every layer speaks;
+# - datasets and anatomy, then the model families, the ultrasound renderer, the robot;
+# - the environment, with the robot backend that wraps it;
+# - the policies (which read the environment's scoring), then rollout (one scan, the expert's
+#   demonstrations), which runs them;
+# - training (datasets as tensors, the loop, recipes, cards), then evaluation (trials, Table I,
+#   offline scores of trained models);
+# - closed_loop: the training programs that roll policies out (DAgger, the stop refit);
+# - the server, then the command line at the top.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("ultrahit.robot.actions",),
+    ("ultrahit.core",),
     ("ultrahit.data", "ultrahit.anatomy"),
     ("ultrahit.models",),
     ("ultrahit.ultrasound",),
-    ("ultrahit.policies.base",),
     ("ultrahit.robot",),
     ("ultrahit.env",),
-    ("ultrahit.robot.backend",),
     ("ultrahit.policies",),
+    ("ultrahit.rollout",),
     ("ultrahit.training",),
-    ("ultrahit.evaluation", "ultrahit.generation", "ultrahit.training.dagger", "ultrahit.training.dagger_rollout",
-     "ultrahit.training.dagger_report", "ultrahit.training.stop_refit", "ultrahit.training.stop_replay"),
+    ("ultrahit.evaluation",),
+    ("ultrahit.closed_loop",),
     ("server",),
-    ("ultrahit.cli", "ultrahit.__main__", "ultrahit.training.cli"),
+    ("ultrahit.cli",),
 )
+# The package's own doors, which belong to no folder: ``ultrahit/__init__.py`` (the version) and
+# ``ultrahit/__main__.py`` (``python -m ultrahit``, the command line).
+PACKAGE_DOORS = ("ultrahit", "ultrahit.__main__")
 
 
 def module_files() -> dict[str, Path]:
@@ -169,29 +167,9 @@ def test_the_graph_sees_relative_lazy_and_type_checking_imports(tmp_path, monkey
     assert strongly_connected(g) == [frozenset({"ultrahit.sub.a", "ultrahit.sub.b"})]
 
 
-def _cycle_params():
-    found = strongly_connected(import_graph())
-    params = []
-    for known, owner in KNOWN_CYCLES.items():
-        # xfail(strict) fails loudly once the other branch's fix lands: then delete the entry
-        params.append(pytest.param(known, id=" <-> ".join(sorted(known)),
-                                   marks=pytest.mark.xfail(reason=f"known cycle, fixed on the {owner}",
-                                                           strict=True)))
-    return found, params
-
-
-_FOUND, _KNOWN_PARAMS = _cycle_params()
-
-
-def test_no_import_cycles_besides_the_known_ones():
-    unexpected = [sorted(c) for c in _FOUND if c not in KNOWN_CYCLES]
-    assert not unexpected, f"import cycles (module sets): {unexpected}"
-
-
-@pytest.mark.parametrize("cycle", _KNOWN_PARAMS)
-def test_known_cycle_is_gone(cycle):
-    """Each known cycle, by name; expected to fail until its branch is merged."""
-    assert cycle not in _FOUND, f"still a cycle: {sorted(cycle)}"
+def test_no_import_cycles():
+    cycles = [sorted(c) for c in strongly_connected(import_graph())]
+    assert not cycles, f"import cycles (module sets): {cycles}"
 
 
 def test_lower_layers_never_import_higher_ones():
@@ -208,8 +186,26 @@ def test_lower_layers_never_import_higher_ones():
 
 def test_every_module_has_a_layer():
     """A module outside every layer would escape the check above."""
-    unplaced = [m for m in module_files() if m != "ultrahit" and _layer(m) is None]
+    unplaced = [m for m in module_files() if m not in PACKAGE_DOORS and _layer(m) is None]
     assert not unplaced, f"modules in no layer of LAYERS: {unplaced}"
+
+
+def test_layers_are_folders_and_every_module_sits_in_its_folders_layer():
+    """Each layer names packages (folders), never a single module, so a file's folder alone says
+    where it may import from."""
+    files = module_files()
+    for prefixes in LAYERS:
+        for p in prefixes:
+            assert files.get(p, Path()).name == "__init__.py", f"{p} in LAYERS is not a package"
+    for p in PACKAGE_DOORS:
+        assert p in files and p.count(".") <= 1, p
+    assert {"ultrahit.cli"} <= {m for m in files if files[m].name == "__init__.py"}
+
+
+def test_the_doors_import_only_the_command_line():
+    graph = import_graph()
+    assert graph["ultrahit"] == set()
+    assert graph["ultrahit.__main__"] == {"ultrahit.cli.main"}
 
 
 def test_the_expert_is_a_policy_and_the_action_vocabulary_lives_with_the_actions():
@@ -217,17 +213,16 @@ def test_the_expert_is_a_policy_and_the_action_vocabulary_lives_with_the_actions
     assert "ultrahit.policies.expert" in files and "ultrahit.expert" not in files
     graph = import_graph()
     # the interface imports no policy; the registry imports its members, they never import it
-    assert not graph["ultrahit.policies.base"] & {"ultrahit.policies.rule_based", "ultrahit.policies.expert"}
+    assert not graph["ultrahit.core.decisions"] & {"ultrahit.policies.rule_based", "ultrahit.policies.expert"}
     for member in ("ultrahit.policies.rule_based", "ultrahit.policies.expert"):
         assert "ultrahit.policies.registry" not in graph[member]
+    from ultrahit.core.actions import STOP as ACTION_STOP
     from ultrahit.policies import STOP
-    from ultrahit.robot.actions import STOP as ACTION_STOP
     assert STOP is ACTION_STOP == "stop"
 
 
 def test_the_registry_lists_the_built_in_policies_and_takes_new_ones():
-    from ultrahit.policies import Decision, available_policies, make_policy, register_policy
-    from ultrahit.policies import registry
+    from ultrahit.policies import Decision, available_policies, make_policy, register_policy, registry
     names = available_policies()
     assert {"rule-based", "rule-based-explore", "expert"} <= set(names)
     assert make_policy("rule-based").name == "rule-based"
@@ -259,8 +254,20 @@ def test_building_the_cli_parser_imports_no_heavy_library():
     keeps working whatever state the training code is in."""
     import subprocess
     import sys
-    code = ("import sys, ultrahit.cli as c; c.build_parser(); "
+    code = ("import sys, ultrahit.cli.main as c; c.build_parser(); "
             "print(' '.join(m for m in ('torch', 'mujoco', 'numba', 'pinocchio', 'timm', 'matplotlib', 'viser', "
             "'fastapi') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "", f"imported at parser build: {out.stdout.strip()}"
+
+
+def test_the_tests_mirror_the_package():
+    """``tests/<package>/test_<module>.py``: every test folder is one of the library's folders
+    (``ultrahit/<package>/``), the server, or the scripts; only repository-wide checks sit at the
+    top of ``tests/``."""
+    tests = REPO / "tests"
+    allowed = {p.name for p in (REPO / "ultrahit").iterdir() if (p / "__init__.py").is_file()} | {"server", "scripts"}
+    folders = {p.parent.relative_to(tests).parts[0] for p in tests.rglob("test_*.py") if p.parent != tests}
+    assert folders and folders <= allowed, f"test folders that mirror no package: {sorted(folders - allowed)}"
+    top = sorted(p.name for p in tests.glob("test_*.py"))
+    assert top == ["test_layout.py", "test_repository_paths.py"], top

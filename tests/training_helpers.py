@@ -69,9 +69,11 @@ def sim_size_dataset(root: Path, size: int = 256, episodes: dict[str, int] | Non
                         img[c - 16:c + 16, c - 16:c + 16] = 220
                         score = t / (frames_per_stage - 1)
                         img[:, :12] = int(255 * score)
-                        w.add_frame({"observation.images.ultrasound": img, "observation.state": np.zeros(13, np.float32),
-                                     "action": action, "label.stage": stage, "label.gate": gate, "label.stop": int(last),
-                                     "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
-                                     "label.view_scores": np.array([score * (stage == 1), score * (stage == 2)], np.float32)})
+                        w.add_frame({
+                            "observation.images.ultrasound": img, "observation.state": np.zeros(13, np.float32),
+                            "action": action, "label.stage": stage, "label.gate": gate, "label.stop": int(last),
+                            "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
+                            "label.view_scores": np.array([score * (stage == 1), score * (stage == 2)], np.float32),
+                        })
                 w.save_episode(success=True)
     return root

@@ -1,6 +1,6 @@
 """`python -m ultrahit` runs the command line (same as the `ultrahit` console script)."""
 
-from ultrahit.cli import main
+from ultrahit.cli.main import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

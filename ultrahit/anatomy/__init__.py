@@ -5,8 +5,8 @@ from .params import PARAM_SPECS, SubjectParams
 from .sampling import sample_params, standard_params
 from .subject import SPLITS, Population, Subject
 from .tissues import ARTERY_LUMENS, LUMENS, TISSUE_PROPS, Tissue, TissueProps, label_palette
-from .views import longitudinal_view, pose_from_axes, standard_views, transverse_view
 from .validity import Collision, check_anatomy, find_collisions
+from .views import longitudinal_view, pose_from_axes, standard_views, transverse_view
 from .volume import LabelGrid
 
 __all__ = [

@@ -9,7 +9,7 @@ Coordinates are those of the *straight* neck (before the axis is bent): ``x`` cr
 below the skin (``R - hypot(y, dz)``) and ``theta`` the angle around the neck from anterior
 toward the right (``atan2(y, dz)``).
 
-Layout at the scan site (design brief §7): the carotid sheath (CCA medial, IJV lateral) lies
+Layout at the scan site (standard neck anatomy): the carotid sheath (CCA medial, IJV lateral) lies
 deep to the sternocleidomastoid (SCM); the thyroid lobe lies anteromedial to the CCA with the
 trachea medial to it; the vertebral body is medial and deep, the transverse processes (carotid
 tubercles) just posterior to the CCA. The thyroid and the transverse processes are placed in a

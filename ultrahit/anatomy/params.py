@@ -1,7 +1,7 @@
 """Subject parameters: one source of truth for names, units, allowed ranges and population
 distributions, so sampling, validation, JSON and documentation can never disagree.
 
-Distributions cite the design brief §3:
+Distributions follow published carotid anatomy (duplex and CTA studies):
 - CCA diameter: women 6.10 ± 0.80 mm, men 6.52 ± 0.98 mm; ICA: women 4.66 ± 0.78 mm, men
   5.11 ± 0.87 mm (Krejza et al., Stroke 2006, n = 500). Bulb ~7.6 ± 1.0 mm. ECA ~4 ± 0.7 mm.
 - Bifurcation 1.6 ± 1.2 cm above the upper border of the thyroid cartilage, ~12 % "high".
@@ -15,19 +15,18 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
-
 SEXES = ("F", "M", "X")  # X: pooled statistics (used by the standard subject)
 TORTUOSITY_TYPES = ("none", "kink", "coil")
 TAKEOFF_VARIANTS = ("standard", "medial")
 
-# Prevalences of ICA tortuosity: between the duplex (10 %) and CTA (25-39 %) figures of the
-# brief, kinks about twice as common as coils.
+# Prevalences of ICA tortuosity: between the duplex (10 %) and CTA (25-39 %) figures above,
+# kinks about twice as common as coils.
 TORTUOSITY_PREVALENCE = {"none": 0.80, "kink": 0.13, "coil": 0.07}
 # Medial ICA origin (ICA anteromedial to the ECA): reported in roughly 10 % of necks.
 MEDIAL_TAKEOFF_PREVALENCE = 0.10
 HIGH_BIFURCATION_PREVALENCE = 0.12
 # Upper border of the thyroid cartilage, in patient x (mm above the clavicle level); the
-# bifurcation height is measured from it, as in the CTA studies of the brief.
+# bifurcation height is given from it, as in the CTA studies cited above.
 THYROID_CARTILAGE_X_MM = 55.0
 
 

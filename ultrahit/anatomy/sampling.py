@@ -15,10 +15,23 @@ from typing import Any
 import numpy as np
 
 from .geometry import X_RANGE, CarotidTree
-from .params import (CCA_BELOW_SCM_MM, CCA_WALL_MM, HIGH_BIFURCATION_PREVALENCE, IJV_GAP_MM, IJV_TOP_GAP_MM,
-                     IJV_WALL_MM, MEDIAL_TAKEOFF_PREVALENCE, PARAM_SPECS, SEXES, SPEC_BY_NAME,
-                     THYROID_CARTILAGE_X_MM, TORTUOSITY_PREVALENCE, SubjectParams, _check_choice,
-                     ijv_semi_axes_mm)
+from .params import (
+    CCA_BELOW_SCM_MM,
+    CCA_WALL_MM,
+    HIGH_BIFURCATION_PREVALENCE,
+    IJV_GAP_MM,
+    IJV_TOP_GAP_MM,
+    IJV_WALL_MM,
+    MEDIAL_TAKEOFF_PREVALENCE,
+    PARAM_SPECS,
+    SEXES,
+    SPEC_BY_NAME,
+    THYROID_CARTILAGE_X_MM,
+    TORTUOSITY_PREVALENCE,
+    SubjectParams,
+    _check_choice,
+    ijv_semi_axes_mm,
+)
 from .validity import GeometryChecker, find_collisions
 
 
@@ -116,7 +129,8 @@ def _draw_tortuosity(rng: np.random.Generator, vals: dict[str, Any], tort: str) 
     amp = {"none": (1.5, 1.0), "kink": (7.0, 2.0), "coil": (5.0, 1.5)}[tort]
     vals["ica_tortuosity_amp_mm"] = round(float(np.clip(rng.normal(*amp), 0.0, 14.0)), 4)
     spec = SPEC_BY_NAME["ica_tortuosity_pos_mm"]
-    vals["ica_tortuosity_pos_mm"] = round(float(np.clip(rng.normal(spec.mean, spec.std), spec.lo + 1e-4, spec.hi - 1e-4)), 4)
+    vals["ica_tortuosity_pos_mm"] = round(float(np.clip(rng.normal(spec.mean, spec.std),
+                                                        spec.lo + 1e-4, spec.hi - 1e-4)), 4)
     vals["ica_tortuosity_dir_deg"] = round(float(rng.uniform(-180.0, 180.0)), 4)
 
 

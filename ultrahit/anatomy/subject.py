@@ -87,7 +87,7 @@ class Subject:
         path = Path(path)
         if path.is_dir():
             raise ValueError(f"{path} is a folder; give the file to write, e.g. {path / (self.subject_id + '.json')}")
-        from ..data.atomic import atomic_write_bytes  # (lazy: the data package loads pyarrow)
+        from ..core.atomic import atomic_write_bytes  # (lazy: the data package loads pyarrow)
         atomic_write_bytes(path, self.to_json().encode("utf-8"))
         return path
 
@@ -134,7 +134,8 @@ class Population:
             raise ValueError(f"population seed must be a non-negative integer, got {self.seed!r}")
         # Ids are S + four digits (S0000..S9999): a larger population would name subjects no
         # subject spec can address.
-        if isinstance(self.size, bool) or not isinstance(self.size, numbers.Integral) or not 3 <= self.size <= MAX_POPULATION:
+        if (isinstance(self.size, bool) or not isinstance(self.size, numbers.Integral)
+                or not 3 <= self.size <= MAX_POPULATION):
             raise ValueError(f"population size must be an integer in [3, {MAX_POPULATION}] (at least one subject per "
                              f"split; ids S0000..S{MAX_POPULATION - 1}), got {self.size!r}")
         if len(self.fractions) != 3 or any(f <= 0 for f in self.fractions) or abs(sum(self.fractions) - 1) > 1e-6:

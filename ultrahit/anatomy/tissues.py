@@ -1,6 +1,6 @@
 """Tissue labels and their acoustic properties.
 
-Values follow the design brief §4 (fat Z 1.38 MRayl, alpha ~0.6 dB/cm/MHz; muscle Z 1.70,
+Values follow published soft-tissue acoustics (fat Z 1.38 MRayl, alpha ~0.6 dB/cm/MHz; muscle Z 1.70,
 alpha 1.3-3.3; blood Z ~1.61, nearly anechoic lumen; vessel walls bright). Echogenicity is the
 mean backscatter amplitude relative to generic soft tissue (1.0); it sets speckle brightness,
 while impedance jumps produce the specular (coherent) echoes at interfaces.
@@ -53,9 +53,10 @@ TISSUE_PROPS: dict[Tissue, TissueProps] = {
     Tissue.FAT: TissueProps("fat", 0.45, 1.38, 0.6, (250, 240, 120)),
     Tissue.MUSCLE: TissueProps("muscle", 0.75, 1.70, 1.3, (200, 70, 70)),
     Tissue.SOFT: TissueProps("soft tissue", 1.0, 1.63, 0.8, (150, 110, 90)),
-    # Thyroid: homogeneous and clearly brighter than the strap muscles and the SCM (brief §7):
-    # 2.4 is +7.6 dB over soft tissue and +10 dB over muscle in mean scatter amplitude
-    # (was 1.35, +2.6 dB: nearly invisible). scripts/measure_thyroid_echo.py measures it.
+    # Thyroid: homogeneous and clearly brighter than the strap muscles and the SCM, as on a
+    # clinical scan: 2.4 is +7.6 dB over soft tissue and +10 dB over muscle in mean scatter
+    # amplitude (a few dB less leaves the lobe hard to tell from muscle);
+    # scripts/measure_thyroid_echo.py measures it.
     Tissue.THYROID: TissueProps("thyroid", 2.4, 1.65, 0.9, (120, 190, 120)),
     Tissue.BONE: TissueProps("bone", 2.5, 7.80, 15.0, (235, 235, 235)),
     Tissue.AIR: TissueProps("air", 0.1, 0.0004, 40.0, (60, 60, 200)),

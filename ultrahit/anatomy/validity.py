@@ -185,7 +185,8 @@ class GeometryChecker:
         ijv = ijv[ijv[:, 0] <= self.tree.bifurcation[0] + IJV_CHECK_ABOVE_BIF_MM * MM]
         grow = self._ijv_wall + IJV_CLEARANCE_MM * MM
         aw, ah = self._aw + grow, self._ah + grow
-        ehy, ehz = np.interp(ijv[:, 0], self._ijv[:, 0], self._eh[:, 0]), np.interp(ijv[:, 0], self._ijv[:, 0], self._eh[:, 1])
+        ehy = np.interp(ijv[:, 0], self._ijv[:, 0], self._eh[:, 0])
+        ehz = np.interp(ijv[:, 0], self._ijv[:, 0], self._eh[:, 1])
         ca, sa = np.cos(_ANGLES)[None], np.sin(_ANGLES)[None]
         pts = np.empty((len(ijv), len(_ANGLES), 3))
         pts[..., 0] = ijv[:, 0:1]
@@ -234,7 +235,8 @@ class GeometryChecker:
                     pt = self.tree.vessels["CCA"].centerline[i]
                 else:
                     pt = np.array([x[i], np.interp(x[i], self._ijv[:, 0], self._ijv[:, 1]),
-                                   np.interp(x[i], self._ijv[:, 0], self._ijv[:, 2]) + float(self.tree.neck.axis_z(x[i]))])
+                                   np.interp(x[i], self._ijv[:, 0], self._ijv[:, 2])
+                                   + float(self.tree.neck.axis_z(x[i]))])
                 out.append(Collision("sheath", name, float(x[i]) * 1e3, tuple(float(c) * 1e3 for c in pt),
                                      float(gap[i]) / MM, SHEATH_BELOW_SCM_MM))
         return out

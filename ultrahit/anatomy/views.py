@@ -95,12 +95,13 @@ def best_longitudinal_view(anat: Anatomy, name: str, s0: float, s1: float,
 def standard_views(anat: Anatomy) -> dict[str, np.ndarray]:
     """Named probe poses: the views a sonographer records in a carotid exam."""
     cca = anat.vessels["CCA"]
-    ica, eca = anat.vessels["ICA"], anat.vessels["ECA"]
+    eca = anat.vessels["ECA"]
     s_cca = max(cca.length - 0.030, 0.0)
-    ica_s, eca_s = 0.012, 0.010
+    eca_s = 0.010
     return {
         "cca_transverse": transverse_view(anat, cca.point_at(s_cca)),
-        "bifurcation_transverse": transverse_view(anat, anat.bifurcation + np.array([anat.lumen_separation() + 0.001, 0, 0])),
+        "bifurcation_transverse": transverse_view(
+            anat, anat.bifurcation + np.array([anat.lumen_separation() + 0.001, 0, 0])),
         "ica_longitudinal": best_longitudinal_view(anat, "ICA", 0.0, 0.025),
         "eca_longitudinal": longitudinal_view(anat, eca.point_at(eca_s), _chord(eca, 0.0, 0.020)),
         "ijv_transverse": transverse_view(anat, 0.5 * (cca.point_at(s_cca) + _ijv_point(anat, cca.point_at(s_cca)[0]))),

@@ -15,8 +15,16 @@ from .layout import DatasetFormatError
 from .meta import DEFAULT_TASK, EpisodeMeta
 from .reader import DatasetReader
 from .schema import (
-    DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, NUM_ACTIONS, ULTRASOUND_IMAGE_KEY, DatasetSchema, Feature,
-    SchemaError, rollout_schema, ultrasound_schema,
+    DEFAULT_SCHEMA,
+    LABEL_ACTION_KEY,
+    NO_ACTION,
+    NUM_ACTIONS,
+    ULTRASOUND_IMAGE_KEY,
+    DatasetSchema,
+    Feature,
+    SchemaError,
+    rollout_schema,
+    ultrasound_schema,
 )
 from .sequences import SequenceConfig, SequenceSampler
 from .ultrabot_csv import export_ultrabot_csv, import_ultrabot_csv

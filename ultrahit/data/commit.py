@@ -16,8 +16,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..core.atomic import atomic_write_parquet
 from . import stats as _stats
-from .atomic import atomic_write_parquet
 from .journal import EpisodeJournal
 from .layout import DatasetFormatError, FileRef
 from .meta import EpisodeMeta, episodes_table

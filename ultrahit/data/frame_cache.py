@@ -19,7 +19,7 @@ from typing import Iterator, Literal
 
 import numpy as np
 
-from .atomic import fsync_dir, temp_path_for
+from ..core.atomic import fsync_dir, temp_path_for
 from .images import decode_png
 from .layout import CACHE_DIR
 from .reader import DatasetReader
@@ -52,7 +52,8 @@ def iter_decoded(reader: DatasetReader, key: str, threads: int = 1) -> Iterator[
 
     def work(item: tuple[int, list[bytes]]) -> tuple[int, np.ndarray]:
         start, blobs = item
-        return start, np.stack([decode_png(b, channels) for b in blobs]) if blobs else np.empty((0, *ft.shape), np.uint8)
+        return start, (np.stack([decode_png(b, channels) for b in blobs]) if blobs
+                       else np.empty((0, *ft.shape), np.uint8))
 
     groups = reader.iter_image_groups(key)
     if threads <= 1:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-
 # Speckle images barely have repeated strings for zlib's matcher; Huffman-only coding after
 # the PNG "Sub" filter is ~40% faster to encode and ~30% faster to decode than zlib level 1,
 # and ~9% smaller (bench/bench_data.py). Needs OpenCV >= 4.10 for the filter flag.

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .layout import STAGING_DIR, STATS_PATH, TASKS_PATH, DatasetFormatError, FileRef, read_info
+from .layout import STAGING_DIR, STATS_PATH, TASKS_PATH, FileRef, read_info
 from .meta import read_episode_rows, read_tasks
 from .reader import DatasetReader
 from .schema import NO_ACTION
@@ -22,7 +22,7 @@ STAGE_COLORS = {1: "tab:blue", 2: "tab:orange"}
 
 def _action_names() -> list[str]:
     try:
-        from ..robot.actions import ACTIONS
+        from ..core.actions import ACTIONS
         return [a.name for a in ACTIONS]
     except ImportError:  # the dataset package stays usable on its own
         return [str(i) for i in range(12)]
@@ -162,14 +162,17 @@ def format_summary(s: dict[str, Any]) -> str:
              f"{s['successful_episodes']} successful; operators {s['operators']}"]
     lines.append(f"{'split':6s} {'episodes':>8s} {'subjects':>8s} {'frames':>8s} {'stage 1':>8s} {'stage 2':>8s}")
     for sp, d in s["per_split"].items():
-        lines.append(f"{sp:6s} {d['episodes']:8d} {d['subjects']:8d} {d['frames']:8d} {d['stage1_frames']:8d} {d['stage2_frames']:8d}")
-    lines.append(f"trajectories with stage 1: {s['trajectories_with_stage'][1]}, with stage 2: {s['trajectories_with_stage'][2]}")
+        lines.append(f"{sp:6s} {d['episodes']:8d} {d['subjects']:8d} {d['frames']:8d} "
+                     f"{d['stage1_frames']:8d} {d['stage2_frames']:8d}")
+    lines.append(f"trajectories with stage 1: {s['trajectories_with_stage'][1]}, "
+                 f"with stage 2: {s['trajectories_with_stage'][2]}")
     tot = s["routine_frames"] + s["corrective_frames"]
     ratio = s["routine_frames"] / tot if tot else float("nan")
     lines.append(f"routine / corrective: {s['routine_frames']} / {s['corrective_frames']} "
                  f"({ratio:.0%} routine); stop frames: {s['stop_frames']}")
     lines.append("actions: " + ", ".join(f"{k} {v}" for k, v in s["action_histogram"].items()))
-    lines.append(f"trajectory length (frames): mean {s['length_mean']:.1f}, min {s['length_min']}, max {s['length_max']}")
+    lines.append(f"trajectory length (frames): mean {s['length_mean']:.1f}, "
+                 f"min {s['length_min']}, max {s['length_max']}")
     if s.get("label_action_differs") is not None:
         lines.append(f"label.action (the expert's label beside the executed action): differs on "
                      f"{s['label_action_differs']} of {s['frames']} frames")

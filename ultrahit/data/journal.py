@@ -1,6 +1,6 @@
 """Staging journal of the episode being recorded (``<root>/.ultrahit/staging/episode-NNNNNN/``).
 
-Contents, every file written atomically (see :mod:`ultrahit.data.atomic`):
+Contents, every file written atomically (see :mod:`ultrahit.core.atomic`):
 
 * ``header.json``: episode index, :class:`~ultrahit.data.meta.EpisodeMeta`, start time. The
   folder is created under a temp name and renamed once the header is in it, so a journal
@@ -28,7 +28,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .atomic import atomic_write_json, atomic_write_parquet, fsync_dir
+from ..core.atomic import atomic_write_json, atomic_write_parquet, fsync_dir
 from .layout import STAGING_DIR, TRASH_DIR, DatasetFormatError
 
 HEADER = "header.json"

@@ -47,6 +47,20 @@ STATE_NAMES = (
 )
 DISTANCE_NAMES = ("d1", "d2", "d3", "d4", "d5", "d6")
 VIEW_SCORE_NAMES = ("bifurcation_score", "ica_longitudinal_score")
+#: The privileged expert's decision variables (``label.expert_state``), in stored order: the
+#: contact force (N) and decisions taken in the stage; stage 1: the success test (0/1) and the
+#: errors to the transverse view of the CCA under the probe (lateral offset of the vessel in
+#: the image, yaw, roll, pitch; distance past the bifurcation); stage 2: the success test, the
+#: ICA-longitudinal score, the score the expert stops at for this subject, d1..d6 to the ICA
+#: target view, and the score after easing / pressing 1 mm (NaN in stage 1).
+EXPERT_STATE_NAMES = (
+    "force_n", "stage_steps",
+    "s1_reached", "s1_lateral_mm", "s1_yaw_deg", "s1_roll_deg", "s1_pitch_deg", "s1_past_bif_mm",
+    "s2_reached", "s2_score", "s2_stop_score",
+    "s2_dx_mm", "s2_dy_mm", "s2_dz_mm", "s2_roll_deg", "s2_pitch_deg", "s2_yaw_deg",
+    "s2_score_up", "s2_score_down",
+)
+EXPERT_STATE_KEY = "label.expert_state"
 
 
 class SchemaError(ValueError):
@@ -364,3 +378,10 @@ def rollout_schema(image_height: int = 256, image_width: int = 256) -> DatasetSc
     return ultrasound_schema(image_height, image_width).extended({
         LABEL_ACTION_KEY: Feature("int64", (1,), ("expert_action_index",), value_range=(NO_ACTION, NUM_ACTIONS - 1)),
     })
+
+
+def with_expert_state(schema: DatasetSchema) -> DatasetSchema:
+    """``schema`` plus ``label.expert_state`` (``float32 [19]``, :data:`EXPERT_STATE_NAMES`): the
+    privileged expert's decision variables at each frame, from which its labelling rule
+    (``ultrahit.policies.expert_rule.decide``) recomputes the frame's expert label."""
+    return schema.extended({EXPERT_STATE_KEY: Feature("float32", (len(EXPERT_STATE_NAMES),), EXPERT_STATE_NAMES)})

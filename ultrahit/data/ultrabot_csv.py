@@ -5,9 +5,8 @@ one row per image; ``path`` is relative to the CSV's folder (or absolute); ``act
 one of ``u i o j k l 9 7 8 5 6 4 x`` (``x`` = stop: the stage is complete at that image).
 
 Key <-> action index: :data:`KEY_OF_ACTION` / :data:`ACTION_OF_KEY`, taken from
-``ultrahit.robot.actions.ACTIONS`` (the one action table), or, if that module is absent, the
-same table fixed by the lead: 0 forward ``i``, 1 back ``k``, 2 right ``l``, 3 left ``j``,
-4 down ``o``, 5 up ``u``, 6 roll+ ``6``, 7 roll- ``4``, 8 pitch+ ``8``, 9 pitch- ``5``,
+``ultrahit.core.actions.ACTIONS`` (the one action table): 0 forward ``i``, 1 back ``k``,
+2 right ``l``, 3 left ``j``, 4 down ``o``, 5 up ``u``, 6 roll+ ``6``, 7 roll- ``4``, 8 pitch+ ``8``, 9 pitch- ``5``,
 10 yaw+ ``9`` (clockwise), 11 yaw- ``7``.
 
 Import mapping per row: image -> ``observation.images.ultrasound`` (grayscale, resized to
@@ -39,11 +38,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import atomic_write_bytes
+from ..core.actions import ACTIONS
+from ..core.atomic import atomic_write_bytes
 from .meta import EpisodeMeta
 from .reader import DatasetReader
 from .schema import (
-    DISTANCE_NAMES, IMAGE_DTYPE, NO_ACTION, NUM_ACTIONS, ULTRASOUND_IMAGE_KEY, DatasetSchema, Feature,
+    DISTANCE_NAMES,
+    IMAGE_DTYPE,
+    NO_ACTION,
+    NUM_ACTIONS,
+    ULTRASOUND_IMAGE_KEY,
+    DatasetSchema,
+    Feature,
 )
 from .writer import DatasetWriter, WriterConfig
 
@@ -52,18 +58,7 @@ CSV_TAG = "csv-sha256:"  # episode-notes token naming the imported CSV's bytes
 CSV_COLUMNS = ("path", "action_key", "stage", "supervise_distance", *DISTANCE_NAMES)
 ROUTINE_ACTION = {1: 0, 2: 10}  # stage -> routine action index (forward, yaw+)
 
-_FALLBACK_KEYS = {0: "i", 1: "k", 2: "l", 3: "j", 4: "o", 5: "u", 6: "6", 7: "4", 8: "8", 9: "5", 10: "9", 11: "7"}
-
-
-def _key_table() -> dict[int, str]:
-    try:
-        from ultrahit.robot.actions import ACTIONS
-    except ImportError:
-        return dict(_FALLBACK_KEYS)
-    return {int(a.index): str(a.key) for a in ACTIONS}
-
-
-KEY_OF_ACTION: Mapping[int, str] = _key_table()
+KEY_OF_ACTION: Mapping[int, str] = {int(a.index): str(a.key) for a in ACTIONS}
 ACTION_OF_KEY: Mapping[str, int] = {k: i for i, k in KEY_OF_ACTION.items()}
 if sorted(KEY_OF_ACTION) != list(range(NUM_ACTIONS)) or len(ACTION_OF_KEY) != NUM_ACTIONS:
     raise ImportError(f"the action table must map indices 0..{NUM_ACTIONS - 1} to distinct keys; got {KEY_OF_ACTION}")

@@ -13,7 +13,7 @@ Usage::
 Crash safety (a SIGKILL at any instant):
 
 * Saved episodes are never rewritten in place: every file is replaced atomically
-  (:mod:`ultrahit.data.atomic`), so no file under ``data/`` or ``meta/`` is ever torn.
+  (:mod:`ultrahit.core.atomic`), so no file under ``data/`` or ``meta/`` is ever torn.
 * Frames of the episode being recorded go to a staging journal (:mod:`ultrahit.data.journal`)
   every ``flush_every_frames`` frames or ``flush_interval_s`` seconds, so a kill loses at
   most the frames recorded since the last flush.
@@ -50,14 +50,24 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..core.atomic import atomic_write_json, atomic_write_parquet, remove_stale_temp_files
 from . import stats as _stats
-from .atomic import atomic_write_json, atomic_write_parquet, remove_stale_temp_files
 from .commit import apply_commit, meta_ref, plan_commit
 from .images import encode_png
 from .journal import EpisodeJournal, empty_trash, list_journals
 from .layout import (
-    DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, INFO_PATH, LOCK_PATH, PRIVATE_DIR, STAGING_DIR,
-    STATS_PATH, TASKS_PATH, DatasetFormatError, build_info, read_info, splits_block,
+    DEFAULT_CHUNKS_SIZE,
+    DEFAULT_DATA_FILE_SIZE_MB,
+    INFO_PATH,
+    LOCK_PATH,
+    PRIVATE_DIR,
+    STAGING_DIR,
+    STATS_PATH,
+    TASKS_PATH,
+    DatasetFormatError,
+    build_info,
+    read_info,
+    splits_block,
 )
 from .meta import EpisodeMeta, episodes_table, read_episode_rows, read_tasks, tasks_table
 from .schema import DatasetSchema, SchemaError

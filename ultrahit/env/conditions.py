@@ -31,7 +31,8 @@ def perturb_in_probe_frame(T: np.ndarray, shift_m: np.ndarray, rpy_rad: np.ndarr
     """Move a probe pose by a translation and roll/pitch/yaw expressed in its own frame."""
     out = T.copy()
     out[:3, 3] = T[:3, 3] + T[:3, :3] @ np.asarray(shift_m, dtype=float)
-    R = _rot(np.array([1.0, 0, 0]), rpy_rad[0]) @ _rot(np.array([0, 1.0, 0]), rpy_rad[1]) @ _rot(np.array([0, 0, 1.0]), rpy_rad[2])
+    R = (_rot(np.array([1.0, 0, 0]), rpy_rad[0]) @ _rot(np.array([0, 1.0, 0]), rpy_rad[1])
+         @ _rot(np.array([0, 0, 1.0]), rpy_rad[2]))
     out[:3, :3] = T[:3, :3] @ R
     return out
 

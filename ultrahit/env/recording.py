@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 
 from ..anatomy import Subject
+from ..core.actions import ROUTINE, STOP, get_action
+from ..core.decisions import Decision
 from ..data import NO_ACTION, DatasetWriter, EpisodeMeta
-from ..policies.base import Decision
-from ..robot.actions import ROUTINE, STOP, get_action
 
 
 def scan_frame(obs: dict[str, Any], info: dict[str, Any], decision: Decision | str) -> dict[str, Any]:

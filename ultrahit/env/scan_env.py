@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..anatomy import Anatomy, Subject, standard_views
-from ..robot.actions import STOP, ActionConfig, get_action
+from ..core.actions import STOP, ActionConfig, get_action
 from ..robot.sim import SimConfig, SimRobot
 from ..ultrasound import ProbeSpec, UltrasoundRenderer
 from .conditions import START_KINDS, MotionSchedule, start_pose
@@ -26,7 +26,7 @@ MM = 1e-3
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Scan settings. Presets: ``EnvConfig.paper()`` (as the paper), ``EnvConfig.cpu()``."""
+    """Scan settings; the defaults are the paper's (``EnvConfig.paper()``)."""
 
     decision_period_s: float = 0.667  # ~1.5 Hz decisions (paper)
     translation_step_mm: float = 1.0
@@ -48,11 +48,7 @@ class EnvConfig:
 
     @classmethod
     def paper(cls) -> "EnvConfig":
-        return cls()
-
-    @classmethod
-    def cpu(cls) -> "EnvConfig":
-        """Same physics and decisions; identical to ``paper`` today (rendering is already fast)."""
+        """The paper's scan settings (the defaults)."""
         return cls()
 
     def sim_config(self) -> SimConfig:
@@ -367,7 +363,8 @@ class ScanEnv:
         """Paper metrics of the scan that just ended (Final-ICA, Pass-ICA, time, steps)."""
         v = final_info["view"]
         return {
-            "final_ica": bool(final_info["stage"] == 2 and v.ica_longitudinal and final_info.get("reason") == "stopped"),
+            "final_ica": bool(final_info["stage"] == 2 and v.ica_longitudinal
+                              and final_info.get("reason") == "stopped"),
             "pass_ica": bool(self.passed_ica),
             "scan_time_s": float(self.t),
             "steps": int(self.steps),

@@ -56,7 +56,8 @@ class ViewScoring:
     stage2_threshold: float = 0.6  # stage-2 score the ICA view needs to count as reached
     ica_reached_length_mm: float = 12.0  # ... and this much ICA visible in plane (a sonographer's "long enough")
     mistarget_length_mm: float = 10.0
-    inplane_tol_mm: float = 1.25  # a centreline sample counts as in plane within this distance (plane still cuts >= 75 % of the lumen diameter)
+    # a centreline sample counts as in plane within this distance (plane still cuts >= 75 % of the lumen diameter)
+    inplane_tol_mm: float = 1.25
 
     def bifurcation_reached(self, stage1_score: float) -> bool:
         """Stage 1's goal, the bifurcation in a transverse view, is reached (the one definition)."""
@@ -98,7 +99,7 @@ def _in_fov(local: np.ndarray, cfg: ViewScoring, margin_mm: float = 0.0) -> np.n
 
 def _longest_run(mask: np.ndarray) -> tuple[int, int]:
     """(start, stop) of the longest run of True."""
-    best, start, cur = (0, 0), None, 0
+    best, start = (0, 0), None
     for i, m in enumerate(np.append(mask, False)):
         if m and start is None:
             start = i

@@ -66,7 +66,7 @@ def load_run_encoder(run: str | Path) -> FeatureEncoder:
         raise ValueError(f"encoder run folder {run} does not exist")
     folder = _stop_model_folder(run)
     try:
-        from ..models.io import load_pretrained  # the learning stack (issue 11)
+        from ..models.io import load_pretrained  # (lazy: torch loads only when an encoder is asked for)
     except ImportError as e:
         raise ValueError(f"cannot load the Stop Model of {run}: the learning stack (ultrahit.models) "
                          f"is not available in this checkout ({e})") from None

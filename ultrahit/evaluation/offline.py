@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..data.atomic import atomic_write_bytes, atomic_write_json
+from ..core.atomic import atomic_write_bytes, atomic_write_json
+from ..core.paths import resolve_recorded
 from ..models import E2E_STOP_CLASS, load_pretrained
 from ..models.io import CheckpointError
 from ..training.data import FrameTable
@@ -30,6 +31,7 @@ from ..training.metrics import binary_metrics, confusion, copycat_rate, macro_me
 from ..training.presets import TrainPreset
 from ..training.recipes import e2e_targets, encode_all, policy_samples, predict_policy
 from ..training.report import write_card
+from ..training.run import recorded_preset
 
 ROUTINE_ACTION = {1: 0, 2: 10}  # Forward in stage 1, +Yaw in stage 2 (Standardized Path Executor)
 
@@ -85,18 +87,18 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
     if not (run / "run.json").is_file():
         raise CheckpointError(f"{run} is not a training run (run.json is missing); train one with `ultrahit train`")
     info = json.loads((run / "run.json").read_text())
-    preset = TrainPreset(**{**info["preset"], "lengths": tuple(info["preset"]["lengths"])})
+    preset = recorded_preset(info, run)
     torch.set_num_threads(preset.threads)
     device = pick_device(preset.device)
-    table = FrameTable.load(data or info["dataset"], preset.img_size, tuple(info["source_size"]))
+    table = FrameTable.load(data or resolve_recorded(info["dataset"]), preset.img_size, tuple(info["source_size"]))
     outdir = run / "offline"
     outdir.mkdir(exist_ok=True)
-    from ..robot.actions import ACTIONS
+    from ..core.actions import ACTIONS
     names = [a.name for a in ACTIONS]
     feats = None
     if (run / "stop" / "pretrained_model" / "config.json").is_file():
         stop = load_pretrained(run / "stop" / "pretrained_model").to(device)
-        if preset.frozen_shared_encoder:
+        if preset.heads.shared_encoder:
             feats = encode_all(stop.encoder, table, device)
     else:
         stop = None
@@ -106,7 +108,8 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
         idx = table.indices(split, s)
         if stop is not None:
             with torch.no_grad():
-                f = feats[torch.from_numpy(idx).to(device)] if feats is not None else stop.encode(table.tensor(idx, device))
+                f = (feats[torch.from_numpy(idx).to(device)] if feats is not None
+                     else stop.encode(table.tensor(idx, device)))
                 pred = stop(f, torch.from_numpy(table.stage[idx]).to(device)).argmax(-1).cpu().numpy()
             st["stop"] = binary_metrics(table.stop[idx], pred)
             # The paper's stop labels mark every frame with the target view on screen (its stop
@@ -114,10 +117,11 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
             # Also score against "target view on screen": view score at or above the lowest
             # score the expert stopped at on train (recorded with the Stop Model), or label.stop.
             thr = json.loads((run / "stop" / "pretrained_model" / "train_config.json").read_text())["stop_thresholds"]
-            on_screen = (table.view_scores[idx, s - 1] >= float(thr[str(s)] if str(s) in thr else thr[s])) | (table.stop[idx] == 1)
+            on_screen = ((table.view_scores[idx, s - 1] >= float(thr[str(s)] if str(s) in thr else thr[s]))
+                         | (table.stop[idx] == 1))
             st["stop_view"] = binary_metrics(on_screen.astype(int), pred)
-            _confusion_png(confusion(table.stop[idx], pred, 2), ["continue", "stop"], f"Stop Model, stage {s} ({split})",
-                           outdir / f"confusion_stop_s{s}.png")
+            _confusion_png(confusion(table.stop[idx], pred, 2), ["continue", "stop"],
+                           f"Stop Model, stage {s} ({split})", outdir / f"confusion_stop_s{s}.png")
         preds: dict[tuple[str, int], tuple[Any, np.ndarray, np.ndarray]] = {}
         for task in ("gate", "corrector"):
             for T in preset.lengths:
@@ -186,7 +190,8 @@ def _markdown(res: dict[str, Any], preset: TrainPreset) -> str:
     T = preset.seq_len
     L = [f"Offline results on the **{res['split']}** subjects (ours) beside the paper's Table II. "
          "Gate and stop: corrective / stop positive; corrector: macro over its classes, corrective frames only.", "",
-         "| Stage | Method | Gate Acc. | Prec. | Rec. | F1 | Corr. Acc. | mPrec. | mRec. | mF1 | Stop Acc. | Prec. | Rec. | F1 |",
+         "| Stage | Method | Gate Acc. | Prec. | Rec. | F1 | Corr. Acc. | mPrec. | mRec. | mF1 "
+         "| Stop Acc. | Prec. | Rec. | F1 |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     dash = ["–"] * 4
     for s in (1, 2):
@@ -221,7 +226,8 @@ def _markdown(res: dict[str, Any], preset: TrainPreset) -> str:
         for k, c in res["copycat"].items():
             L.append(f"| {k} | {c['model_repeats'] * 100:.1f}% | {c['expert_repeats'] * 100:.1f}% | "
                      f"{c['action_accuracy'] * 100:.1f}% | {c['acc_when_expert_changes'] * 100:.1f}% |")
-    L += ["", "Sequence-length ablation (F1 / mF1):", "", "| model | " + " | ".join(f"T={t}" for t in preset.lengths) + " |",
+    L += ["", "Sequence-length ablation (F1 / mF1):", "",
+          "| model | " + " | ".join(f"T={t}" for t in preset.lengths) + " |",
           "|---|" + "---|" * len(preset.lengths)]
     for k, byT in res["ablation"].items():
         L.append(f"| {k} | " + " | ".join(f"{byT[t]['f1']:.4f}" if t in byT else "–" for t in preset.lengths) + " |")
@@ -239,7 +245,8 @@ def _ablation_png(res: dict[str, Any], preset: TrainPreset, path: Path) -> None:
             Ts = sorted(byT)
             if Ts:
                 ax.plot(Ts, [byT[t]["accuracy"] for t in Ts], mk, label=f"{task} accuracy")
-                ax.plot(Ts, [byT[t]["f1"] for t in Ts], mk, alpha=0.5, label=f"{task} {'F1' if task == 'gate' else 'mF1'}")
+                ax.plot(Ts, [byT[t]["f1"] for t in Ts], mk, alpha=0.5,
+                        label=f"{task} {'F1' if task == 'gate' else 'mF1'}")
         ax.set(title=f"Stage {s}: sequence length", xlabel="T (frames)", xticks=list(preset.lengths), ylim=(0, 1))
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"{res['split']} score")

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..anatomy import Anatomy, TISSUE_PROPS, Tissue  # noqa: E402
+from ..anatomy import TISSUE_PROPS, Anatomy, Tissue  # noqa: E402
 
 VESSEL_COLORS = {"CCA": TISSUE_PROPS[Tissue.CCA].color, "ICA": TISSUE_PROPS[Tissue.ICA].color,
                  "ECA": TISSUE_PROPS[Tissue.ECA].color, "IJV": TISSUE_PROPS[Tissue.IJV].color}

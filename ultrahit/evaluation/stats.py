@@ -11,7 +11,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 #: Force the subject feels above which a second counts as uncomfortable (N). Probe forces in
-#: carotid scanning are a few newtons; designs cap around 10 N (brief, section 5).
+#: carotid scanning are a few newtons; robotic ultrasound designs cap around 10 N.
 HIGH_FORCE_N = 8.0
 
 

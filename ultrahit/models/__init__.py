@@ -5,18 +5,24 @@
 * :class:`StopModel` (+ :class:`StopConfig`): ResNet + linear, stage-conditioned.
 * :class:`E2EModel` (+ :class:`E2EConfig`): the UltraBot-style single-frame baseline.
 * :func:`save_pretrained` / :func:`load_pretrained`: LeRobot-style ``pretrained_model`` folders.
+* :mod:`.families`: the table of model families (names, run folders, train functions, runtime
+  kinds) and of the learned policies built on them.
 
 Every model exposes ``encode(frames) -> features`` and ``forward_features(features, ...)`` so a
 runtime policy encodes each new frame once and re-runs only the small heads.
-"""
-from .e2e import E2E_STOP_CLASS, E2EConfig, E2EModel
-from .encoders import ENCODER_KINDS, EncoderConfig, ImageEncoder
-from .io import CheckpointError, load_pretrained, read_config, save_pretrained
-from .stop import StopConfig, StopModel
-from .transformer import NUM_ACTIONS, CausalTransformerPolicy, PolicyConfig
 
-__all__ = [
-    "E2E_STOP_CLASS", "ENCODER_KINDS", "NUM_ACTIONS", "CausalTransformerPolicy", "CheckpointError",
-    "E2EConfig", "E2EModel", "EncoderConfig", "ImageEncoder", "PolicyConfig", "StopConfig", "StopModel",
-    "load_pretrained", "read_config", "save_pretrained",
-]
+The names are loaded on first use (PEP 562): the family table (:mod:`.families`) is read by the
+CLI's parser and the policy registry, which must not import torch.
+"""
+from __future__ import annotations
+
+from ..core.lazy import lazy_names
+
+_HOME = {"E2E_STOP_CLASS": "e2e", "E2EConfig": "e2e", "E2EModel": "e2e",
+         "ENCODER_KINDS": "encoders", "EncoderConfig": "encoders", "ImageEncoder": "encoders",
+         "CheckpointError": "io", "load_pretrained": "io", "read_config": "io", "save_pretrained": "io",
+         "StopConfig": "stop", "StopModel": "stop",
+         "NUM_ACTIONS": "transformer", "CausalTransformerPolicy": "transformer", "PolicyConfig": "transformer"}
+
+__all__ = sorted(_HOME)
+__getattr__, __dir__ = lazy_names(__name__, globals(), _HOME)

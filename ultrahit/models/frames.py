@@ -2,7 +2,7 @@
 
 Grey ``uint8`` frames are area-resized to the encoder's input size and rounded back to
 ``uint8`` levels; training stores those levels (``training.data.FrameTable``) and the runtime
-divides them by 255 (``policies.learned_history.preprocess``). Keeping both on this function is
+divides them by 255 (``policies.learned.history.preprocess``). Keeping both on this function is
 what guarantees that a deployed policy sees exactly the pixels it was trained on.
 """
 from __future__ import annotations

@@ -17,10 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save as save_bytes
+from safetensors.torch import load_file
+from safetensors.torch import save as save_bytes
 from torch import nn
 
-from ..data.atomic import atomic_write_bytes, atomic_write_json
+from ..core.atomic import atomic_write_bytes, atomic_write_json
 from .e2e import E2EConfig, E2EModel
 from .stop import StopConfig, StopModel
 from .transformer import CausalTransformerPolicy, PolicyConfig

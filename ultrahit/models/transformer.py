@@ -1,6 +1,6 @@
 """The causal-transformer policy shared by the Corrective Gate and the Adaptive Corrector.
 
-Paper (Method; brief §8): the last ``T`` frames and the ``T-1`` actions taken after the first
+Paper (Method, "Model Architecture"): the last ``T`` frames and the ``T-1`` actions taken after the first
 ``T-1`` of them. Each frame goes through the image encoder (DeiT-Tiny, 192-d) and a linear map
 to ``d_image`` (256); each past action through a learned embedding table (12 actions + the pad
 token, ``d_action_embed`` = 128) and an MLP to ``d_action`` (256). Token ``t`` is

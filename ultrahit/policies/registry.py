@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from .base import Policy
+from ..core.decisions import Policy
+from ..models.families import LEARNED_POLICIES as _LEARNED
+from ..models.families import resolve
 
 Factory = Callable[..., Policy]
 
@@ -20,21 +22,16 @@ Factory = Callable[..., Policy]
 _EXTRA: dict[str, tuple[str, Factory]] = {}
 
 
-# The learned policies (ultrahit/policies/learned.py): name -> (class name, description). Their
-# module imports torch and loads a run folder, so it is imported only when one is built; listing
-# the policies stays light. Each takes a trained run folder: ``make_policy(name, run=DIR)``.
-LEARNED_POLICIES: dict[str, tuple[str, str]] = {
-    "ultrahit": ("UltraHiTPolicy", "UltraHiT (learned): Stop Model, Corrective Gate, routine path or "
-                                   "Adaptive Corrector; T from the run"),
-    "ultrahit-single": ("UltraHiTSinglePolicy", "Hier, single-frame (learned): the UltraHiT hierarchy with T = 1"),
-    "e2e-single": ("E2ESinglePolicy", "E2E single-frame (learned, UltraBot-style): one frame -> 12 motions + stop"),
-}
+# The learned policies: name -> description, from the family table (ultrahit.models.families),
+# which names each one's class by a dotted path: their module imports torch and loads a run
+# folder, so it is imported only when one is built, and listing the policies stays light. Each
+# takes a trained run folder: ``make_policy(name, run=DIR)``.
+LEARNED_POLICIES: dict[str, str] = {name: spec.description for name, spec in _LEARNED.items()}
 
 
-def _learned_factory(class_name: str) -> Factory:
+def _learned_factory(path: str) -> Factory:
     def build(**kwargs: Any) -> Policy:
-        from . import learned
-        return getattr(learned, class_name)(**kwargs)
+        return resolve(path)(**kwargs)
     return build
 
 
@@ -54,7 +51,7 @@ def _builtin() -> dict[str, tuple[str, Factory]]:
     from .expert import Expert
     from .rule_based import RuleBasedExplore, StandardizedPathExecutor
     table = {cls.name: (cls.description, cls) for cls in (StandardizedPathExecutor, RuleBasedExplore, Expert)}
-    table.update({n: (desc, _learned_factory(cls)) for n, (cls, desc) in LEARNED_POLICIES.items()})
+    table.update({n: (spec.description, _learned_factory(spec.factory)) for n, spec in _LEARNED.items()})
     return table
 
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from ..core.actions import OPPOSITE, ROUTINE, STOP
+from ..core.decisions import Decision
 from ..env.scoring import stage_reached
-from ..robot.actions import ROUTINE, STOP
-from .base import Decision
 
-__all__ = ["ROUTINE", "EXPLORE_DIRECTIONS", "OPPOSITE", "ExecutorConfig", "RuleBasedExplore",
+__all__ = ["ROUTINE", "EXPLORE_DIRECTIONS", "ExecutorConfig", "RuleBasedExplore",
            "StandardizedPathExecutor"]
 
 
@@ -77,9 +77,6 @@ class StandardizedPathExecutor:
 # search returns to where it started before the next.
 EXPLORE_DIRECTIONS = ("right", "left", "forward", "back", "yaw+", "yaw-",
                       "roll+", "roll-", "pitch+", "pitch-", "down", "up")
-OPPOSITE = {"right": "left", "left": "right", "forward": "back", "back": "forward",
-            "yaw+": "yaw-", "yaw-": "yaw+", "roll+": "roll-", "roll-": "roll+",
-            "pitch+": "pitch-", "pitch-": "pitch+", "down": "up", "up": "down"}
 
 
 class RuleBasedExplore(StandardizedPathExecutor):

@@ -9,7 +9,7 @@ Public entry points:
 * :data:`ACTIONS`, :func:`get_action`, :func:`apply_action` -- the 12 probe-frame actions.
 """
 
-from ultrahit.robot.actions import (
+from ultrahit.core.actions import (
     ACTIONS,
     NUM_ACTIONS,
     Action,

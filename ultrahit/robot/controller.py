@@ -72,7 +72,7 @@ class ImpedanceConfig:
     #: Fastest the filtered equilibrium position moves (m/s; inf: franka_ros' unbounded filter).
     #: A probe that meets the skin at the ~0.16 m/s a capped spring reaches in free space
     #: overshoots f_bar (11.7 N after a 40 mm step); at 0.05 m/s it stays within 0.4 N
-    #: (tests/test_robot_force_limit.py). A 1 mm action moves it at ~5 mm/s, far below.
+    #: (tests/robot/test_force_limit.py). A 1 mm action moves it at ~5 mm/s, far below.
     max_equilibrium_speed_m_s: float = 0.05
     add_gravity: bool = True  #: True in simulation; the real robot compensates gravity itself
 

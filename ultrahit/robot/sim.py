@@ -26,11 +26,12 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
+from ultrahit.core.actions import Action, apply_action, get_action
 from ultrahit.robot.arm import PANDA_READY_Q
-from ultrahit.robot.actions import Action, apply_action, get_action
 from ultrahit.robot.controller import CartesianImpedanceController
 from ultrahit.robot.kinematics import PandaModel
 from ultrahit.robot.scene import Capsule, SkinPairs, build_scene, validate_pose
+
 # The configuration and records live in sim_config; all of them are re-exported here (some
 # unused in this module), where tests, the environment and the console import them from.
 from ultrahit.robot.sim_config import (  # noqa: F401

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ultrahit.robot.actions import Action, ActionConfig
+from ultrahit.core.actions import Action, ActionConfig
 from ultrahit.robot.controller import ImpedanceConfig, quat_from_matrix
 from ultrahit.robot.kinematics import IKConfig
 from ultrahit.robot.scene import SceneConfig

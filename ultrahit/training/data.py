@@ -184,8 +184,9 @@ def windows(table: FrameTable, split: str | tuple[str, ...], stage: int, length:
         prev = np.where(hm & (h < pad_action), h, -1)
     else:
         before = step - 1
-        same = (before >= 0) & (table.reader.column("episode_index")[np.maximum(before, 0)] ==
-                                table.reader.column("episode_index")[step]) & (table.stage[np.maximum(before, 0)] == stage)
+        same = ((before >= 0) & (table.reader.column("episode_index")[np.maximum(before, 0)] ==
+                                 table.reader.column("episode_index")[step])
+                & (table.stage[np.maximum(before, 0)] == stage))
         prev = np.where(same, table.action[np.maximum(before, 0)], -1)
     return WindowSet(win.astype(np.int64), batch["action_history"].astype(np.int64), step, prev)
 

@@ -22,8 +22,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..policies.learned_run import pick_device as resolve_device
 from ..models.io import CheckpointError, config_to_dict, read_config, save_pretrained
+from ..policies.learned.run import pick_device as resolve_device
 from .state import load_state, save_state
 
 StepFn = Callable[[nn.Module, np.ndarray], tuple[torch.Tensor, int, int]]
@@ -179,6 +179,6 @@ def fit(model: nn.Module, spec: FitSpec, step: StepFn, validate: ValFn, device: 
                             {**spec.train_config, "epoch": epoch + 1, "selected_by": f"val {spec.select}"})
         save_state(out / "training_state", model, opt, sched, {"epoch": epoch, "best": best})
         log(f"[{spec.name}] epoch {epoch + 1}/{spec.epochs} loss {row['train_loss']:.4f} acc {row['train_acc']:.3f} "
-            f"val {spec.select} {val[spec.select]:.3f}{' *' if improved else ''} | {row['samples_per_s']:.0f} samples/s "
-            f"| peak RSS {row['peak_rss_mb']:.0f} MiB")
+            f"val {spec.select} {val[spec.select]:.3f}{' *' if improved else ''} "
+            f"| {row['samples_per_s']:.0f} samples/s | peak RSS {row['peak_rss_mb']:.0f} MiB")
     return {"best": best, "epochs": spec.epochs}

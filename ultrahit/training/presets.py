@@ -1,20 +1,140 @@
 """Training presets: ``paper`` (the paper's recipe, GPU), ``cpu`` (this 2-core machine, end to
 end with data generation), ``tiny`` (seconds, for tests). Every ``cpu`` deviation from the paper
 is listed in :data:`CPU_DEVIATIONS` and copied into the model card.
+
+A preset nests one typed group per concern: the transformer (:class:`Architecture`), the
+optimiser (:class:`Optimiser`) and one recipe per model family (:class:`StopRecipe`,
+:class:`HeadsRecipe` for the gate and corrector, :class:`E2ERecipe`). The command line changes it
+by dotted field (``ultrahit train --set heads.epochs=3``, :func:`ultrahit.core.settings.override`);
+a run folder records it in ``run.json`` and :func:`read_preset` reads it back, in this layout or
+in the flat one of runs written before it (:data:`FLAT_LAYOUT`).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from ..core.settings import added_later, from_saved, override
 
 STOP_IMBALANCE = ("none", "weights", "sampling", "smoothing", "dense")
 
 
-def setting_changes(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
-    """``"name (saved X, now Y)"`` for every setting that differs between a saved run and the
-    call continuing it (a key missing on one side counts as ``None``), sorted by name."""
-    return [f"{k} (saved {saved.get(k)!r}, now {now.get(k)!r})" for k in sorted(set(saved) | set(now))
-            if saved.get(k) != now.get(k)]
+def _positive_int(where: str, v: Any) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"{where} must be a positive integer, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """The transformer of the gate and corrector, and the dropout of every model.
+
+    Attributes:
+        d_image / d_action_embed / d_action / n_layers / n_heads / mlp_ratio: the transformer
+            (paper 256 / 128 / 256 / 4 / 8 / 4).
+        dropout: of the transformer and of the Stop Model's and E2E baseline's heads (0.1 as the
+            paper's released code).
+    """
+
+    d_image: int = 256
+    d_action_embed: int = 128
+    d_action: int = 256
+    n_layers: int = 4
+    n_heads: int = 8
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+
+
+@dataclass(frozen=True)
+class Optimiser:
+    """Adam with a cosine schedule, shared by every model of a run (paper: batch 256, lr 1e-4,
+    weight decay 1e-3).
+
+    Attributes:
+        batch_size: samples per step.
+        lr: learning rate of the gates and correctors.
+        cnn_lr: learning rate of the CNNs (the Stop Model and the E2E baseline).
+        weight_decay: Adam's weight decay.
+        min_lr: where the cosine schedule ends.
+    """
+
+    batch_size: int = 256
+    lr: float = 1e-4
+    cnn_lr: float = 1e-4
+    weight_decay: float = 1e-3
+    min_lr: float = 1e-6
+
+
+@dataclass(frozen=True)
+class StopRecipe:
+    """The Stop Model (and, with ``aux_weight``, the run's shared encoder).
+
+    Attributes:
+        encoder: encoder kind (an ImageNet-style ResNet).
+        epochs: training epochs.
+        aux_weight: weight of the privileged-label loss (view scores, d1..d6, stage, gate); 0:
+            stop labels only.
+        imbalance: how the final layer handles the scarce positives, one of
+            :data:`STOP_IMBALANCE`; ``auto`` measures every one on the frozen features and keeps
+            the best on val.
+    """
+
+    encoder: str = "resnet18"
+    epochs: int = 10
+    aux_weight: float = 0.0
+    imbalance: str = "smoothing"
+
+    def __post_init__(self) -> None:
+        _positive_int("stop.epochs", self.epochs)
+        if self.imbalance not in STOP_IMBALANCE + ("auto",):
+            raise ValueError(f"stop.imbalance must be one of {', '.join(STOP_IMBALANCE + ('auto',))}, "
+                             f"got {self.imbalance!r}")
+
+
+@dataclass(frozen=True)
+class HeadsRecipe:
+    """The Corrective Gate and the Adaptive Corrector (one per stage and window length).
+
+    Attributes:
+        encoder: their encoder kind (paper: ``deit_tiny``), when not shared.
+        epochs: training epochs.
+        shared_encoder: they use the Stop Model's encoder (pre-trained with the privileged
+            auxiliary head), frozen, on features cached once for every frame. False: each trains
+            its own encoder end to end (paper), encoding each distinct frame of a batch once.
+    """
+
+    encoder: str = "deit_tiny"
+    epochs: int = 10
+    shared_encoder: bool = False
+
+    def __post_init__(self) -> None:
+        _positive_int("heads.epochs", self.epochs)
+
+
+@dataclass(frozen=True)
+class E2ERecipe:
+    """The UltraBot-style single-frame baseline.
+
+    Attributes:
+        encoder: its encoder kind when not shared (UltraBot: ResNet-50).
+        epochs: training epochs.
+        stop_weight: cross-entropy weight of its stop class (1: UltraBot's plain CE). Stop is one
+            frame per stage per episode, so under plain CE its probability rarely wins the
+            argmax in stage 1 and the closed-loop scan drives past the bifurcation.
+        shared_encoder: its classifier sits on the run's frozen Stop Model encoder (as the gates
+            and correctors do), so the hierarchy and the flat 13-way head are compared on the
+            same features; False: its own ResNet from scratch (UltraBot).
+    """
+
+    encoder: str = "resnet18"
+    epochs: int = 10
+    stop_weight: float = added_later(1.0, before=1.0)
+    shared_encoder: bool = added_later(False, before=False)
+
+    def __post_init__(self) -> None:
+        _positive_int("e2e.epochs", self.epochs)
+        if not self.stop_weight > 0:
+            raise ValueError(f"e2e.stop_weight must be positive, got {self.stop_weight!r}")
 
 
 @dataclass(frozen=True)
@@ -24,76 +144,30 @@ class TrainPreset:
     Attributes:
         name: preset name.
         img_size: model input side (frames are area-resized from the dataset's 256 px).
-        policy_encoder: encoder kind of the gate / corrector (paper: ``deit_tiny``).
-        stop_encoder: encoder kind of the Stop Model (an ImageNet-style ResNet).
-        e2e_encoder: encoder kind of the E2E baseline (UltraBot: ResNet-50).
-        frozen_shared_encoder: gate / corrector use the Stop Model's encoder (pre-trained with
-            the privileged auxiliary head), frozen, on features cached once for every frame.
-            False: each policy trains its own encoder end to end (paper), encoding each distinct
-            frame of a batch once.
-        aux_weight: weight of the privileged-label loss while training the Stop Model
-            (0: stop labels only).
-        d_image / d_action_embed / d_action / n_layers / n_heads / mlp_ratio / dropout: the
-            transformer (paper 256 / 128 / 256 / 4 / 8 / 4; dropout 0.1 as the released code).
-        seq_len: the sequence model's ``T`` (paper 5).
+        seq_len: the sequence models' ``T`` (paper 5), the runtime's default window.
         lengths: every ``T`` trained for the offline ablation (always includes 1 and seq_len).
-        policy_epochs / cnn_epochs / e2e_epochs: epochs of the transformer heads, the Stop Model
-            and the E2E baseline.
-        batch_size / lr / cnn_lr / weight_decay / min_lr: Adam + cosine (paper: 256, 1e-4, wd 1e-3).
-        stop_imbalance: how the Stop Model's final layer handles the scarce positives; ``auto``
-            measures every method in :data:`STOP_IMBALANCE` on the frozen features and keeps
-            the best on val.
-        e2e_stop_weight: cross-entropy weight of the E2E baseline's stop class (1: UltraBot's
-            plain CE). Stop is one frame per stage per episode (~2 % of frames), so with plain
-            CE its probability never wins the argmax in stage 1 and the closed-loop scan drives
-            past the bifurcation; the ``cpu`` preset's value was chosen on val (model card).
-        e2e_shared_encoder: the E2E baseline's classifier sits on the run's frozen Stop Model
-            encoder (as the gates and correctors do with ``frozen_shared_encoder``), so the
-            hierarchy and the flat 13-way head are compared on the same features; False: its
-            own ResNet from scratch (UltraBot).
+        architecture / optimiser: :class:`Architecture`, :class:`Optimiser`.
+        stop / heads / e2e: the recipe of each model family.
         augment: random shifts and gain on training frames of the CNNs.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on the shared, oversubscribed
-            2-core machine (load ~18) 300 Adam steps of a small linear layer took 39.4 s with 2
-            threads and 1.2 s with 1 (threads spin-wait for each other at every op).
+        threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on a shared, oversubscribed 2-core
+            machine, threads spin-wait for each other at every op.
     """
 
     name: str
     img_size: int = 224
-    policy_encoder: str = "deit_tiny"
-    stop_encoder: str = "resnet18"
-    e2e_encoder: str = "resnet18"
-    frozen_shared_encoder: bool = False
-    aux_weight: float = 0.0
-    d_image: int = 256
-    d_action_embed: int = 128
-    d_action: int = 256
-    n_layers: int = 4
-    n_heads: int = 8
-    mlp_ratio: int = 4
-    dropout: float = 0.1
     seq_len: int = 5
     lengths: tuple[int, ...] = (1, 3, 5, 7)
-    policy_epochs: int = 10
-    cnn_epochs: int = 10
-    e2e_epochs: int = 10
-    batch_size: int = 256
-    lr: float = 1e-4
-    cnn_lr: float = 1e-4
-    weight_decay: float = 1e-3
-    min_lr: float = 1e-6
-    stop_imbalance: str = "smoothing"
-    e2e_stop_weight: float = 1.0
-    e2e_shared_encoder: bool = False
+    architecture: Architecture = field(default_factory=Architecture)
+    optimiser: Optimiser = field(default_factory=Optimiser)
+    stop: StopRecipe = field(default_factory=StopRecipe)
+    heads: HeadsRecipe = field(default_factory=HeadsRecipe)
+    e2e: E2ERecipe = field(default_factory=E2ERecipe)
     augment: bool = False
     device: str = "auto"
     threads: int = 2
 
     def __post_init__(self) -> None:
-        if not self.e2e_stop_weight > 0:
-            raise ValueError(f"e2e_stop_weight must be positive, got {self.e2e_stop_weight!r}")
-        if self.stop_imbalance not in STOP_IMBALANCE + ("auto",):
-            raise ValueError(f"stop_imbalance must be one of {STOP_IMBALANCE + ('auto',)}, got {self.stop_imbalance!r}")
         bad = [t for t in self.lengths if isinstance(t, bool) or not isinstance(t, int) or t < 1]
         if bad:
             raise ValueError(f"lengths (window lengths T) must be integers of at least 1, got {list(self.lengths)}")
@@ -101,34 +175,81 @@ class TrainPreset:
         object.__setattr__(self, "lengths", lengths)
 
     def to_dict(self) -> dict[str, Any]:
+        """The nested layout ``run.json`` records."""
         return asdict(self)
 
     def recipe(self) -> dict[str, Any]:
-        """The fields that change what is trained (not where: ``device`` and ``threads`` left out)."""
-        return {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
+        """``{dotted field: value}`` of what changes what is trained (not where: ``device`` and
+        ``threads`` left out), as a resume compares it."""
+        return {k: v for k, v in _flatten(asdict(self)).items() if k not in ("device", "threads")}
 
 
-#: Preset fields added after runs were made, with the value that reproduces those runs: a saved
-#: run without the field was trained with it (so resuming it compares like with like).
-LEGACY_RECIPE: dict[str, Any] = {"e2e_stop_weight": 1.0, "e2e_shared_encoder": False}
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {prefix + k: v})
+    return out
+
+
+#: Where each field of the flat preset layout (the ``run.json`` of runs written before the
+#: preset was nested) lives in :class:`TrainPreset`.
+FLAT_LAYOUT: dict[str, str] = {
+    "name": "name", "img_size": "img_size", "seq_len": "seq_len", "lengths": "lengths",
+    "augment": "augment", "device": "device", "threads": "threads",
+    **{k: f"architecture.{k}" for k in ("d_image", "d_action_embed", "d_action", "n_layers", "n_heads",
+                                         "mlp_ratio", "dropout")},
+    **{k: f"optimiser.{k}" for k in ("batch_size", "lr", "cnn_lr", "weight_decay", "min_lr")},
+    "stop_encoder": "stop.encoder", "cnn_epochs": "stop.epochs", "aux_weight": "stop.aux_weight",
+    "stop_imbalance": "stop.imbalance",
+    "policy_encoder": "heads.encoder", "policy_epochs": "heads.epochs", "frozen_shared_encoder": "heads.shared_encoder",
+    "e2e_encoder": "e2e.encoder", "e2e_epochs": "e2e.epochs", "e2e_stop_weight": "e2e.stop_weight",
+    "e2e_shared_encoder": "e2e.shared_encoder",
+}
+
+
+def nest_flat(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """A preset saved in the flat layout, as the nested dict :func:`read_preset` reads."""
+    unknown = sorted(set(flat) - set(FLAT_LAYOUT))
+    if unknown:
+        raise ValueError(f"saved preset: unknown field(s) {', '.join(unknown)}; the flat layout has "
+                         f"{', '.join(FLAT_LAYOUT)}")
+    out: dict[str, Any] = {}
+    for k, v in flat.items():
+        *groups, leaf = FLAT_LAYOUT[k].split(".")
+        node = out
+        for g in groups:
+            node = node.setdefault(g, {})
+        node[leaf] = v
+    return out
+
+
+def read_preset(saved: Mapping[str, Any]) -> TrainPreset:
+    """The preset a ``run.json`` records, nested or (runs written before) flat; a field the save
+    lacks takes the value such runs were trained with."""
+    nested = any(isinstance(v, Mapping) for v in saved.values())
+    return from_saved(TrainPreset, saved if nested else nest_flat(saved), "saved preset")
 
 
 PRESETS: dict[str, TrainPreset] = {
     "paper": TrainPreset("paper"),
     "cpu": TrainPreset(
-        "cpu", img_size=48, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
-        frozen_shared_encoder=True, aux_weight=1.0, d_image=128, d_action_embed=64, d_action=128,
-        policy_epochs=15, cnn_epochs=8, e2e_epochs=30, batch_size=64, lr=3e-4, cnn_lr=1e-3,
-        stop_imbalance="auto", e2e_stop_weight=4.0, e2e_shared_encoder=True, augment=True, threads=1),
+        "cpu", img_size=48, architecture=Architecture(d_image=128, d_action_embed=64, d_action=128),
+        optimiser=Optimiser(batch_size=64, lr=3e-4, cnn_lr=1e-3),
+        stop=StopRecipe("resnet_small", epochs=8, aux_weight=1.0, imbalance="auto"),
+        heads=HeadsRecipe("resnet_small", epochs=15, shared_encoder=True),
+        e2e=E2ERecipe("resnet_small", epochs=30, stop_weight=4.0, shared_encoder=True), augment=True, threads=1),
     "tiny": TrainPreset(
-        "tiny", img_size=32, policy_encoder="resnet_small", stop_encoder="resnet_small", e2e_encoder="resnet_small",
-        frozen_shared_encoder=True, aux_weight=1.0, d_image=32, d_action_embed=16, d_action=32, n_layers=2,
-        n_heads=4, mlp_ratio=2, lengths=(1, 5), policy_epochs=2, cnn_epochs=2, e2e_epochs=1, batch_size=32,
-        lr=1e-3, cnn_lr=1e-3, stop_imbalance="auto", augment=True, threads=1),
+        "tiny", img_size=32, lengths=(1, 5),
+        architecture=Architecture(d_image=32, d_action_embed=16, d_action=32, n_layers=2, n_heads=4, mlp_ratio=2),
+        optimiser=Optimiser(batch_size=32, lr=1e-3, cnn_lr=1e-3),
+        stop=StopRecipe("resnet_small", epochs=2, aux_weight=1.0, imbalance="auto"),
+        heads=HeadsRecipe("resnet_small", epochs=2, shared_encoder=True),
+        e2e=E2ERecipe("resnet_small", epochs=1), augment=True, threads=1),
 }
 
 CPU_DEVIATIONS = (
-    "images area-resized from 256 to 48 px (paper: 224 px): the shared 2-core machine trains a CNN at a few dozen frames/s",
+    "images area-resized from 256 to 48 px (paper: 224 px): the shared 2-core machine trains a CNN "
+    "at a few dozen frames/s",
     "one shared encoder: the Stop Model's ResNet (a small timm ResNet, one BasicBlock per stage, widths 16-128, "
     "128-d features) pre-trained on the stop label plus privileged auxiliary targets (view scores, d1..d6, stage, "
     "gate); the gate and corrector use it frozen on features cached once per frame (paper: a DeiT-Tiny per policy, "
@@ -148,8 +269,8 @@ CPU_DEVIATIONS = (
 )
 
 
-def get_preset(name: str, **overrides: Any) -> TrainPreset:
-    """A preset by name, with field overrides."""
+def get_preset(name: str, overrides: Mapping[str, Any] | None = None) -> TrainPreset:
+    """A preset by name, with ``{dotted field: value}`` overrides (``{"heads.epochs": 3}``)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **overrides)
+    return override(PRESETS[name], overrides or {}, flag="preset override", fixed=("name",))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -17,23 +18,32 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data.atomic import atomic_write_json
-from ..models import (E2E_STOP_CLASS, CausalTransformerPolicy, E2EConfig, E2EModel, EncoderConfig,
-                      PolicyConfig, StopConfig, StopModel, load_pretrained, save_pretrained)
+from ..core.atomic import atomic_write_json
+from ..models import (
+    E2E_STOP_CLASS,
+    CausalTransformerPolicy,
+    E2EConfig,
+    E2EModel,
+    EncoderConfig,
+    PolicyConfig,
+    StopConfig,
+    StopModel,
+    load_pretrained,
+    save_pretrained,
+)
+from ..models.families import STAGES, families
 from .data import FrameTable, WindowSet, unique_frames, windows
 from .loop import FitSpec, fit
 from .metrics import binary_metrics, macro_metrics
 from .presets import STOP_IMBALANCE, TrainPreset
 
-STAGES = (1, 2)
 AUX_DIMS = 14  # view scores 2, distances 6, stage logits 2, gate logits 2 per stage
 DENSE_RAMP = 0.1  # view-score width over which the dense stop target rises from 0 to 1
 
 
 def model_dirs(preset: TrainPreset) -> dict[str, list[str]]:
-    """Folder names of every model a run trains, by ``--model`` choice."""
-    pol = lambda task: [f"{task}_s{s}_T{T}" for s in STAGES for T in preset.lengths]  # noqa: E731
-    return {"stop": ["stop"], "gate": pol("gate"), "corrector": pol("corrector"), "e2e": ["e2e"]}
+    """Folder names of every model a run of ``preset`` trains, by family (the ``--model`` choices)."""
+    return {name: f.folder_names(preset.lengths) for name, f in families().items()}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -101,8 +111,9 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
     out = Path(out) / "stop"
     tr, va = table.indices("train"), table.indices("val")
     thr = stop_thresholds(table)
-    cfg = StopConfig(EncoderConfig(preset.stop_encoder, preset.img_size), aux_dims=AUX_DIMS if preset.aux_weight else 0,
-                     dropout=preset.dropout)
+    rec = preset.stop
+    cfg = StopConfig(EncoderConfig(rec.encoder, preset.img_size), aux_dims=AUX_DIMS if rec.aux_weight else 0,
+                     dropout=preset.architecture.dropout)
     torch.manual_seed(0)  # same initial weights on every run of the preset
     model = StopModel(cfg)
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
@@ -131,9 +142,10 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
             dist = _t((table.distances[idx] - dist_mean) / dist_std, device)
             dm = torch.isfinite(dist)
             g_logits = aux[:, 10:14].reshape(-1, 2, 2)[torch.arange(len(idx)), stage - 1]
-            loss = loss + preset.aux_weight * (
+            loss = loss + rec.aux_weight * (
                 F.mse_loss(aux[:, :2], vs) + 0.1 * F.mse_loss(aux[:, 2:8][dm], dist[dm])
-                + 0.5 * F.cross_entropy(aux[:, 8:10], stage - 1) + F.cross_entropy(g_logits, _t(table.gate[idx], device)))
+                + 0.5 * F.cross_entropy(aux[:, 8:10], stage - 1)
+                + F.cross_entropy(g_logits, _t(table.gate[idx], device)))
         pred = logits.argmax(-1)
         return loss, int((pred == _t(table.stop[idx], device)).sum()), len(idx)
 
@@ -142,8 +154,9 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
         r = binary_metrics(table.stop[va], logits.argmax(-1))
         return {"f1": r["f1"], "accuracy": r["accuracy"], "precision": r["precision"], "recall": r["recall"]}
 
-    spec = FitSpec("stop", out, len(tr), preset.cnn_epochs, preset.batch_size, preset.cnn_lr, preset.weight_decay,
-                   preset.min_lr, select="f1", train_config={**train_config, "model": "stop",
+    opt = preset.optimiser
+    spec = FitSpec("stop", out, len(tr), rec.epochs, opt.batch_size, opt.cnn_lr, opt.weight_decay,
+                   opt.min_lr, select="f1", train_config={**train_config, "model": "stop",
                                                              "stop_thresholds": thr, "dense_ramp": DENSE_RAMP})
     res = fit(model, spec, step, validate, device, resume, on_step, log)
     res["imbalance"] = stop_imbalance_study(table, out, preset, device, thr, log)
@@ -197,7 +210,7 @@ def stop_imbalance_study(table: FrameTable, out: Path, preset: TrainPreset, devi
     soft = dense_stop_target(table, np.arange(len(table.frames)), thr)
     results: dict[str, Any] = {}
     heads = {}
-    methods = STOP_IMBALANCE if preset.stop_imbalance == "auto" else (preset.stop_imbalance,)
+    methods = STOP_IMBALANCE if preset.stop.imbalance == "auto" else (preset.stop.imbalance,)
     with torch.no_grad():
         base = binary_metrics(table.stop[va], select_stage(model.head(feats[va]), st[va], 2).argmax(-1).cpu().numpy())
     results["trained_head"] = base
@@ -211,7 +224,7 @@ def stop_imbalance_study(table: FrameTable, out: Path, preset: TrainPreset, devi
         log(f"[stop] imbalance '{m}': val F1 {results[m]['f1']:.3f} (P {results[m]['precision']:.2f} "
             f"R {results[m]['recall']:.2f})")
     best = max(methods, key=lambda k: results[k]["f1"])
-    chosen = best if results[best]["f1"] > base["f1"] or preset.stop_imbalance != "auto" else "trained_head"
+    chosen = best if results[best]["f1"] > base["f1"] or preset.stop.imbalance != "auto" else "trained_head"
     if chosen != "trained_head":
         model.head.load_state_dict(heads[chosen].state_dict())
         tc = json.loads((out / "pretrained_model" / "train_config.json").read_text())
@@ -226,12 +239,12 @@ def stop_imbalance_study(table: FrameTable, out: Path, preset: TrainPreset, devi
 # ----------------------------------------------------------------------------- gate / corrector
 
 def policy_config(preset: TrainPreset, task: str, stage: int, T: int) -> PolicyConfig:
-    """The gate / corrector configuration a preset trains."""
-    enc = EncoderConfig(preset.stop_encoder if preset.frozen_shared_encoder else preset.policy_encoder, preset.img_size)
-    return PolicyConfig(task=task, stage=stage, seq_len=T, encoder=enc, d_image=preset.d_image,
-                        d_action_embed=preset.d_action_embed, d_action=preset.d_action, n_layers=preset.n_layers,
-                        n_heads=preset.n_heads, mlp_ratio=preset.mlp_ratio, dropout=preset.dropout,
-                        encoder_ref="../../stop/pretrained_model" if preset.frozen_shared_encoder else None)
+    """The gate / corrector configuration a preset trains (its transformer is the preset's
+    :class:`~.presets.Architecture`, field for field)."""
+    shared = preset.heads.shared_encoder
+    enc = EncoderConfig(preset.stop.encoder if shared else preset.heads.encoder, preset.img_size)
+    return PolicyConfig(task=task, stage=stage, seq_len=T, encoder=enc, **asdict(preset.architecture),
+                        encoder_ref="../../stop/pretrained_model" if shared else None)
 
 
 def policy_samples(table: FrameTable, task: str, split: str, stage: int, T: int,
@@ -288,12 +301,12 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
     if init_from is not None:
         prev = load_pretrained(init_from, expected_type=CausalTransformerPolicy.model_type, expected_config=cfg)
         model.load_state_dict(prev.state_dict())
-    if preset.frozen_shared_encoder:
+    if preset.heads.shared_encoder:
         shared = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
         model.encoder.load_state_dict(shared.encoder.state_dict())
         model.encoder.requires_grad_(False)
         if feats is None:
-            raise ValueError("frozen_shared_encoder needs the cached features of the shared encoder")
+            raise ValueError("heads.shared_encoder needs the cached features of the shared encoder")
     tr_ws, tr_y = policy_samples(table, task, "train", stage, T, keep)
     va_ws, va_y = policy_samples(table, task, "val", stage, T, keep)
     ncls = cfg.num_classes
@@ -317,8 +330,9 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
         return {k: r[k] for k in ("accuracy", "precision", "recall", "f1")}
 
     name = f"{task}_s{stage}_T{T}"
-    spec = FitSpec(name, out / name, len(tr_ws), preset.policy_epochs, preset.batch_size, preset.lr,
-                   preset.weight_decay, preset.min_lr, select="f1",
+    opt = preset.optimiser
+    spec = FitSpec(name, out / name, len(tr_ws), preset.heads.epochs, opt.batch_size, opt.lr,
+                   opt.weight_decay, opt.min_lr, select="f1",
                    train_config={**train_config, "model": name, "labels": "label.gate" if task == "gate"
                                  else "action on corrective frames (label.gate == 1)",
                                  "restart_at_stage_change": True})
@@ -336,16 +350,18 @@ def e2e_targets(table: FrameTable, idx: np.ndarray) -> np.ndarray:
 def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
               train_config: dict[str, Any], log: Callable[[str], None] = print,
               on_step: Callable[[int, int], None] | None = None, feats: torch.Tensor | None = None) -> dict[str, Any]:
-    """The UltraBot-style single-frame baseline: from scratch, or (``e2e_shared_encoder``) its
+    """The UltraBot-style single-frame baseline: from scratch, or (``e2e.shared_encoder``) its
     classifier on the run's frozen Stop Model encoder, on that encoder's cached ``feats``."""
     tr, va = table.indices("train"), table.indices("val")
     torch.manual_seed(0)
-    shared = preset.e2e_shared_encoder
-    enc = EncoderConfig(preset.stop_encoder if shared else preset.e2e_encoder, preset.img_size)
-    model = E2EModel(E2EConfig(enc, dropout=preset.dropout, encoder_ref="../../stop/pretrained_model" if shared else None))
+    rec = preset.e2e
+    shared = rec.shared_encoder
+    enc = EncoderConfig(preset.stop.encoder if shared else rec.encoder, preset.img_size)
+    model = E2EModel(E2EConfig(enc, dropout=preset.architecture.dropout,
+                               encoder_ref="../../stop/pretrained_model" if shared else None))
     if shared:
         if feats is None:
-            raise ValueError("e2e_shared_encoder needs the cached features of the shared encoder")
+            raise ValueError("e2e.shared_encoder needs the cached features of the shared encoder")
         stop = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
         model.encoder.load_state_dict(stop.encoder.state_dict())
         model.encoder.requires_grad_(False)
@@ -365,7 +381,7 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
         logits, d = net(inputs(idx, True), _t(table.stage[idx], device))
         y = _t(e2e_targets(table, idx), device)
         loss = model.loss(logits.float(), d.float(), y, _t((table.distances[idx] - dist_mean) / dist_std, device),
-                          stop_weight=preset.e2e_stop_weight)
+                          stop_weight=rec.stop_weight)
         return loss, int((logits.argmax(-1) == y).sum()), len(idx)
 
     def validate(m: nn.Module) -> dict[str, float]:
@@ -373,9 +389,10 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
         r = macro_metrics(e2e_targets(table, va), logits.argmax(-1), 13)
         return {k: r[k] for k in ("accuracy", "precision", "recall", "f1")}
 
-    spec = FitSpec("e2e", out / "e2e", len(tr), preset.e2e_epochs, preset.batch_size, preset.cnn_lr,
-                   preset.weight_decay, preset.min_lr, select="f1",
-                   train_config={**train_config, "model": "e2e", "stop_weight": preset.e2e_stop_weight,
+    opt = preset.optimiser
+    spec = FitSpec("e2e", out / "e2e", len(tr), rec.epochs, opt.batch_size, opt.cnn_lr,
+                   opt.weight_decay, opt.min_lr, select="f1",
+                   train_config={**train_config, "model": "e2e", "stop_weight": rec.stop_weight,
                                  "encoder": "run's Stop Model, frozen" if shared else "own, from scratch",
                                  "distance_mean": dist_mean.tolist(),
                                  "distance_std": dist_std.tolist()})

@@ -5,8 +5,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..data.atomic import atomic_write_bytes
-from .presets import CPU_DEVIATIONS
+from ..core.atomic import atomic_write_bytes
+from ..models.families import families
+from .presets import CPU_DEVIATIONS, read_preset
 
 
 def _rows(path: Path) -> list[dict[str, Any]]:
@@ -39,34 +40,47 @@ def write_curves(run: Path, names: list[str]) -> Path | None:
     return run / "curves.png"
 
 
+def _family_lines(s: dict[str, Any], lengths: tuple[int, ...]) -> list[str]:
+    """One line per model family of the run (those with a recorded model), from the family table."""
+    have = set(s.get("models", {}))
+    lines = [f"- `{f.name}`: {f.description}" for f in families().values() if have & set(f.folder_names(lengths))]
+    return ["## Model families", "", *lines, ""] if lines else []
+
+
 def write_card(run: Path, s: dict[str, Any]) -> Path:
     """The model card: command, commit, dataset fingerprint, preset, wall time, metrics, deviations."""
     p = s["preset"]
+    preset = read_preset(p)
     total = sum(t["wall_s"] for t in s.get("timings", {}).values())
-    L = [f"# UltraHiT run `{run.name}` (preset `{p['name']}`)", "",
+    L = [f"# UltraHiT run `{run.name}` (preset `{preset.name}`)", "",
          "Models of the UltraHiT hierarchy (Stop Model, Corrective Gate, Adaptive Corrector per stage and "
          "window length) and the E2E single-frame baseline, trained from scratch on simulated expert scans.", "",
          f"- command: `{s['command']}`", f"- commit: `{s['commit']}`",
-         f"- dataset: `{s['dataset']}` (fingerprint `{s['dataset_fingerprint']}`, images {s['source_size'][0]}x{s['source_size'][1]})",
+         f"- dataset: `{s['dataset']}` (fingerprint `{s['dataset_fingerprint']}`, "
+         f"images {s['source_size'][0]}x{s['source_size'][1]})",
          f"- subjects: train {len(s['subjects'].get('train', []))}, val {len(s['subjects'].get('val', []))} "
          f"(test subjects are never loaded)",
-         f"- training wall time (sum over models): {total:.0f} s; peak resident memory {s.get('peak_rss_mb', 0):.0f} MiB", "",
+         f"- training wall time (sum over models): {total:.0f} s; "
+         f"peak resident memory {s.get('peak_rss_mb', 0):.0f} MiB", "",
+         *_family_lines(s, preset.lengths),
          "## Design", "",
          "- Stop Model: one ResNet + linear layer for both stages, conditioned on the stage (two logits per "
          "stage, the known stage picks its pair): the scarce positives of both stages train one encoder.",
          "- Corrector trained on corrective frames only (label.gate == 1); gate on every frame of its stage; "
          "one gate and one corrector per stage; windows restart at the stage change.",
          ]
-    if p["frozen_shared_encoder"]:
+    if preset.heads.shared_encoder:
         L.append("- The gate and corrector use the Stop Model's encoder **frozen**, on features cached once per "
                  "frame; that encoder was pre-trained on the stop label plus privileged auxiliary targets "
-                 f"(view scores, d1..d6, stage, gate; weight {p['aux_weight']}). Its auxiliary head is training-only.")
+                 f"(view scores, d1..d6, stage, gate; weight {preset.stop.aux_weight}). Its auxiliary head is "
+                 "training-only.")
     imb = s.get("models", {}).get("stop", {}).get("imbalance")
     if imb:
         L += ["", "## Stop-label imbalance (final layer refit on frozen features, val F1)", "",
               "| method | F1 | precision | recall |", "|---|---|---|---|"]
         for k, r in imb["methods"].items():
-            L.append(f"| {k}{' **(kept)**' if k == imb['chosen'] else ''} | {r['f1']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} |")
+            L.append(f"| {k}{' **(kept)**' if k == imb['chosen'] else ''} | {r['f1']:.3f} | {r['precision']:.3f} "
+                     f"| {r['recall']:.3f} |")
     L += ["", "## Validation metrics of the saved models", "",
           "| model | epoch | accuracy | precision | recall | F1 | wall s | samples/s | peak RSS MiB |",
           "|---|---|---|---|---|---|---|---|---|"]
@@ -80,9 +94,9 @@ def write_card(run: Path, s: dict[str, Any]) -> Path:
     table2 = run / "offline" / "table2.md"
     if table2.is_file():
         L += ["", "## Offline evaluation (Table II)", "", table2.read_text()]
-    if p["name"] != "paper":
+    if preset.name != "paper":
         L += ["", "## Deviations from the paper's recipe", ""]
-        L += [f"- {d}" for d in (CPU_DEVIATIONS if p["name"] == "cpu" else ("tiny test preset: every size reduced",))]
+        L += [f"- {d}" for d in (CPU_DEVIATIONS if preset.name == "cpu" else ("tiny test preset: every size reduced",))]
     L += ["", "## Preset", "", "```json", json.dumps(p, indent=1), "```", ""]
     atomic_write_bytes(run / "README.md", "\n".join(L).encode())
     return run / "README.md"

@@ -14,7 +14,6 @@ Run folder::
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -23,23 +22,24 @@ from typing import Any, Callable
 
 import torch
 
-from ..data.atomic import atomic_write_json
-from ..models import EncoderConfig, load_pretrained
+from ..core.atomic import atomic_write_json
+from ..core.paths import recorded_path
+from ..core.settings import setting_changes
+from ..models.families import ALL, families, get_family
 from .data import FrameTable
+from .families import RunContext
 from .loop import dist_info, peak_rss_mb, pick_device
-from .presets import LEGACY_RECIPE, TrainPreset
-from .recipes import encode_all, model_dirs, train_e2e, train_policy, train_stop
+from .presets import TrainPreset, read_preset
+from .recipes import model_dirs
 from .report import write_card, write_curves
-from .state import setting_changes
-
-MODEL_CHOICES = ("all", "stop", "gate", "corrector", "e2e")
 
 
 def git_commit() -> str:
     """The checkout's commit (with ``-dirty`` if it has uncommitted changes), or ``unknown``."""
     here = Path(__file__).resolve().parent
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True).stdout.strip()
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                             check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
                                capture_output=True, text=True).stdout.strip()
         return sha + ("-dirty" if dirty else "")
@@ -47,12 +47,32 @@ def git_commit() -> str:
         return "unknown"
 
 
-def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", resume: bool = False,
+def recorded_run(out: Path) -> dict[str, Any] | None:
+    """The ``run.json`` of the run folder ``out`` (``None`` when it has none yet)."""
+    path = Path(out) / "run.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+
+
+def recorded_preset(run: dict[str, Any], out: Path) -> TrainPreset:
+    """The preset a run's ``run.json`` (``run``, of the folder ``out``) records, in either layout."""
+    try:
+        return read_preset(run["preset"])
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{Path(out) / 'run.json'} records no readable preset ({e})") from None
+
+
+def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resume: bool = False,
               command: str | None = None, log: Callable[[str], None] = print,
               on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Train ``model`` (or all) of ``preset`` on ``data`` into ``out``; returns the run summary."""
-    if model not in MODEL_CHOICES:
-        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_CHOICES)}")
+    """Train the family ``model`` (or ``all``, in table order) of ``preset`` on ``data`` into
+    ``out``; returns the run summary. A run folder that exists keeps its preset: another one is
+    refused, naming every field that differs."""
+    todo = list(families()) if model == ALL else [get_family(model).name]
     torch.set_num_threads(preset.threads)
     rank, world = dist_info()
     if world > 1 and not torch.distributed.is_initialized():
@@ -60,15 +80,13 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
     device = pick_device(preset.device)
     out = Path(out)
     run_json = out / "run.json"
-    prev = json.loads(run_json.read_text()) if run_json.is_file() else None
+    prev = recorded_run(out)
     if prev:
-        saved = {**LEGACY_RECIPE, **{k: v for k, v in prev["preset"].items() if k not in ("device", "threads")}}
-        now = {**preset.recipe(), "lengths": list(preset.lengths)}
-        diff = setting_changes(saved, now)
+        diff = setting_changes(recorded_preset(prev, out).recipe(), preset.recipe())
         if diff:
             raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}): {', '.join(diff)}; "
-                             f"give the same options (--lengths, --epochs-scale, --policy-epochs, --e2e-epochs, --e2e-stop-weight, "
-                             f"--[no-]e2e-shared-encoder) or use another --out")
+                             f"leave the preset options out (the run continues with the preset its run.json records), "
+                             f"give the same ones, or use another --out")
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None)
@@ -78,71 +96,36 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = "all", re
         raise ValueError(f"{out} was trained on {prev.get('dataset')} (fingerprint {prev['dataset_fingerprint']}); "
                          f"{data} is another dataset (fingerprint {table.fingerprint}): use another --out")
     out.mkdir(parents=True, exist_ok=True)  # only once the data loads: a bad --data leaves no empty run folder
+    by_split = table.subjects_by_split()
     log(f"dataset {data}: {len(table.frames)} frames, fingerprint {table.fingerprint}, "
-        f"train subjects {len(table.subjects_by_split().get('train', ()))}, val {len(table.subjects_by_split().get('val', ()))}"
+        f"train subjects {len(by_split.get('train', ()))}, val {len(by_split.get('val', ()))}"
         f" | device {device} | peak RSS {peak_rss_mb():.0f} MiB")
     summary: dict[str, Any] = prev or {"models": {}}
-    summary.update({"preset": preset.to_dict(), "dataset": str(Path(data).resolve()),
+    # The dataset by its path relative to the repository and its fingerprint: run.json and the
+    # train_config.json files travel (a shipped model is committed), an absolute path would not.
+    summary.update({"preset": preset.to_dict(), "dataset": recorded_path(data),
                     "dataset_fingerprint": table.fingerprint, "source_size": list(table.source_size),
                     "commit": git_commit(), "command": command or " ".join(sys.argv),
                     "subjects": {k: sorted(v) for k, v in table.subjects_by_split().items()}})
-    base_cfg = {"preset": preset.name, "dataset": str(Path(data).resolve()), "dataset_fingerprint": table.fingerprint,
+    base_cfg = {"preset": preset.name, "dataset": recorded_path(data), "dataset_fingerprint": table.fingerprint,
                 "source_size": list(table.source_size), "img_size": preset.img_size}
-    todo = ("stop", "gate", "corrector", "e2e") if model == "all" else (model,)
     timings = summary.setdefault("timings", {})
 
-    def record(name: str, res: dict[str, Any], t: float, extra: dict[str, Any] | None = None) -> None:
-        rows = [json.loads(x) for x in (out / name / "metrics.jsonl").read_text().splitlines()] \
-            if (out / name / "metrics.jsonl").is_file() else []
-        sps = [r["samples_per_s"] for r in rows]
-        summary["models"][name] = {"best": res["best"], **(extra or {})}
-        timings[name] = {"wall_s": round(time.time() - t, 1),
-                         "samples_per_s": round(sum(sps) / len(sps), 1) if sps else None,
-                         "peak_rss_mb": round(peak_rss_mb(), 1)}
+    def record(name: str, entry: dict[str, Any], timing: dict[str, Any]) -> None:
+        summary["models"][name] = entry
+        timings[name] = timing
         if rank == 0:
             atomic_write_json(run_json, summary)
 
-    feats: torch.Tensor | None = None
-
-    def shared_features(kind: str) -> torch.Tensor:
-        """The run's Stop Model encoder features of every frame, encoded once for every model on it."""
-        nonlocal feats
-        if feats is None:
-            stop_dir = out / "stop" / "pretrained_model"
-            if not (stop_dir / "config.json").is_file():
-                raise ValueError(f"e2e_shared_encoder needs the run's Stop Model ({stop_dir} is missing): train it "
-                                 f"first (--model stop) or use a preset without the shared encoder" if kind == "e2e" else
-                                 f"{out} has no trained Stop Model, whose encoder the {kind} uses: "
-                                 f"train it first (--model stop) or train all models")
-            enc = load_pretrained(stop_dir).encoder
-            want = EncoderConfig(preset.stop_encoder, preset.img_size)
-            if enc.config != want:
-                raise ValueError(f"the Stop Model in {out} has encoder {enc.config}, the preset needs {want}")
-            feats = encode_all(enc, table, device)
-        return feats
-
-    for kind in todo:
-        if kind == "stop":
-            t = time.time()
-            res = train_stop(table, preset, out, device, resume, base_cfg, log, on_step)
-            record("stop", res, t, {"imbalance": res["imbalance"]})
-        elif kind in ("gate", "corrector"):
-            shared = shared_features(kind) if preset.frozen_shared_encoder else None
-            for s in (1, 2):
-                for T in preset.lengths:
-                    t = time.time()
-                    res = train_policy(table, preset, kind, s, T, out, device, resume, base_cfg, shared, log, on_step)
-                    record(f"{kind}_s{s}_T{T}", res, t)
-        else:
-            t = time.time()
-            res = train_e2e(table, preset, out, device, resume, base_cfg, log, on_step,
-                            shared_features("e2e") if preset.e2e_shared_encoder else None)
-            record("e2e", res, t)
+    ctx = RunContext(table, preset, out, device, resume, base_cfg, log, on_step, record)
+    for name in todo:
+        families()[name].train_function()(ctx)
     summary["wall_s_last_call"] = round(time.time() - t0, 1)
     summary["peak_rss_mb"] = round(peak_rss_mb(), 1)
     if rank == 0:
         atomic_write_json(run_json, summary)
-        write_curves(out, [m for k in todo for m in model_dirs(preset)[k]])
+        dirs = model_dirs(preset)
+        write_curves(out, [m for k in todo for m in dirs[k]])
         write_card(out, summary)
     log(f"run {out}: {summary['wall_s_last_call']:.0f} s, peak RSS {summary['peak_rss_mb']:.0f} MiB")
     return summary

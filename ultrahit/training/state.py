@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save as save_bytes
+from safetensors.torch import load_file
+from safetensors.torch import save as save_bytes
 
-from ..data.atomic import atomic_write_bytes, atomic_write_json
-from .presets import setting_changes  # noqa: F401  (re-exported: its home is torch-free)
+from ..core.atomic import atomic_write_bytes, atomic_write_json
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

@@ -5,7 +5,7 @@ does the same for the renderer. It satisfies the part of the ``ultrahit.anatomy.
 interface that :class:`~ultrahit.ultrasound.UltrasoundRenderer` uses (label grid, exact
 labels, skin signed distance, a jugular vein that never enters the phantom), so a frame of it
 is pure speckle plus the deterministic gain chain: the reference for the Rayleigh statistics
-and for "the speckle never repeats" (``tests/test_ultrasound.py``, ``bench/bench_renderer.py``).
+and for "the speckle never repeats" (``tests/ultrasound/test_renderer.py``, ``bench/bench_renderer.py``).
 
 Frame ``P`` as the anatomy's: the skin is the plane ``z = 0``, tissue fills ``z < 0``; a probe
 looking straight in has its beam (probe ``z``) along patient ``-z``.

@@ -1,6 +1,6 @@
 """Linear-array probe description (:class:`ProbeSpec`) and its image-formation presets.
 
-The default is a GE 9L-like linear probe for carotid work (design brief §4): 8 MHz centre
+The default is a GE 9L-like linear probe for carotid work: 8 MHz centre
 frequency, 40 mm footprint, 40 mm display depth, ~1.5 mm elevational slice. Everything the
 renderer needs to know about the transducer, the beamformer and the scanner's display settings
 (TGC, gain, dynamic range) lives here so a user can change one object to model another probe.

@@ -1,7 +1,7 @@
 """B-mode image formation: :class:`UltrasoundRenderer` turns a probe pose and force into a
 :class:`Frame` (uint8 image, per-pixel tissue labels, envelope, contact share).
 
-Pipeline per frame (design brief §4), all on ``(K, S, L)`` = (elevation plane, axial sample,
+Pipeline per frame, all on ``(K, S, L)`` = (elevation plane, axial sample,
 beam line) arrays with buffers allocated once:
 
 1. Contact: each element's coupling from the skin signed distance at its position (the neck

@@ -1,0 +1,56 @@
+"""``safety``: the emergency stop and its deliberate reset.
+
+The stop needs no token and nothing in its request can refuse it: whatever the body is, it
+latches (the body is only looked at for a ``source`` to log). It runs on the event loop
+itself, so no busy worker thread can delay it; :func:`latch` is shared with the WebSocket's
+``{"type": "estop"}``.
+"""
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from fastapi import APIRouter, Request
+
+from ...console import ConsoleService
+from ...errors import InvalidRequest, Unavailable
+from ..deps import AUTH, ServiceDep, TokenDep
+from ..guard import error_responses, estop_source
+from ..models import EstopBody, EstopResetBody
+
+router = APIRouter(tags=["safety"])
+
+
+async def latch(service: ConsoleService, source: Any, timeout: float = 1.0) -> dict:
+    """Latch the emergency stop and await the simulation thread's acknowledgement; a 503 if it
+    does not come within ``timeout`` seconds."""
+    req = service.loop.request_estop(source)
+    end = asyncio.get_running_loop().time() + timeout
+    while not req["done"].is_set():
+        if asyncio.get_running_loop().time() > end:
+            raise Unavailable("the emergency stop was not acknowledged within 1 s: switch the robot off")
+        await asyncio.sleep(0.0005)
+    return req["ack"]
+
+
+@router.post("/api/estop", summary="EMERGENCY STOP (no token needed; latches; any body)",
+             responses=error_responses(503),
+             openapi_extra={"requestBody": {
+                 "required": False, "description": "optional; any body is accepted (a JSON object's 'source' "
+                                                   "string is logged)",
+                 "content": {"application/json": {"schema": EstopBody.model_json_schema()}}}})
+async def estop(request: Request, service: ServiceDep) -> dict:
+    """Latches whatever the request carries: the body (empty, JSON, a form, garbage, too
+    long) is only looked at for a ``source`` to log."""
+    try:
+        body = await asyncio.wait_for(request.body(), 0.2)
+    except Exception:  # a slow, broken or absent body must not delay the stop
+        body = b""
+    return await latch(service, estop_source(body, request.headers.get("content-type", "")))
+
+
+@router.post("/api/estop/reset", responses=error_responses(*AUTH, 409))
+def estop_reset(body: EstopResetBody, service: ServiceDep, _auth: TokenDep) -> dict:
+    if not body.confirm:
+        raise InvalidRequest("confirm must be true: resetting the emergency stop is a deliberate act")
+    return service.reset_estop()

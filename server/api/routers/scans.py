@@ -1,0 +1,43 @@
+"""``scans``: the policies a scan may run, and autonomous scans on the live robot (starting
+and aborting one needs the control lease)."""
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from ultrahit.policies import available_policies
+from ultrahit.policies.registry import takes_run_folder
+
+from ..deps import MOTION_ERRORS, LeaseDep, ServiceDep, checked
+from ..guard import error_responses
+from ..models import ScanBody
+
+router = APIRouter(tags=["scans"])
+
+
+@router.get("/api/policies")
+def policies(service: ServiceDep) -> dict:
+    pols = available_policies()
+    return {"policies": pols, "learned": sorted(n for n in pols if takes_run_folder(n)),
+            "default": service.autonomy.public()}
+
+
+@router.post("/api/scans", responses=MOTION_ERRORS, summary="Start an autonomous scan (console in autonomous mode)")
+def scan_start(body: ScanBody, service: ServiceDep, _lease: LeaseDep) -> dict:
+    return checked(service.start_scan, body.policy, body.subject, body.start, body.motion, body.seed, body.record,
+                   body.operator, body.notes, body.run)
+
+
+# Before /api/scans/{scan_id}, which would take "current" for an id.
+@router.get("/api/scans/current")
+def scan_current(service: ServiceDep) -> dict:
+    return {"scan": service.current_scan()}
+
+
+@router.post("/api/scans/abort", responses=MOTION_ERRORS)
+def scan_abort(service: ServiceDep, _lease: LeaseDep) -> dict:
+    return service.abort_scan()
+
+
+@router.get("/api/scans/{scan_id}", summary="Status and result of a scan", responses=error_responses(404))
+def scan_get(scan_id: str, service: ServiceDep) -> dict:
+    return service.scan(scan_id)

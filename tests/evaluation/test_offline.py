@@ -1,0 +1,52 @@
+"""``ultrahit evaluate-offline``: Table II beside the paper's, the T ablation and confusion PNGs."""
+import json
+
+import pytest
+import torch
+
+from ultrahit.cli.main import main
+from ultrahit.training.metrics import binary_metrics, copycat_rate, macro_metrics
+
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
+
+
+def test_evaluate_offline_end_to_end(tiny_run, capsys):
+    assert main(["evaluate-offline", str(tiny_run), "--split", "val"]) == 0
+    md = capsys.readouterr().out
+    assert "0.7860" in md and "0.8316" in md  # the paper's sequence gate F1, stages 1 and 2
+    assert "Single-frame — ours" in md and "Ours (T=5) — ours" in md and "Copycat" in md
+    off = tiny_run / "offline"
+    for name in ("ablation_seq_len.png", "confusion_gate_s1_T5.png", "confusion_corrector_s2_T1.png",
+                 "confusion_stop_s1.png"):
+        assert (off / name).stat().st_size > 1000, name
+    res = json.loads((off / "table2.json").read_text())
+    assert set(res["ablation"]["gate_s1"]) == {"1", "5"}
+    assert "Offline evaluation (Table II)" in (tiny_run / "README.md").read_text()
+    with pytest.raises(SystemExit):  # test subjects are for closed-loop trials only
+        main(["evaluate-offline", str(tiny_run), "--split", "test"])
+
+
+def test_metrics_match_hand_counts():
+    m = binary_metrics([1, 1, 0, 0, 0], [1, 0, 1, 0, 0])
+    assert (m["precision"], m["recall"], m["f1"], m["accuracy"]) == (0.5, 0.5, 0.5, 0.6)
+    mm = macro_metrics([0, 0, 1, 2], [0, 1, 1, 2], 12)  # classes 0, 1, 2 occur
+    assert abs(mm["precision"] - (1 + 0.5 + 1) / 3) < 1e-9 and abs(mm["recall"] - (0.5 + 1 + 1) / 3) < 1e-9
+    c = copycat_rate([3, 3, 3, -1], [3, 3, 3, 4], [3, 4, 5, 4])
+    assert c["n"] == 3 and c["model_repeats"] == 1.0 and abs(c["expert_repeats"] - 1 / 3) < 1e-9
+    assert c["acc_when_expert_changes"] == 0.0
+
+
+def test_evaluate_offline_leaves_a_shipped_models_own_card_alone(tiny_run, tmp_path, capsys):
+    """A shipped model or a DAgger round has its own README (no `ultrahit train` summary in its
+    run.json): the offline figures go to offline/, the card is not replaced (it crashed before)."""
+    import shutil
+    run = tmp_path / "shipped"
+    shutil.copytree(tiny_run, run)
+    info = json.loads((run / "run.json").read_text())
+    del info["command"]
+    (run / "run.json").write_text(json.dumps(info))
+    (run / "README.md").write_text("# hand-written model card\n")
+    assert main(["evaluate-offline", str(run), "--split", "val"]) == 0
+    capsys.readouterr()
+    assert (run / "README.md").read_text() == "# hand-written model card\n"
+    assert (run / "offline" / "table2.md").is_file()

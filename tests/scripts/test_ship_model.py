@@ -1,0 +1,135 @@
+"""`scripts/ship_model.py`: the shipped layout, and adding heads to a shipped folder without
+touching what it already holds."""
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from ultrahit.core.paths import recorded_path, resolve_recorded
+from ultrahit.policies.learned.policy import UltraHiTPolicy, UltraHiTSinglePolicy
+from ultrahit.policies.learned.run import RunFolderError
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "ship_model.py"
+_spec = importlib.util.spec_from_file_location("ship_model", SCRIPT)
+ship_model = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ship_model)
+
+
+def _digest(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*")
+            if p.is_file() and p.name != "SHIPPED.json"}
+
+
+def test_ship_then_add_the_single_frame_heads(sim_run, tmp_path):
+    out = tmp_path / "shipped"
+    ship_model.main([str(sim_run), "--out", str(out), "--lengths", "5", "--fp16"])
+    UltraHiTPolicy(run=out, device="cpu")
+    with pytest.raises(RunFolderError, match="lacks the model gate_s1_T1.*--lengths 1"):
+        UltraHiTSinglePolicy(run=out, device="cpu")
+    before = _digest(out)
+    assert ship_model.main([str(sim_run), "--out", str(out), "--lengths", "1", "--add", "--int8"]) == 0
+    after = _digest(out)
+    assert all(after[k] == v for k, v in before.items())  # nothing already shipped changes
+    assert {k.split("/")[0] for k in set(after) - set(before)} == {"gate_s1_T1", "gate_s2_T1", "corrector_s1_T1",
+                                                                   "corrector_s2_T1"}
+    meta = json.loads((out / "SHIPPED.json").read_text())
+    assert "gate_s1_T1" in meta["models"]
+    assert meta["added"][0] == {"source_run": recorded_path(sim_run), "dtype": "int8", "models": meta["models"][-4:]}
+    stored = load_file(str(out / "gate_s1_T1" / "pretrained_model" / "model.safetensors"))
+    assert any(v.dtype == torch.int8 for v in stored.values())
+    single = UltraHiTSinglePolicy(run=out, device="cpu")  # the registered T = 1 policy now loads the shipped folder
+    ref = UltraHiTSinglePolicy(run=sim_run, device="cpu")
+    for name in ("gate", "corrector"):
+        a, b = single.models.gates[1] if name == "gate" else single.models.correctors[1], \
+            ref.models.gates[1] if name == "gate" else ref.models.correctors[1]
+        for (k, wa), wb in zip(a.state_dict().items(), b.state_dict().values()):
+            assert torch.allclose(wa, wb, atol=wb.abs().max().item() / 127 + 1e-3), k
+    with pytest.raises(SystemExit, match="--int8 is for --add"):
+        ship_model.main([str(sim_run), "--out", str(tmp_path / "x"), "--int8"])
+    with pytest.raises(SystemExit, match="already exists"):
+        ship_model.main([str(sim_run), "--out", str(out), "--lengths", "1", "--add"])
+
+
+def test_add_refuses_heads_trained_on_another_encoder(sim_run, tmp_path):
+    out = tmp_path / "shipped"
+    ship_model.ship(sim_run, out, [5], fp16=True)
+    other = tmp_path / "other"
+    shutil.copytree(sim_run, other)
+    weights = other / "stop" / "pretrained_model" / "model.safetensors"
+    state = load_file(str(weights))
+    save_file({k: (v + 1.0 if v.is_floating_point() else v) for k, v in state.items()}, str(weights))
+    with pytest.raises(SystemExit, match="not trained on .* own Stop Model encoder"):
+        ship_model.add(other, out, [1], fp16=True)
+    assert not (out / "gate_s1_T1").exists()
+    with pytest.raises(SystemExit, match="not a shipped model folder"):
+        ship_model.add(sim_run, tmp_path, [1], fp16=True)
+
+
+def test_replace_e2e_with_a_classifier_on_the_shipped_encoder(sim_run, sim_data, tmp_path):
+    """A better E2E baseline (its classifier on the shipped Stop Model's frozen encoder) takes the
+    old one's place; nothing else changes, its weights hold no encoder copy, and e2e-single
+    loads it and decides on that encoder."""
+    from ultrahit.cli.main import main
+    from ultrahit.policies.learned.policy import E2ESinglePolicy
+    out = tmp_path / "shipped"
+    ship_model.ship(sim_run, out, [5], fp16=True)
+    run = tmp_path / "e2e-run"
+    run.mkdir()
+    shutil.copytree(out / "stop", run / "stop")
+    with pytest.raises(SystemExit, match="give the reason"):
+        ship_model.replace_e2e(run, out, " ")
+    with pytest.raises(SystemExit, match="e2e/pretrained_model is missing"):
+        ship_model.replace_e2e(run, out, "better")
+    assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(run), "--model", "e2e",
+                 "--e2e-shared-encoder", "--e2e-stop-weight", "4"]) == 0
+    stored = load_file(str(run / "e2e" / "pretrained_model" / "model.safetensors"))
+    assert stored and not any(k.startswith("encoder.") for k in stored)  # the shared encoder is not duplicated
+    before = _digest(out)
+    assert ship_model.main([str(run), "--out", str(out), "--replace-e2e", "val 17 % vs 0 %"]) == 0
+    after = _digest(out)
+    assert {k for k in after if after[k] != before.get(k)} <= {k for k in after if k.startswith("e2e/")}
+    assert json.loads((out / "SHIPPED.json").read_text())["replaced"][0]["reason"] == "val 17 % vs 0 %"
+    policy = E2ESinglePolicy(run=out, device="cpu")
+    from ultrahit.models import StopModel, load_pretrained
+    shipped_stop = load_pretrained(out / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+    for (k, a), b in zip(policy.models.e2e.encoder.state_dict().items(), shipped_stop.encoder.state_dict().values()):
+        assert torch.equal(a.float(), b.float()), k  # it reads the shipped Stop Model's features
+    policy.reset({"subject_id": "S", "seed": 0})
+    d = policy.act({"image": np.zeros((256, 256), np.uint8)}, None)
+    assert 0.0 <= d.extras["stop_prob"] <= 1.0
+    other = tmp_path / "other"
+    shutil.copytree(run, other)
+    w = other / "stop" / "pretrained_model" / "model.safetensors"
+    save_file({k: (v + 1.0 if v.is_floating_point() else v) for k, v in load_file(str(w)).items()}, str(w))
+    with pytest.raises(SystemExit, match="not trained on .* own Stop Model encoder"):
+        ship_model.replace_e2e(other, out, "x")
+
+
+def test_shared_encoder_e2e_needs_the_runs_stop_model(sim_data, tmp_path, capsys):
+    from ultrahit.cli.main import main
+    assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(tmp_path / "r"), "--model", "e2e",
+                 "--e2e-shared-encoder"]) == 2
+    assert "e2e.shared_encoder needs the run's Stop Model" in capsys.readouterr().err
+
+
+def test_a_shipped_folder_records_no_absolute_path(sim_run, sim_data, tmp_path):
+    """The shipped folder is committed: SHIPPED.json names the source run, run.json and each
+    train_config.json the dataset, relative to the repository, also for a run made before the
+    writers did so (its absolute paths are made relative on the way)."""
+    old = tmp_path / "old-run"
+    shutil.copytree(sim_run, old)
+    for f in [old / "run.json", *old.glob("*/pretrained_model/train_config.json")]:
+        d = json.loads(f.read_text())
+        assert not Path(d["dataset"]).is_absolute() and resolve_recorded(d["dataset"]).resolve() == sim_data.resolve()
+        f.write_text(json.dumps({**d, "dataset": str(sim_data.resolve())}))  # as runs recorded it before
+    out = tmp_path / "shipped"
+    ship_model.ship(old, out, [5], fp16=True)
+    assert json.loads((out / "SHIPPED.json").read_text())["source_run"] == recorded_path(old)
+    for f in [out / "run.json", *out.glob("*/pretrained_model/train_config.json")]:
+        d = json.loads(f.read_text())
+        assert d["dataset"] == recorded_path(sim_data), f

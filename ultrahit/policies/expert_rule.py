@@ -1,0 +1,208 @@
+"""The privileged expert's decision as a pure function of a few named state variables.
+
+The expert (:mod:`.expert`) looks at the ground truth only through the variables of
+:data:`~ultrahit.data.schema.EXPERT_STATE_NAMES`: the contact force, the pose errors to the
+transverse view of the CCA under the probe (stage 1) and to the ICA target view (stage 2), the
+success tests, the view score and what the score would be after easing or pressing 1 mm. Its
+rule, :func:`decide`, reads nothing else. Storing those variables with every recorded frame
+(``label.expert_state``) therefore lets anyone recompute the expert's label from the dataset
+alone, measure how well a learner could imitate it from exact state, and train image models to
+predict the very quantities the expert acts on.
+
+The human-like variability of a demonstrating expert (noisy estimates, hesitations, overshoots)
+sits outside :func:`decide`: noise comes in through the ``noisy`` argument, applied to the
+errors in a fixed order, and the follow-up motions are the expert's own bookkeeping.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ..anatomy import Anatomy, transverse_view
+from ..core.actions import STOP
+from ..data.schema import EXPERT_STATE_NAMES
+from ..env.scan_env import pose_error
+from ..env.scoring import ViewScoring, score_view, stage_reached
+
+MM = 1e-3
+#: Indentation change (m) the expert weighs when it eases or presses for focus in stage 2.
+FOCUS_STEP_M = 1e-3
+
+
+@dataclass(frozen=True)
+class RuleConfig:
+    """The expert's tolerances (mm, degrees, newtons): what counts as on track."""
+
+    force_band_n: tuple[float, float] = (2.0, 6.5)
+    s1_lateral_tol_mm: float = 3.0  # CCA centre off the image centre line
+    s1_yaw_tol_deg: float = 7.0  # image plane vs perpendicular to the CCA
+    s1_tilt_tol_deg: float = 7.0  # beam vs skin normal
+    s1_overshoot_mm: float = 5.0  # past the divider by more than this: back (scoring window ends at +6 mm)
+    s2_offplane_tol_mm: float = 0.8  # ICA out of the image plane
+    s2_inplane_tol_mm: float = 4.0  # ICA segment off the image centre, along the plane
+    s2_tilt_tol_deg: float = 4.0
+    s2_yaw_tol_deg: float = 3.0
+    s2_rotate_first_deg: float = 25.0  # while further than this from the target yaw, just rotate
+    max_stage2_steps: int = 150
+    focus_gain: float = 0.05  # score rise that makes easing/pressing 1 mm worth it
+    focus_force_margin_n: float = 0.7  # keep a press/ease one step (~0.7 N) inside the band
+    fine_tolerance: float = 0.25  # largest normalised error at which an aligned probe stops
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the rule decides: an action (or ``STOP``), why, and whether a demonstrating expert
+    may vary it (overshoot, hesitation): only the plain tracking corrections and routine steps."""
+
+    action: str
+    note: str = ""
+    varies: bool = True
+
+
+def _argmax_abs(errs: Mapping[str, float]) -> tuple[str, float]:
+    k = max(errs, key=lambda n: abs(errs[n]))
+    return k, errs[k]
+
+
+def _same(v: float) -> float:
+    return v
+
+
+def decide(state: Mapping[str, float], stage: int, cfg: RuleConfig = RuleConfig(),
+           noisy: Callable[[float], float] = _same) -> Choice:
+    """The expert's decision from its state variables (names of ``EXPERT_STATE_NAMES``).
+
+    ``noisy`` perturbs each error estimate before it is compared with its tolerance (the
+    demonstrating expert's variability); it is called in a fixed order so that a seeded expert
+    reproduces its scans. The default (no noise) is the deterministic labelling rule.
+    """
+    lo, hi = cfg.force_band_n
+    force = float(state["force_n"])
+    if force < lo:
+        return Choice("down", "force", varies=False)
+    if force > hi:
+        return Choice("up", "force", varies=False)
+    if stage == 1:
+        return _stage1(state, cfg, noisy)
+    return _stage2(state, cfg, noisy, force)
+
+
+def _stage1(s: Mapping[str, float], c: RuleConfig, noisy: Callable[[float], float]) -> Choice:
+    if s["s1_reached"] >= 0.5:
+        return Choice(STOP, "bifurcation on screen", varies=False)
+    if s["s1_past_bif_mm"] > c.s1_overshoot_mm:
+        return Choice("back")
+    norm = {
+        "lateral": noisy(s["s1_lateral_mm"]) / c.s1_lateral_tol_mm,
+        "yaw": noisy(s["s1_yaw_deg"]) / c.s1_yaw_tol_deg,
+        "roll": noisy(s["s1_roll_deg"]) / c.s1_tilt_tol_deg,
+        "pitch": noisy(s["s1_pitch_deg"]) / c.s1_tilt_tol_deg,
+    }
+    k, v = _argmax_abs(norm)
+    if abs(v) <= 1.0:
+        return Choice("forward")
+    return Choice({"lateral": ("right", "left"), "yaw": ("yaw+", "yaw-"), "roll": ("roll+", "roll-"),
+                   "pitch": ("pitch+", "pitch-")}[k][0 if v > 0 else 1])
+
+
+def _stage2(s: Mapping[str, float], c: RuleConfig, noisy: Callable[[float], float], force: float) -> Choice:
+    reached = s["s2_reached"] >= 0.5
+    if reached and (s["s2_score"] >= s["s2_stop_score"] or s["stage_steps"] > c.max_stage2_steps):
+        return Choice(STOP, "ICA longitudinal view", varies=False)
+    yaw = noisy(s["s2_yaw_deg"])
+    if yaw > c.s2_rotate_first_deg:
+        return Choice("yaw+")
+    norm = {
+        "x": noisy(s["s2_dx_mm"]) / c.s2_offplane_tol_mm,
+        "y": noisy(s["s2_dy_mm"]) / c.s2_inplane_tol_mm,
+        "roll": noisy(s["s2_roll_deg"]) / c.s2_tilt_tol_deg,
+        "pitch": noisy(s["s2_pitch_deg"]) / c.s2_tilt_tol_deg,
+        "yaw": yaw / c.s2_yaw_tol_deg,
+    }
+    k, v = _argmax_abs(norm)
+    if abs(v) <= 1.0:
+        lo, hi = c.force_band_n
+        m = c.focus_force_margin_n
+        for action, allowed in (("up", force > lo + m), ("down", force < hi - m)):
+            if allowed and s[f"s2_score_{action}"] > s["s2_score"] + c.focus_gain:
+                return Choice(action, "pressure for focus", varies=False)
+        # Everything within tolerance but the score is not there yet: tighten on the largest
+        # remaining error (fine adjustment), or stop on an aligned view that passes.
+        if abs(v) < c.fine_tolerance:
+            if reached:
+                return Choice(STOP, "aligned", varies=False)
+            return Choice("yaw+" if yaw > 0 else "yaw-")
+    return Choice({"x": ("forward", "back"), "y": ("right", "left"), "roll": ("roll+", "roll-"),
+                   "pitch": ("pitch+", "pitch-"), "yaw": ("yaw+", "yaw-")}[k][0 if v > 0 else 1])
+
+
+class StateReader:
+    """Reads the expert's state variables off the simulator for one subject.
+
+    Built at the expert's reset: it holds the ICA target view of the subject and the stop score
+    the expert aims for (nearly the best reachable view, never below the success test).
+    """
+
+    def __init__(self, anat: Anatomy, scoring: ViewScoring | None = None, stage2_stop: float = 0.7):
+        from ..env.scoring import ica_target_view
+        self.anat = anat
+        self.scoring = scoring or ViewScoring()
+        self.target2 = ica_target_view(anat, self.scoring)
+        best = score_view(anat, self.target2, self.scoring).stage2
+        self.stop_score = max(0.62, min(stage2_stop, best - 0.05))
+
+    def stage1_errors(self, T: np.ndarray) -> dict[str, float]:
+        """Errors to the transverse view of the CCA point under the current image plane."""
+        anat = self.anat
+        cca = anat.vessels["CCA"]
+        local = (cca.centerline - T[:3, 3]) @ T[:3, :3]
+        i = int(np.argmin(np.abs(local[:, 0]) + 10.0 * (local[:, 2] < 0)))
+        ahead = min(cca.length, cca.s[i] + 0.002)
+        e = pose_error(T, transverse_view(anat, cca.point_at(ahead)))
+        # Lateral offset of the vessel in the image, not of the reference pose (the beam may
+        # be tilted): a sonographer centres what they see.
+        return {"s1_lateral_mm": float(local[i, 1] / MM), "s1_yaw_deg": float(e[5]), "s1_roll_deg": float(e[3]),
+                "s1_pitch_deg": float(e[4]),
+                "s1_past_bif_mm": float(-(np.dot(T[:3, 0], anat.bifurcation - T[:3, 3]))
+                                        - anat.lumen_separation()) / MM}
+
+    def focus_scores(self, T: np.ndarray) -> dict[str, float]:
+        """The stage-2 score after easing (``up``) or pressing (``down``) the probe 1 mm along
+        the beam: the vessel's depth in the image follows the compression."""
+        out = {}
+        for action, sign in (("up", -1.0), ("down", 1.0)):
+            Tm = T.copy()
+            Tm[:3, 3] += sign * FOCUS_STEP_M * T[:3, 2]  # the beam axis points into the patient
+            out[f"s2_score_{action}"] = float(score_view(self.anat, Tm, self.scoring).stage2)
+        return out
+
+    def read(self, info: Mapping[str, Any], stage: int, stage_steps: int) -> dict[str, float]:
+        """Every variable of ``EXPERT_STATE_NAMES`` at this decision. The focus scores cost two
+        view scorings and matter only in stage 2; in stage 1 they are NaN."""
+        T = np.asarray(info["T_patient_probe"], dtype=np.float64)
+        e2 = pose_error(T, self.target2)
+        state = {"force_n": float(info["contact_force_n"]), "stage_steps": float(stage_steps),
+                 "s1_reached": float(stage_reached(info, 1)), **self.stage1_errors(T),
+                 "s2_reached": float(stage_reached(info, 2)), "s2_score": float(info["scores"]["stage2"]),
+                 "s2_stop_score": float(self.stop_score),
+                 **dict(zip(("s2_dx_mm", "s2_dy_mm", "s2_dz_mm", "s2_roll_deg", "s2_pitch_deg", "s2_yaw_deg"),
+                            map(float, e2)))}
+        state.update(self.focus_scores(T) if stage == 2 else {"s2_score_up": math.nan, "s2_score_down": math.nan})
+        return state
+
+
+def state_vector(state: Mapping[str, float]) -> np.ndarray:
+    """The variables in ``EXPERT_STATE_NAMES`` order, as stored in ``label.expert_state``."""
+    return np.array([state[n] for n in EXPERT_STATE_NAMES], dtype=np.float32)
+
+
+def state_from_vector(vec: np.ndarray) -> dict[str, float]:
+    """The inverse of :func:`state_vector` (a stored ``label.expert_state`` row)."""
+    vec = np.asarray(vec, dtype=np.float64).reshape(-1)
+    if vec.shape[0] != len(EXPERT_STATE_NAMES):
+        raise ValueError(f"an expert state has {len(EXPERT_STATE_NAMES)} values ({', '.join(EXPERT_STATE_NAMES)}), "
+                         f"got {vec.shape[0]}")
+    return dict(zip(EXPERT_STATE_NAMES, map(float, vec)))
