@@ -103,9 +103,9 @@ def fit(model: nn.Module, spec: FitSpec, step: StepFn, validate: ValFn, device: 
     """
     rank, world = dist_info()
     # Adam's weight decay shrinks weights that get no gradient (unused action-embedding rows,
-    # pad positions) into float32 subnormals, which the CPU computes with microcode: measured on
-    # a DAgger-aggregate gate (250,765 subnormal weights after 4 epochs), 150 samples/s against
-    # 606 with them flushed to zero. Their values (< 1.2e-38) never matter.
+    # pad positions) into float32 subnormals, which the CPU computes with microcode, several
+    # times slower (bench/bench_subnormal.py; docs/experiments/training-performance.md). Their
+    # values (< 1.2e-38) never matter.
     torch.set_flush_denormal(True)
     out = Path(spec.out)
     out.mkdir(parents=True, exist_ok=True)

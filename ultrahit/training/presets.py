@@ -253,7 +253,7 @@ CPU_DEVIATIONS = (
     "one shared encoder: the Stop Model's ResNet (a small timm ResNet, one BasicBlock per stage, widths 16-128, "
     "128-d features) pre-trained on the stop label plus privileged auxiliary targets (view scores, d1..d6, stage, "
     "gate); the gate and corrector use it frozen on features cached once per frame (paper: a DeiT-Tiny per policy, "
-    "trained end to end) — a from-scratch DeiT-Tiny on this data volume learned nothing (brief §8)",
+    "trained end to end) — a from-scratch DeiT-Tiny on this data volume learned nothing in an earlier probe",
     "transformer width: image 128 + action 128 = 256-wide tokens, action embedding 64 (paper 256 + 256 = 512, "
     "embedding 128); 4 layers, 8 heads, MLP x4, causal, pre-LN as the paper",
     "batch 64 and lr 3e-4 for the heads (15 epochs), 1e-3 for the CNN and the E2E classifier (8 epochs Stop Model, "

@@ -1,7 +1,7 @@
 """How each model of the hierarchy is trained: Stop Model (+ shared encoder), gate and corrector
 per stage and window length, and the E2E baseline. :func:`train_run` runs them in order.
 
-Labels (issue 11): gate = ``label.gate`` on every frame of the stage; corrector = the 12 actions
+Labels: gate = ``label.gate`` on every frame of the stage; corrector = the 12 actions
 on corrective frames only; stop = ``label.stop``; E2E = the action, or class 12 on stop frames.
 Only the ``train`` split trains; ``val`` selects the checkpoint; ``test`` is never loaded.
 """
@@ -132,7 +132,8 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
         else:
             logits, aux = net(x, stage), None
         y = _t(y_dense[idx], device)
-        # Dense soft targets carry the view-score signal on every frame (brief §8); the labelled
+        # Dense soft targets carry the view-score signal on every frame (the stop label marks one
+        # frame per stage, too few to learn "the target view is on screen" from); the labelled
         # stop frames are up-weighted by the class ratio so the 2 % positives are not drowned.
         w = 1.0 + (pos_w - 1.0) * _t(table.stop[idx], device).float() * 0.1
         loss = (w * -(y * F.log_softmax(logits, -1)[:, 1] + (1 - y) * F.log_softmax(logits, -1)[:, 0])).mean()
