@@ -1,4 +1,4 @@
-"""``ultrahit generate``, ``dataset``, ``serve``, ``train``, ``evaluate-offline``, ``dagger`` and
+"""``ultrahit generate``, ``views``, ``dataset``, ``serve``, ``train``, ``evaluate-offline``, ``dagger`` and
 ``stop-refit``: the data, learning and console programs."""
 from __future__ import annotations
 
@@ -56,6 +56,38 @@ def _run_generate(args: argparse.Namespace) -> int:
     print(f"{args.out}: {s['new']} new scans ({s['skipped']} already there), {s['frames']} frames, "
           f"{s['successes']} successful, {s['minutes']:.1f} min: {s['scans_per_min']:.1f} scans/min, "
           f"{s['frames_per_min']:.0f} samples/min; worker peak RSS {s['worker_peak_rss_mib']:.0f} MiB")
+    return 0
+
+
+def _build_views(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="datasets/views", help="dataset folder (created or resumed)")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "scale", "tiny"],
+                   help="cpu: 12 train + 3 val subjects, one path each, 4 views a step; scale: every train "
+                        "subject and a cohort of 1,000 further anatomies, 2 paths each, 3 views a step "
+                        "(about 750k frames); tiny: tests")
+    p.add_argument("--workers", type=int, help="worker processes (default 2)")
+    p.add_argument("--cohort", type=int, help="further training anatomies C0000.. beyond the population "
+                                             "(checked to be none of its val/test subjects)")
+    p.add_argument("--views-per-step", type=int,
+                   help="views per expert decision: the path pose and K-1 perturbed poses (default: the preset's)")
+    p.add_argument("--seed", type=int)
+    add_population(p)
+
+
+@command("views", "render probe views around and off the expert's paths, each labelled with the privileged "
+                  "geometry, the expert's state and label and the success test (resumable)")(_build_views)
+def _run_views(args: argparse.Namespace) -> int:
+    from ..rollout.views import ViewsConfig, views
+    if not args.out.strip():
+        raise ValueError("--out is empty: give the dataset folder to create or resume")
+    over: dict = {"population_seed": args.population_seed, "population_size": args.population_size}
+    for name in ("workers", "cohort", "views_per_step", "seed"):
+        if getattr(args, name) is not None:
+            over[name] = getattr(args, name)
+    s = views(args.out, ViewsConfig.preset(args.preset, **over))
+    print(f"{args.out}: {s['new']} new paths ({s['skipped']} already there), {s['frames']} frames, "
+          f"{s['minutes']:.1f} min: {s['frames_per_s']:.1f} frames/s (views alone {s['view_frames_per_s']:.1f} "
+          f"frames/s per worker){'; ' + str(len(s['errors'])) + ' failed paths' if s['errors'] else ''}")
     return 0
 
 
