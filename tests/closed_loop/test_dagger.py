@@ -146,7 +146,7 @@ def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     # a run retrained on this aggregate starts its own DAgger with the aggregate as base data:
     # the copied rollouts keep their ids only as base-job tags, so its round 1 is not "done"
     from ultrahit.closed_loop.dagger.loop import open_aggregate
-    from ultrahit.rollout.generate import jobs_in
+    from ultrahit.rollout.jobs import jobs_in
     assert jobs_in(r.all_episode_rows) == {"r01-" + r.all_episode_rows[-1]["subject_id"] + "-0"}
     w2 = open_aggregate(tmp_path / "agg2", out / "data", progress=False)
     try:

@@ -33,11 +33,10 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import resource
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -48,10 +47,8 @@ from ..core.atomic import atomic_write_json
 from ..data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
 from ..data.schema import EXPERT_STATE_KEY, with_expert_state
 from ..env.recording import scan_frame
+from .jobs import jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts
-
-JOB_TAG = "job:"
-
 
 LABEL_MODES = ("executed", "consistent")
 
@@ -151,16 +148,6 @@ def make_jobs(cfg: GenerateConfig) -> list[Job]:
     return jobs
 
 
-def jobs_in(episodes: list[dict[str, Any]]) -> set[str]:
-    """Job ids named in the notes of episode rows."""
-    out = set()
-    for ep in episodes:
-        for token in str(ep.get("notes", "")).split():
-            if token.startswith(JOB_TAG):
-                out.add(token[len(JOB_TAG):])
-    return out
-
-
 def done_jobs(root: Path) -> set[str]:
     """Job ids already saved in a dataset (empty if it does not exist yet).
 
@@ -205,7 +192,7 @@ def run_job(job: Job, population_seed: int, population_size: int, labels: str = 
     # Imported here so that worker processes pay for the heavy modules themselves.
     from ..policies.expert import Expert, ExpertConfig
     from .scan import run_scan
-    env = _worker_env()
+    env = worker_env()
     subject = job_subject(job, population_seed, population_size, cohort_seed)
     frames: list[dict[str, Any]] = []
     state = {"obs": None, "info": None}
@@ -238,25 +225,6 @@ def run_job(job: Job, population_seed: int, population_size: int, labels: str = 
             "rss_mib": _rss_mib()}
 
 
-_ENV = None
-
-
-def _worker_env():
-    global _ENV
-    if _ENV is None:
-        from ..env import ScanEnv
-        _ENV = ScanEnv()
-    return _ENV
-
-
-def _run_job_star(args: tuple) -> dict[str, Any]:
-    try:
-        return run_job(*args)
-    except (ValueError, RuntimeError) as e:
-        # One unreachable start pose must not end a long generation run: report and go on.
-        return {"job": args[0], "error": f"{type(e).__name__}: {e}"}
-
-
 RECIPE_FILE = "meta/ultrahit_generation.json"  # the settings and job list a dataset was generated with
 
 
@@ -270,23 +238,10 @@ def _recipe(cfg: GenerateConfig, jobs: list[Job]) -> dict[str, Any]:
 
 
 def _check_recipe(root: Path, cfg: GenerateConfig, jobs: list[Job]) -> dict[str, Any] | None:
-    """Refuse to resume ``root`` when a job it already holds would now be defined otherwise
-    (another seed, start or motion share, population): job ids match, so the new settings would
-    silently apply to some scans and not others. Adding subjects or scans keeps the old jobs as
-    they were and is allowed. Returns the recipe to record (old and new jobs), or None for a
-    dataset generated before recipes were recorded."""
-    path = root / RECIPE_FILE
-    if not path.is_file():
-        return None
-    saved, now = json.loads(path.read_text()), _recipe(cfg, jobs)
-    changed = [i for i, d in now["jobs"].items() if i in saved["jobs"] and saved["jobs"][i] != d]
-    if changed:
-        from ..core.settings import setting_changes
-        diff = setting_changes(saved["settings"], now["settings"])
-        raise ValueError(f"{root} was generated with other settings ({', '.join(diff)}): {len(changed)} of its "
-                         f"jobs would change (e.g. {changed[0]}); resume it with the same options, "
-                         "or use another --out")
-    return {**saved, "settings": now["settings"], "jobs": {**saved["jobs"], **now["jobs"]}}
+    """The recipe to record (old and new jobs), or None for a dataset generated before recipes
+    were recorded; a resume that would redefine a saved job (another seed, start or motion
+    share, population) is refused (:func:`.jobs.merge_recipe`)."""
+    return merge_recipe(root, root / RECIPE_FILE, _recipe(cfg, jobs), "generated")
 
 
 def cohort_separation(cfg: GenerateConfig, saved: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -351,39 +306,22 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="expert scans", unit="scan",
                disable=not progress)
     try:
-        if cfg.workers == 1:
-            results: Iterator[dict[str, Any]] = map(_run_job_star, args)
-            pool = None
-        else:
-            pool = mp.get_context("fork").Pool(cfg.workers, maxtasksperchild=40)
-            results = pool.imap_unordered(_run_job_star, args)
-        for out in results:
-            job: Job = out["job"]
-            if "error" in out:
-                errors.append(f"{job.job_id}: {out['error']}")
-                tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
+        with results(run_job, args, cfg.workers) as done:
+            for out in done:
+                job: Job = out["job"]
                 bar.update(1)
-                continue
-            writer.start_episode(subject_id=job.subject_id, subject_json=out["subject_json"],
-                                 start_condition=job.start, motion_json=out["motion_json"],
-                                 operator="expert-sim", split=job.split,
-                                 notes=f"{JOB_TAG}{job.job_id} stages:{'1,2' if job.record_stage2 else '1'} "
-                                       f"failure:{out['result']['failure']} labels:{cfg.labels}")
-            stage2 = None
-            for i, fr in enumerate(out["frames"]):
-                if stage2 is None and int(fr["label.stage"][0]) == 2:
-                    stage2 = i
-                writer.add_frame(fr)
-            writer.save_episode(success=out["success"], stage2_start_frame=stage2)
-            n_frames += len(out["frames"])
-            n_ok += out["success"]
-            peak_rss = max(peak_rss, out["rss_mib"])
-            bar.update(1)
-            bar.set_postfix(frames=n_frames, ok=f"{n_ok}/{bar.n - (len(jobs) - len(todo))}")
+                if "error" in out:
+                    errors.append(f"{job.job_id}: {out['error']}")
+                    tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
+                    continue
+                n_frames += write_episode(writer, out, "expert-sim",
+                                          f"stages:{'1,2' if job.record_stage2 else '1'} "
+                                          f"failure:{out['result']['failure']} labels:{cfg.labels}")
+                n_ok += out["success"]
+                peak_rss = max(peak_rss, out["rss_mib"])
+                bar.set_postfix(frames=n_frames, ok=f"{n_ok}/{bar.n - (len(jobs) - len(todo))}")
     finally:
         bar.close()
-        if 'pool' in locals() and pool is not None:
-            pool.terminate()
         writer.close()
     minutes = (time.time() - t0) / 60.0
     return {"jobs": len(jobs), "new": len(todo), "skipped": len(jobs) - len(todo), "frames": n_frames,

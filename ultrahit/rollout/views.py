@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -48,7 +47,8 @@ from ..env.scan_env import pose_error, pose_to_vec
 from ..env.scoring import ica_target_view, score_view
 from ..policies.expert import Expert, ExpertConfig
 from ..policies.expert_rule import StateReader, decide, state_from_vector, state_vector
-from .generate import JOB_TAG, GenerateConfig, Job, cohort_separation, job_subject, jobs_in, make_jobs
+from .generate import GenerateConfig, Job, cohort_separation, job_subject, make_jobs
+from .jobs import jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts, run_scan
 
 VIEW_KINDS = ("path", "near", "recovery", "search")
@@ -269,7 +269,7 @@ def record_path(env: ScanEnv, job: Job, subject: Subject) -> tuple[list[dict[str
 def run_views_job(job: Job, cfg: ViewsConfig) -> dict[str, Any]:
     """One job in this process: the expert's path, then every view of it. Returns the frames,
     the path records and the episode's metadata."""
-    env = _worker_env()
+    env = worker_env()
     subject = job_subject(job, cfg.population_seed, cfg.population_size, cfg.cohort_seed)
     t0 = time.perf_counter()
     steps, res = record_path(env, job, subject)
@@ -295,24 +295,6 @@ def run_views_job(job: Job, cfg: ViewsConfig) -> dict[str, Any]:
             "failure": res.failure, "subject_json": subject.to_json(indent=None), "motion_json": env.motion.to_json()}
 
 
-_ENV: ScanEnv | None = None
-
-
-def _worker_env() -> ScanEnv:
-    global _ENV
-    if _ENV is None:
-        _ENV = ScanEnv()
-    return _ENV
-
-
-def _run_star(args: tuple) -> dict[str, Any]:
-    try:
-        return run_views_job(*args)
-    except (ValueError, RuntimeError) as e:
-        # One unreachable start pose must not end a long run: report and go on.
-        return {"job": args[0], "error": f"{type(e).__name__}: {e}"}
-
-
 def _settings(cfg: ViewsConfig) -> dict[str, Any]:
     return json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "workers"}))
 
@@ -329,21 +311,10 @@ def _recipe(cfg: ViewsConfig, jobs: list[Job]) -> dict[str, Any]:
 
 
 def _check_recipe(root: Path, cfg: ViewsConfig, jobs: list[Job]) -> dict[str, Any]:
-    """Refuse to resume ``root`` when a job it holds would now be defined otherwise; adding
-    subjects or paths is allowed. Returns the recipe to record (old and new jobs)."""
+    """The recipe to record (old and new jobs); a resume that would redefine a saved job is
+    refused (:func:`.jobs.merge_recipe`), adding subjects or paths is allowed."""
     now = _recipe(cfg, jobs)
-    path = root / RECIPE_FILE
-    if not path.is_file():
-        return now
-    saved = json.loads(path.read_text())
-    changed = [i for i, d in now["jobs"].items() if i in saved["jobs"] and saved["jobs"][i] != d]
-    if changed:
-        from ..core.settings import setting_changes
-        diff = setting_changes(saved["settings"], now["settings"])
-        raise ValueError(f"{root} was rendered with other settings ({', '.join(diff)}): {len(changed)} of its "
-                         f"jobs would change (e.g. {changed[0]}); resume it with the same options, "
-                         "or use another --out")
-    return {**saved, "settings": now["settings"], "jobs": {**saved["jobs"], **now["jobs"]}}
+    return merge_recipe(root, root / RECIPE_FILE, now, "rendered") or now
 
 
 def views(root: str | Path, cfg: ViewsConfig, progress: bool = True) -> dict[str, Any]:
@@ -372,40 +343,24 @@ def views(root: str | Path, cfg: ViewsConfig, progress: bool = True) -> dict[str
         raise
     todo = [j for j in jobs if j.job_id not in finished]
     t0 = time.time()
-    n_frames, errors, pool = 0, [], None
+    n_frames, errors = 0, []
     scan_s = views_s = 0.0
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="view paths", unit="path", disable=not progress)
     try:
-        args = [(j, cfg) for j in todo]
-        if cfg.workers == 1:
-            results: Iterator[dict[str, Any]] = map(_run_star, args)
-        else:
-            pool = mp.get_context("fork").Pool(cfg.workers, maxtasksperchild=40)
-            results = pool.imap_unordered(_run_star, args)
-        for out in results:
-            job: Job = out["job"]
-            bar.update(1)
-            if "error" in out:
-                errors.append(f"{job.job_id}: {out['error']}")
-                tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
-                continue
-            writer.start_episode(subject_id=job.subject_id, subject_json=out["subject_json"],
-                                 start_condition=job.start, motion_json=out["motion_json"], operator="expert-views",
-                                 split=job.split, notes=f"{JOB_TAG}{job.job_id} views:{cfg.views_per_step} "
-                                                        f"failure:{out['failure']}")
-            stage2 = None
-            for i, fr in enumerate(out["frames"]):
-                if stage2 is None and int(fr["label.stage"][0]) == 2:
-                    stage2 = i
-                writer.add_frame(fr)
-            writer.save_episode(success=out["success"], stage2_start_frame=stage2)
-            n_frames += len(out["frames"])
-            scan_s, views_s = scan_s + out["scan_s"], views_s + out["views_s"]
-            bar.set_postfix(frames=n_frames, fps=f"{n_frames / max(time.time() - t0, 1e-9):.1f}")
+        with results(run_views_job, [(j, cfg) for j in todo], cfg.workers) as done:
+            for out in done:
+                job: Job = out["job"]
+                bar.update(1)
+                if "error" in out:
+                    errors.append(f"{job.job_id}: {out['error']}")
+                    tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
+                    continue
+                n_frames += write_episode(writer, out, "expert-views",
+                                          f"views:{cfg.views_per_step} failure:{out['failure']}")
+                scan_s, views_s = scan_s + out["scan_s"], views_s + out["views_s"]
+                bar.set_postfix(frames=n_frames, fps=f"{n_frames / max(time.time() - t0, 1e-9):.1f}")
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
         writer.close()
     seconds = time.time() - t0
     return {"jobs": len(jobs), "new": len(todo), "skipped": len(jobs) - len(todo), "frames": n_frames,

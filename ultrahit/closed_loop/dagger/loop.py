@@ -48,7 +48,7 @@ from ...data import DatasetReader, DatasetWriter, EpisodeMeta, rollout_schema
 from ...models import StopModel, load_pretrained, save_pretrained
 from ...models.stop import select_stage
 from ...policies.learned.config import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
-from ...rollout.generate import JOB_TAG, jobs_in
+from ...rollout.jobs import JOB_TAG, jobs_in
 from ...rollout.scan import check_counts
 from ...training.data import FrameTable
 from ...training.loop import peak_rss_mb, pick_device
