@@ -47,7 +47,7 @@ from ..core.atomic import atomic_write_json
 from ..data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
 from ..data.schema import EXPERT_STATE_KEY, with_expert_state
 from ..env.recording import scan_frame
-from .jobs import jobs_in, merge_recipe, results, worker_env, write_episode
+from .jobs import completed, jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts
 
 LABEL_MODES = ("executed", "consistent")
@@ -307,13 +307,8 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
                disable=not progress)
     try:
         with results(run_job, args, cfg.workers) as done:
-            for out in done:
+            for out in completed(done, bar, errors):
                 job: Job = out["job"]
-                bar.update(1)
-                if "error" in out:
-                    errors.append(f"{job.job_id}: {out['error']}")
-                    tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
-                    continue
                 n_frames += write_episode(writer, out, "expert-sim",
                                           f"stages:{'1,2' if job.record_stage2 else '1'} "
                                           f"failure:{out['result']['failure']} labels:{cfg.labels}")

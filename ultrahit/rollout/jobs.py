@@ -102,3 +102,16 @@ def write_episode(writer: DatasetWriter, out: dict[str, Any], operator: str, not
         writer.add_frame(fr)
     writer.save_episode(success=out["success"], stage2_start_frame=stage2)
     return len(out["frames"])
+
+
+def completed(done: Iterable[dict[str, Any]], bar: Any, errors: list[str]) -> Iterator[dict[str, Any]]:
+    """The results of the jobs that succeeded, each counted on the progress ``bar``; a failed
+    job is reported, appended to ``errors`` and skipped."""
+    for out in done:
+        bar.update(1)
+        if "error" in out:
+            errors.append(f"{out['job'].job_id}: {out['error']}")
+            bar.write(f"job {out['job'].job_id} failed and was skipped: {out['error']}")
+            continue
+        yield out
+

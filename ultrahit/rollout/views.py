@@ -48,7 +48,7 @@ from ..env.scoring import ica_target_view, score_view
 from ..policies.expert import Expert, ExpertConfig
 from ..policies.expert_rule import StateReader, decide, state_from_vector, state_vector
 from .generate import GenerateConfig, Job, cohort_separation, job_subject, make_jobs
-from .jobs import jobs_in, merge_recipe, results, worker_env, write_episode
+from .jobs import completed, jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts, run_scan
 
 VIEW_KINDS = ("path", "near", "recovery", "search")
@@ -348,13 +348,7 @@ def views(root: str | Path, cfg: ViewsConfig, progress: bool = True) -> dict[str
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="view paths", unit="path", disable=not progress)
     try:
         with results(run_views_job, [(j, cfg) for j in todo], cfg.workers) as done:
-            for out in done:
-                job: Job = out["job"]
-                bar.update(1)
-                if "error" in out:
-                    errors.append(f"{job.job_id}: {out['error']}")
-                    tqdm.write(f"job {job.job_id} failed and was skipped: {out['error']}")
-                    continue
+            for out in completed(done, bar, errors):
                 n_frames += write_episode(writer, out, "expert-views",
                                           f"views:{cfg.views_per_step} failure:{out['failure']}")
                 scan_s, views_s = scan_s + out["scan_s"], views_s + out["views_s"]
