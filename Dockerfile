@@ -19,7 +19,7 @@ COPY pyproject.toml README.md ./
 COPY ultrahit/__init__.py ultrahit/__init__.py
 RUN mkdir -p server && touch server/__init__.py \
     && pip install --upgrade pip \
-    && pip install -e .
+    && pip install -e '.[cluster]'
 # Then the code; the operator page is served from /app/web_static.
 COPY ultrahit ultrahit
 COPY server server
@@ -30,7 +30,7 @@ COPY models models
 # The 1 kHz loop's kernels are compiled by numba on first use (~6 s); one smoke-test scan at
 # build time compiles them into the image's cache.
 ENV NUMBA_CACHE_DIR=/app/.numba_cache
-RUN pip install -e . --no-deps \
+RUN pip install -e '.[cluster]' --no-deps \
     && ultrahit scan --policy rule-based --subject standard --out /tmp/smoke_scan.png && rm /tmp/smoke_scan.png \
     && useradd --create-home --uid 1000 ultrahit \
     && mkdir -p /data/datasets /data/checkpoints \

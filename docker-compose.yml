@@ -35,3 +35,37 @@ services:
       resources:
         limits:
           memory: 2g           # the console stays under 1.5 GiB resident (bench/soak_console.py)
+
+  # Jobs of generate, views, trials, table1, dagger and stop-refit as tasks on Dask (docs/cluster.md).
+  # Not started by a plain `docker compose up`; start them, N workers, with
+  #   docker compose up -d scheduler worker --scale worker=N
+  # and send jobs from the console's container (or any machine that reaches the scheduler):
+  #   docker compose exec console ultrahit table1 --cluster tcp://scheduler:8786 --out /data/datasets/t1 ...
+  # Paths a job names (run folders, report folders) must be the same on every container: the
+  # volumes below are the console's.
+  scheduler:
+    image: ultrahit-console:latest
+    build:
+      context: .
+      dockerfile: Dockerfile
+    profiles: ["cluster"]
+    init: true
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "127.0.0.1:8786:8786"  # the CLI on the host: --cluster tcp://127.0.0.1:8786
+    environment:
+      DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES: "3"  # a job may lose 3 workers and still finish
+  worker:
+    image: ultrahit-console:latest
+    profiles: ["cluster"]
+    init: true
+    depends_on: [scheduler]
+    # one simulation per process: one single-threaded worker per container, scaled with --scale
+    command: ["dask", "worker", "tcp://scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+    volumes:
+      - ./datasets:/data/datasets
+      - ./checkpoints:/data/checkpoints
+    deploy:
+      resources:
+        limits:
+          memory: 3g           # one scan's environment, policy and frames

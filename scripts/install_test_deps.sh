@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Test dependencies that are not Python packages: headless Chromium for tests/server/test_browser.py.
+# Playwright (the `dev` extra) drives this system Chromium through `executable_path`; it never
+# downloads a browser of its own (`playwright install` is not needed and is not run).
 # Idempotent: does nothing when /usr/bin/chromium is already there. Needs root (apt-get).
 set -euo pipefail
 

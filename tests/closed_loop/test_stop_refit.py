@@ -142,7 +142,7 @@ def test_stop_refit_flags_and_set_meet_in_one_config(tmp_path, monkeypatch, caps
     import ultrahit.closed_loop.stop_refit as sr
     seen = {}
 
-    def fake(run, out, cfg):
+    def fake(run, out, cfg, executor=None):
         seen["cfg"] = cfg
         return {"runtime": {"stop_threshold_s2": 0.3, "stop_consecutive_s2": 1}}
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..anatomy import Population, Subject
 from ..anatomy.specs import resolve_subject, resolve_subjects
-from .common import add_population, command, population_of
+from .common import add_cluster, add_population, cluster_executor, command, population_of
 
 _RUN_HELP = ("trained run folder (`ultrahit train --out`) for the learned policies (ultrahit, ultrahit-single, "
              "e2e-single); default: the shipped models/ultrahit-cpu/")
@@ -88,6 +88,7 @@ def _build_trials(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="scans in parallel processes")
     p.add_argument("--run", default=None, help=_RUN_HELP)
     add_population(p)
+    add_cluster(p)
 
 
 @command("trials", "closed-loop trials of policies over a subject split; prints Table-I metrics")(_build_trials)
@@ -99,11 +100,12 @@ def _run_trials(args: argparse.Namespace) -> int:
     motions = [None if m == "still" else m for m in (args.motion or ["still"])]
     summaries, all_results = [], []
     kwargs = policy_kwargs_for(args.policy or ["rule-based"], getattr(args, "run", None))
-    for name in args.policy or ["rule-based"]:
-        res = run_trials(name, subjects, starts=args.start or ["good"], motions=motions,
-                         repeats=args.repeats, seed=args.seed, workers=args.workers, policy_kwargs=kwargs[name])
-        all_results += res
-        summaries.append(summarize(res))
+    with cluster_executor(args, args.workers) as ex:
+        for name in args.policy or ["rule-based"]:
+            res = run_trials(name, subjects, starts=args.start or ["good"], motions=motions, repeats=args.repeats,
+                             seed=args.seed, workers=args.workers, policy_kwargs=kwargs[name], executor=ex)
+            all_results += res
+            summaries.append(summarize(res))
     cohort = "given" if getattr(args, "subject", None) else args.split
     print(f"\n{len(subjects)} {cohort} subjects\n" + format_table(summaries))
     for s in summaries:
@@ -150,6 +152,7 @@ def _build_table1(p: argparse.ArgumentParser) -> None:
                    help="a field of the run's configuration (Table1Config), e.g. repeats=2 or start_method=spawn "
                         "(VALUE is JSON, else the bare string); repeat for more")
     add_population(p)
+    add_cluster(p)
 
 
 @command("table1", "the paper's Table I and robustness study: every method x subject x start x motion, "
@@ -183,7 +186,8 @@ def _run_table1(args: argparse.Namespace) -> int:
                        encoder_run=args.encoder, workers=args.workers, examples=not args.no_examples,
                        population={"seed": pop.seed, "size": pop.size})
     cfg = set_fields(cfg, args.set)
-    records = run_table1(cfg, args.out)  # loads the encoder of cfg.encoder_run (in each worker too)
+    with cluster_executor(args, cfg.workers) as ex:
+        records = run_table1(cfg, args.out, executor=ex)  # loads the encoder of cfg.encoder_run (in each worker too)
     rep = write_report(cfg, records, args.out, json.loads((Path(args.out) / "settings.json").read_text()))
     print(rep["markdown"])
     for name, path in rep["paths"].items():

@@ -44,6 +44,7 @@ from ..core.paths import recorded_path
 from ..models import StopConfig, StopModel, load_pretrained, save_pretrained
 from ..policies.learned.config import LearnedPolicyConfig
 from ..policies.learned.run import resolve_run
+from ..rollout.executors import Executor
 from ..rollout.scan import check_counts
 from ..training.run import git_commit
 from .stop_replay import StopTrace, choose_rule, collect_traces, replay, threshold_grid, trace_jobs
@@ -284,9 +285,10 @@ def plot_replay(path: Path, curves: dict[str, dict[int, list[int]]], n: int, rea
 
 def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig = StopRefitConfig(),
                    population: Population | None = None, progress: bool = True,
-                   log: Callable[[str], None] = print) -> dict[str, Any]:
+                   log: Callable[[str], None] = print, executor: Executor | None = None) -> dict[str, Any]:
     """Roll out, fit, choose, write ``out`` (a run folder) and report; resumable (the traces are
-    kept per scan under ``out.traces/``)."""
+    kept per scan under ``out.traces/``). The scans run on ``executor`` (a Dask cluster, say),
+    else in ``cfg.workers`` local processes (the run folder must be at the same path on its workers)."""
     src = resolve_run(run)
     out = Path(out)
     if out.exists():
@@ -299,7 +301,7 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     source = load_pretrained(src / "stop" / "pretrained_model", expected_type=StopModel.model_type)
     image_size = (cfg.fine_tune_img_size or source.config.encoder.img_size) if cfg.fine_tune_epochs else None
     kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s,
-          "image_size": image_size}
+          "image_size": image_size, "executor": executor}
     train = collect_traces(src, trace_jobs("train", train_ids, cfg.scans_per_subject, cfg.seed), work / "train",
                            desc="train traces", **kw)
     val = collect_traces(src, trace_jobs("val", val_ids), work / "val", desc="val traces", **kw) if val_ids else []
@@ -374,7 +376,7 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
         from .dagger.loop import val_scans
         env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
         res = val_scans(out, [pop.subject(s) for s in val_ids], {}, workers=1 if env is not None else cfg.workers,
-                        progress=progress, env=env)
+                        progress=progress, env=env, executor=None if env is not None else executor)
         state["closed_loop_val"] = {"n": len(res), "final_ica": int(sum(r.final_ica for r in res)),
                                     "pass_ica": int(sum(r.pass_ica for r in res)),
                                     "scan_time_s": float(np.mean([r.scan_time_s for r in res])),

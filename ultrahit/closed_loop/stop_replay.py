@@ -15,7 +15,6 @@ ground truth at that pose (training labels and evaluation only, never a policy i
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -28,6 +27,7 @@ from ..anatomy import Population
 from ..env import EnvConfig, ScanEnv
 from ..policies.learned.history import preprocess
 from ..policies.learned.policy import UltraHiTPolicy
+from ..rollout.executors import Executor, LocalPool, batch_cache
 from ..rollout.scan import ScanTally
 from .dagger.rollout import CONDITIONS
 
@@ -148,7 +148,7 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
 
 
 _ENV: ScanEnv | None = None
-_POLICY: dict[str, UltraHiTPolicy] = {}
+_POLICY: dict[str, UltraHiTPolicy] = batch_cache({})  # per worker process and batch
 
 
 def _worker(args: tuple) -> StopTrace:
@@ -175,29 +175,24 @@ def _has(path: Path, image_size: int | None) -> bool:
 def collect_traces(run: str | Path, jobs: Iterable[TraceJob], folder: Path, options: dict[str, Any] | None = None,
                    population: Population | None = None, workers: int = 1, progress: bool = True,
                    desc: str = "stage-2 traces", max_scan_time_s: float | None = None,
-                   image_size: int | None = None) -> list[StopTrace]:
+                   image_size: int | None = None, executor: Executor | None = None) -> list[StopTrace]:
     """Record (or load, when already in ``folder``) the trace of every job; resumable per job.
-    ``options`` are the policy's runtime options (its defaults where absent)."""
+    ``options`` are the policy's runtime options (its defaults where absent). The scans run on
+    ``executor`` (a Dask cluster, say), else in ``workers`` local processes; this process saves
+    every trace."""
     pop = population or Population()
     folder.mkdir(parents=True, exist_ok=True)
     jobs = list(jobs)
     todo = [j for j in jobs if not _has(folder / f"{j.job_id}.npz", image_size)]
     args = [(j, str(run), dict(options or {}), pop.seed, pop.size, max_scan_time_s, image_size) for j in todo]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc, unit="scan", disable=not progress)
-    if workers <= 1 or len(args) <= 1:
-        it: Iterable[StopTrace] = map(_worker, args)
-        pool = None
-    else:
-        pool = mp.get_context("fork").Pool(workers)
-        it = pool.imap_unordered(_worker, args)
+    it = (executor or LocalPool(workers, "fork")).map_unordered(_worker, args)
     try:
         for tr in it:
             tr.save(folder / f"{tr.job.job_id}.npz")
             bar.update(1)
     finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
+        it.close()
         bar.close()
     return [StopTrace.load(folder / f"{j.job_id}.npz") for j in jobs]
 

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from ..anatomy import Subject
 from ..env import ScanEnv
 from ..policies import Policy, make_policy
+from ..rollout.executors import Executor, LocalPool, batch_cache
 from ..rollout.scan import FAILURE_CLASSES, ScanResult, check_counts, run_scan
 
 
@@ -31,7 +32,7 @@ def policy_kwargs_for(names: Iterable[str], run: str | None) -> dict[str, dict[s
 
 
 _WORKER_ENV: ScanEnv | None = None
-_WORKER_POLICIES: dict[str, Policy] = {}  # learned policies loaded once per worker process
+_WORKER_POLICIES: dict[str, Policy] = batch_cache({})  # learned policies loaded once per worker process and batch
 
 
 def _worker_policy(policy_name: str, policy_kwargs: dict) -> Policy:
@@ -58,10 +59,12 @@ def _trial_job(job: tuple) -> ScanResult:
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),
                motions: Iterable[str | None] = (None,), repeats: int = 1, seed: int = 0,
                env: ScanEnv | None = None, progress: bool = True,
-               policy_kwargs: dict | None = None, workers: int = 1) -> list[ScanResult]:
+               policy_kwargs: dict | None = None, workers: int = 1,
+               executor: Executor | None = None) -> list[ScanResult]:
     """Every combination of subject x start x motion x repeat, with a progress bar.
 
-    ``workers > 1`` runs scans in that many processes; results keep the job order.
+    ``workers > 1`` runs scans in that many processes, ``executor`` (a Dask cluster, say) on
+    its workers; results keep the job order either way.
     """
     check_counts(repeats=repeats, workers=workers)
     policy_kwargs = dict(policy_kwargs or {})
@@ -70,7 +73,7 @@ def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[s
     jobs = [(policy_name, policy_kwargs, s, st, m, seed + 1000 * r + i) for i, (s, st, m, r) in enumerate(combos)]
     results: list[ScanResult] = []
     bar = tqdm(total=len(jobs), desc=f"{policy_name} trials", unit="scan", disable=not progress)
-    if workers <= 1:
+    if workers <= 1 and executor is None:
         env = env or ScanEnv()
         policy = make_policy(policy_name, **policy_kwargs)
         for (_, _, subj, st, m, sd) in jobs:
@@ -78,12 +81,10 @@ def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[s
             bar.update(1)
             bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
     else:
-        import multiprocessing as mp
-        with mp.get_context("fork").Pool(workers) as pool:
-            for res in pool.imap(_trial_job, jobs):
-                results.append(res)
-                bar.update(1)
-                bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
+        for res in (executor or LocalPool(workers, "fork")).map_ordered(_trial_job, jobs):
+            results.append(res)
+            bar.update(1)
+            bar.set_postfix(final=f"{np.mean([x.final_ica for x in results]):.0%}")
     bar.close()
     return results
 

@@ -47,6 +47,7 @@ from ..core.atomic import atomic_write_json
 from ..data import DEFAULT_SCHEMA, LABEL_ACTION_KEY, NO_ACTION, DatasetReader, DatasetWriter, rollout_schema
 from ..data.schema import EXPERT_STATE_KEY, with_expert_state
 from ..env.recording import scan_frame
+from .executors import Executor
 from .jobs import completed, jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts
 
@@ -261,8 +262,11 @@ def cohort_separation(cfg: GenerateConfig, saved: dict[str, Any] | None) -> dict
             "closest": list(sep.closest), "summary": sep.describe()}
 
 
-def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> dict[str, Any]:
-    """Generate (or resume) a dataset at ``root``; returns a summary with throughput."""
+def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True,
+             executor: Executor | None = None) -> dict[str, Any]:
+    """Generate (or resume) a dataset at ``root``; returns a summary with throughput. The jobs
+    run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes; either
+    way this process writes every episode."""
     import time
     root = Path(root)
     jobs = make_jobs(cfg)
@@ -306,7 +310,7 @@ def generate(root: str | Path, cfg: GenerateConfig, progress: bool = True) -> di
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="expert scans", unit="scan",
                disable=not progress)
     try:
-        with results(run_job, args, cfg.workers) as done:
+        with results(run_job, args, cfg.workers, executor) as done:
             for out in completed(done, bar, errors):
                 job: Job = out["job"]
                 n_frames += write_episode(writer, out, "expert-sim",

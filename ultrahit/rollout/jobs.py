@@ -1,6 +1,7 @@
 """What every resumable dataset program shares: one environment per worker process, jobs that
 report a failure instead of ending the run, the recipe check that refuses a resume redefining a
-saved job, the worker pool, and the single writer that commits one episode per job.
+saved job, the executor that runs the jobs (a local pool, or a Dask cluster: :mod:`.executors`),
+and the single writer that commits one episode per job.
 
 ``ultrahit generate`` (expert demonstrations) and ``ultrahit views`` (views around the expert's
 paths) are both a list of jobs, each a function of its definition alone, whose results the
@@ -9,7 +10,6 @@ parent process writes as episodes noting their job id; a resumed run skips the i
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +18,7 @@ from typing import Any
 from ..core.settings import setting_changes
 from ..data import DatasetWriter
 from ..env import ScanEnv
+from .executors import Executor, LocalPool
 
 JOB_TAG = "job:"  # episode-notes token naming the job an episode records
 
@@ -70,19 +71,18 @@ def merge_recipe(root: Path, path: Path, now: dict[str, Any], made: str) -> dict
 
 
 @contextmanager
-def results(fn: Callable[..., dict[str, Any]], args: list[tuple], workers: int) -> Iterator[Iterator[dict[str, Any]]]:
-    """The results of ``fn`` over ``args`` (each guarded), in this process or in a pool of
-    ``workers`` processes, as they finish; the pool is ended on leaving, whatever happened."""
-    pool = None
+def results(fn: Callable[..., dict[str, Any]], args: list[tuple], workers: int,
+            executor: Executor | None = None) -> Iterator[Iterator[dict[str, Any]]]:
+    """The results of ``fn`` over ``args`` (each guarded), as they finish, from ``executor``
+    (a :class:`.executors.DaskCluster`, say), else in this process (``workers == 1``) or a pool of
+    ``workers`` processes; the pool is ended on leaving, whatever happened (an executor passed
+    in stays open: its owner closes it)."""
+    ex = executor or LocalPool(workers, "fork", maxtasksperchild=40)
+    done = ex.map_unordered(_guarded_star, [(fn, a) for a in args])
     try:
-        if workers == 1:
-            yield (guarded(fn, a) for a in args)
-        else:
-            pool = mp.get_context("fork").Pool(workers, maxtasksperchild=40)
-            yield pool.imap_unordered(_guarded_star, [(fn, a) for a in args])
+        yield done
     finally:
-        if pool is not None:
-            pool.terminate()
+        done.close()
 
 
 def _guarded_star(fa: tuple[Callable[..., dict[str, Any]], tuple]) -> dict[str, Any]:

@@ -47,6 +47,7 @@ from ..env.scan_env import pose_error, pose_to_vec
 from ..env.scoring import ica_target_view, score_view
 from ..policies.expert import Expert, ExpertConfig
 from ..policies.expert_rule import StateReader, decide, state_from_vector, state_vector
+from .executors import Executor
 from .generate import GenerateConfig, Job, cohort_separation, job_subject, make_jobs
 from .jobs import completed, jobs_in, merge_recipe, results, worker_env, write_episode
 from .scan import check_counts, run_scan
@@ -317,8 +318,10 @@ def _check_recipe(root: Path, cfg: ViewsConfig, jobs: list[Job]) -> dict[str, An
     return merge_recipe(root, root / RECIPE_FILE, now, "rendered") or now
 
 
-def views(root: str | Path, cfg: ViewsConfig, progress: bool = True) -> dict[str, Any]:
-    """Render (or resume) a view dataset at ``root``; returns a summary with throughput."""
+def views(root: str | Path, cfg: ViewsConfig, progress: bool = True,
+          executor: Executor | None = None) -> dict[str, Any]:
+    """Render (or resume) a view dataset at ``root``; returns a summary with throughput. The jobs
+    run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes."""
     root = Path(root)
     jobs = make_jobs(cfg.generate_config())
     exists = (root / "meta" / "info.json").exists()
@@ -347,7 +350,7 @@ def views(root: str | Path, cfg: ViewsConfig, progress: bool = True) -> dict[str
     scan_s = views_s = 0.0
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="view paths", unit="path", disable=not progress)
     try:
-        with results(run_views_job, [(j, cfg) for j in todo], cfg.workers) as done:
+        with results(run_views_job, [(j, cfg) for j in todo], cfg.workers, executor) as done:
             for out in completed(done, bar, errors):
                 n_frames += write_episode(writer, out, "expert-views",
                                           f"views:{cfg.views_per_step} failure:{out['failure']}")

@@ -18,8 +18,6 @@ subject, start, motion and repeat, not on the method (a paired comparison).
 """
 from __future__ import annotations
 
-import os
-import threading
 import time
 import zlib
 from dataclasses import dataclass, field, replace
@@ -34,6 +32,7 @@ from ...core.settings import override, parse_overrides
 from ...env import ScanEnv
 from ...policies import available_policies, make_policy
 from ...policies.registry import LEARNED_POLICIES, refuses_run_folder, takes_run_folder
+from ...rollout.executors import Executor, LocalPool
 from ...rollout.scan import check_counts, run_scan
 from ..features import FeatureEncoder, load_run_encoder
 from ..stats import cosine_max, scan_force_figures
@@ -343,19 +342,9 @@ class ScanWorker:
 _WORKER: ScanWorker | None = None
 
 
-def _exit_with_parent(parent: int) -> None:
-    """A worker whose parent was killed (SIGKILL gives no chance to stop the pool) would block
-    on the task queue for ever: it exits as soon as it is re-parented."""
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(1)
-
-
-def _init_worker(encoder: FeatureEncoder | str | None, out: Path, parent: int | None = None) -> None:
+def _init_worker(encoder: FeatureEncoder | str | None, out: Path) -> None:
     global _WORKER
     _WORKER = ScanWorker(encoder, out)
-    if parent is not None:
-        threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     try:
         import torch
         torch.set_num_threads(1)  # the worker processes already share the cores
@@ -373,17 +362,12 @@ def _do(task: tuple) -> tuple:
     return kind, arg, rec, None
 
 
-def _execute(tasks: list[tuple], cfg: Table1Config, encoder, out: Path) -> Iterator[tuple]:
-    """Run tasks in this process or in ``cfg.workers`` processes; yield results as they come."""
-    if cfg.workers <= 1 or len(tasks) <= 1:
-        _init_worker(encoder, out)
-        for t in tasks:
-            yield _do(t)
-        return
-    import multiprocessing as mp
-    with mp.get_context(cfg.start_method).Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
-                                               initargs=(encoder, out, os.getpid())) as pool:
-        yield from pool.imap_unordered(_do, tasks)
+def _execute(tasks: list[tuple], cfg: Table1Config, encoder, out: Path,
+             executor: Executor | None = None) -> Iterator[tuple]:
+    """Run tasks on ``executor``, else in this process or in ``cfg.workers`` processes; yield
+    results as they come. Each worker process builds its :class:`ScanWorker` once per batch."""
+    ex = executor or LocalPool(cfg.workers, cfg.start_method)
+    yield from ex.map_unordered(_do, tasks, init=(_init_worker, (encoder, out)))
 
 
 def _check_rebuilt(cfg: Table1Config, encoder: FeatureEncoder | None, folder: dict[str, Any], asked: set[str],
@@ -401,8 +385,11 @@ def _check_rebuilt(cfg: Table1Config, encoder: FeatureEncoder | None, folder: di
                              "on the command line to see the difference, or use another --out")
 
 
-def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | None = None) -> list[dict[str, Any]]:
-    """Run (or continue) the scans of ``cfg`` into ``out``; every scan's record, job order.
+def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | None = None,
+               executor: Executor | None = None) -> list[dict[str, Any]]:
+    """Run (or continue) the scans of ``cfg`` into ``out``; every scan's record, job order. The
+    scans run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes;
+    this process writes every record.
 
     A folder made with other methods keeps them: ``cfg.methods`` becomes the folder's methods
     (theirs first, then those ``cfg`` adds), and the records cover all of them.
@@ -427,7 +414,7 @@ def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | Non
     if encoder is not None:
         todo = [("ref", (s, cfg.seed, cfg.seed)) for s in cfg.subjects
                 if not reference_path(out, s.subject_id).is_file()]
-        for _, sid, img, meta in tqdm(_execute(todo, cfg, enc_arg, out), total=len(todo),
+        for _, sid, img, meta in tqdm(_execute(todo, cfg, enc_arg, out, executor), total=len(todo),
                                       desc="expert reference views", unit="subject",
                                       disable=not cfg.progress or not todo):
             write_reference(out, sid, img, meta)
@@ -440,7 +427,7 @@ def run_table1(cfg: Table1Config, out: str | Path, encoder: FeatureEncoder | Non
     todo = [("scan", j) for j in jobs if (j.method.name, j.key) not in records]
     _check_rebuilt(cfg, encoder, folder, asked, {j.method.name for _, j in todo})
     bar = tqdm(total=len(jobs), initial=len(records), desc="Table I scans", unit="scan", disable=not cfg.progress)
-    for _, job, rec, _ in _execute(todo, cfg, enc_arg, out):
+    for _, job, rec, _ in _execute(todo, cfg, enc_arg, out, executor):
         write_scan(job.path(out), rec)
         records[job.method.name, job.key] = rec
         bar.update(1)
