@@ -1,12 +1,14 @@
 """Closed loop of the ``ultrahit`` policy on val subjects under runtime options: the check that
-chose the loop escape and the stage-2 stop threshold (never test subjects).
+chose the loop escape and the stage-2 stop threshold (never test subjects). ``--policy
+ultrahit-state`` runs the same scans with the privileged decision-ceiling policy (a run of
+``--preset state``; ``--state-noise '{"s1_lateral_mm": 1.5}'`` adds estimation noise).
 
 Same scans as a DAgger round's val check (seed 7919, every start x motion condition), on val
 subjects ``--offset`` .. ``--offset + --subjects - 1``; prints one JSON line (Final-ICA,
 Pass-ICA, failure classes, scan time, corrections) and writes the per-scan records.
 
     python scripts/val_closed_loop.py RUN --out val.json [--option loop_escape_steps=6 ...]
-        [--subjects 8] [--offset 0] [--workers 2]
+        [--subjects 8] [--offset 0] [--workers 2] [--policy ultrahit-state]
 """
 from __future__ import annotations
 
@@ -31,15 +33,30 @@ def main() -> None:
     ap.add_argument("--subjects", type=int, default=8)
     ap.add_argument("--offset", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--policy", default="ultrahit", choices=("ultrahit", "ultrahit-single", "ultrahit-state"),
+                    help="the learned policy the run folder serves (default ultrahit)")
+    ap.add_argument("--state-noise", default=None, metavar="JSON",
+                    help="ultrahit-state only: {state variable: noise standard deviation} at each decision, "
+                         "or @PROBE_JSON (the errors `ultrahit probe` measured)")
     a = ap.parse_args()
     try:
         kw = parse_options(a.option)  # the same NAME=JSON options as `ultrahit table1 --option`
     except ValueError as e:
         ap.error(str(e))
+    if a.state_noise is not None:
+        if a.policy != "ultrahit-state":
+            ap.error("--state-noise is for --policy ultrahit-state")
+        try:
+            if a.state_noise.startswith("@"):  # a probe.json of `ultrahit probe`: its measured errors
+                kw["state_noise"] = json.loads(open(a.state_noise[1:]).read())["noise_std"]
+            else:
+                kw["state_noise"] = json.loads(a.state_noise)
+        except (OSError, KeyError, json.JSONDecodeError) as e:
+            ap.error(f"--state-noise must be a JSON object or @probe.json: {e}")
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
-    res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False)
-    summary = {"options": kw, "n": len(res), "final": sum(r.final_ica for r in res),
+    res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False, policy=a.policy)
+    summary = {"policy": a.policy, "options": kw, "n": len(res), "final": sum(r.final_ica for r in res),
                "pass": sum(r.pass_ica for r in res),
                "by": {f"{s}/{m}": sum(r.final_ica for r in res if r.start == s and r.motion == m)
                       for s, m in CONDITIONS},

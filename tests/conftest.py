@@ -40,6 +40,28 @@ def sim_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def state_data(tmp_path_factory):
+    """The 256 px synthetic dataset with the expert's state (``label.expert_state``) per frame."""
+    from training_helpers import sim_size_dataset
+    return sim_size_dataset(tmp_path_factory.mktemp("state") / "ds", expert_state=True)
+
+
+@pytest.fixture(scope="session")
+def state_run(state_data, tmp_path_factory):
+    """A tiny `ultrahit train --preset state` run (the decision ceiling's models on the expert's
+    state features), trained family by family as a user would."""
+    from ultrahit.cli.main import main
+    out = tmp_path_factory.mktemp("runs") / "state"
+    tiny = ["--set", "stop.epochs=1", "--set", "heads.epochs=1", "--set", "architecture.d_image=32",
+            "--set", "architecture.d_action=32", "--set", "architecture.d_action_embed=16",
+            "--set", "architecture.n_layers=1", "--set", "architecture.n_heads=4", "--set", "architecture.mlp_ratio=2"]
+    for model in ("stop", "gate", "corrector"):
+        assert main(["train", "--data", str(state_data), "--preset", "state", "--out", str(out),
+                     "--model", model, *tiny]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
 def sim_run(sim_data, tmp_path_factory):
     """`ultrahit train --preset tiny` on 256 px frames, so the run can drive the simulated probe
     (the learned-policy and DAgger tests share it)."""

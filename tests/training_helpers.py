@@ -51,11 +51,18 @@ def synthetic_dataset(root: Path, size: int = 64, episodes: dict[str, int] | Non
 
 
 def sim_size_dataset(root: Path, size: int = 256, episodes: dict[str, int] | None = None,
-                     frames_per_stage: int = 7, seed: int = 0) -> Path:
+                     frames_per_stage: int = 7, seed: int = 0, expert_state: bool = False) -> Path:
     """Two-stage expert-like episodes at the environment's image size (256 px), so the run
-    fits the simulator's frames; a blob marks corrective frames, a stripe the view score."""
+    fits the simulator's frames; a blob marks corrective frames, a stripe the view score.
+    ``expert_state``: also ``label.expert_state``, whose lateral error marks corrective frames
+    and whose stop tests mark the stop frames (what a model on the expert's state can learn)."""
+    from ultrahit.data.schema import EXPERT_STATE_NAMES, with_expert_state
     rng = np.random.default_rng(seed)
-    with DatasetWriter(root, ultrasound_schema(size, size), fps=1.5) as w:
+    schema = ultrasound_schema(size, size)
+    if expert_state:
+        schema = with_expert_state(schema)
+    col = {n: i for i, n in enumerate(EXPERT_STATE_NAMES)}
+    with DatasetWriter(root, schema, fps=1.5) as w:
         for split, count in (episodes or {"train": 4, "val": 2}).items():
             for e in range(count):
                 w.start_episode(EpisodeMeta(split=split, subject_id=f"{split}-S{e // 2}"))
@@ -69,11 +76,22 @@ def sim_size_dataset(root: Path, size: int = 256, episodes: dict[str, int] | Non
                         img[c - 16:c + 16, c - 16:c + 16] = 220
                         score = t / (frames_per_stage - 1)
                         img[:, :12] = int(255 * score)
-                        w.add_frame({
+                        frame = {
                             "observation.images.ultrasound": img, "observation.state": np.zeros(13, np.float32),
                             "action": action, "label.stage": stage, "label.gate": gate, "label.stop": int(last),
                             "label.distances": np.full(6, float(frames_per_stage - t), np.float32),
                             "label.view_scores": np.array([score * (stage == 1), score * (stage == 2)], np.float32),
-                        })
+                        }
+                        if expert_state:
+                            st = rng.normal(0, 0.5, len(EXPERT_STATE_NAMES)).astype(np.float32)
+                            st[col["force_n"]], st[col["stage_steps"]] = 4.0, t + 1
+                            st[col["s1_lateral_mm"]] = 9.0 if gate else 0.5
+                            st[col["s1_reached"]] = float(last and stage == 1)
+                            st[col["s2_reached"]] = float(last and stage == 2)
+                            st[col["s2_score"]], st[col["s2_stop_score"]] = score, 0.7
+                            if stage == 1:
+                                st[col["s2_score_up"]] = st[col["s2_score_down"]] = np.nan
+                            frame["label.expert_state"] = st
+                        w.add_frame(frame)
                 w.save_episode(success=True)
     return root

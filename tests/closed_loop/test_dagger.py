@@ -107,6 +107,19 @@ def test_rollout_frames_carry_the_expert_label_and_the_executed_action(run, beta
     assert (gate[moving] == (label[moving] != routine[moving])).all()
 
 
+def test_a_state_run_rolls_out_through_the_privileged_policy_and_records_the_experts_state(state_run, run):
+    from ultrahit.data.schema import EXPERT_STATE_KEY, EXPERT_STATE_NAMES
+    from ultrahit.policies.learned.run import hierarchy_policy_for
+    assert hierarchy_policy_for(state_run) == "ultrahit-state" and hierarchy_policy_for(run) == "ultrahit"
+    pop = Population()
+    job = RolloutJob("r01-x-0", 1, pop.split("train")[0], "good", "still", 5, 0.0)
+    pol = make_policy("ultrahit-state", run=str(state_run))
+    out = run_rollout(ScanEnv(EnvConfig(max_scan_time_s=6.0)), pol, job, pop, expert_state=True)
+    states = np.stack([f[EXPERT_STATE_KEY] for f in out["frames"]])
+    assert states.shape == (len(out["frames"]), len(EXPERT_STATE_NAMES))
+    assert np.isfinite(states[:, EXPERT_STATE_NAMES.index("s1_lateral_mm")]).all()
+
+
 def test_rollout_jobs_cover_every_condition_and_are_deterministic():
     a = rollout_jobs(2, [f"S{i:04d}" for i in range(8)], 1, 0.25, seed=0)
     assert a == rollout_jobs(2, [f"S{i:04d}" for i in range(8)], 1, 0.25, seed=0)
@@ -215,7 +228,7 @@ def test_dagger_flags_and_set_meet_in_one_config(tmp_path, monkeypatch):
     import ultrahit.closed_loop.dagger.loop as loop
     seen = {}
 
-    def fake(run, out, cfg, data=None, command=None):
+    def fake(run, out, cfg, data=None, command=None, executor=None):
         seen["cfg"] = cfg
         raise ValueError("stopped before any work")
 

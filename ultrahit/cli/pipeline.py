@@ -1,12 +1,12 @@
-"""``ultrahit generate``, ``views``, ``dataset``, ``serve``, ``train``, ``evaluate-offline``, ``dagger`` and
-``stop-refit``: the data, learning and console programs."""
+"""``ultrahit generate``, ``views``, ``dataset``, ``serve``, ``train``, ``pretrain``, ``evaluate-offline``,
+``dagger`` and ``stop-refit``: the data, learning and console programs."""
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
 from ..models.families import families
-from .common import add_population, command
+from .common import add_cluster, add_population, cluster_executor, command
 
 
 def _build_generate(p: argparse.ArgumentParser) -> None:
@@ -30,6 +30,7 @@ def _build_generate(p: argparse.ArgumentParser) -> None:
                         "(label.action beside the executed action, as in DAgger rollouts); default: the "
                         "preset's (executed, consistent for scale)")
     add_population(p)
+    add_cluster(p)
 
 
 @command("generate", "record expert demonstrations into a LeRobot v3.0 dataset (resumable)")(_build_generate)
@@ -52,7 +53,8 @@ def _run_generate(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             over[key] = getattr(args, name)
     cfg = GenerateConfig.preset(args.preset, **over)
-    s = generate(args.out, cfg)
+    with cluster_executor(args, cfg.workers) as ex:
+        s = generate(args.out, cfg, executor=ex)
     print(f"{args.out}: {s['new']} new scans ({s['skipped']} already there), {s['frames']} frames, "
           f"{s['successes']} successful, {s['minutes']:.1f} min: {s['scans_per_min']:.1f} scans/min, "
           f"{s['frames_per_min']:.0f} samples/min; worker peak RSS {s['worker_peak_rss_mib']:.0f} MiB")
@@ -72,6 +74,7 @@ def _build_views(p: argparse.ArgumentParser) -> None:
                    help="views per expert decision: the path pose and K-1 perturbed poses (default: the preset's)")
     p.add_argument("--seed", type=int)
     add_population(p)
+    add_cluster(p)
 
 
 @command("views", "render probe views around and off the expert's paths, each labelled with the privileged "
@@ -84,7 +87,9 @@ def _run_views(args: argparse.Namespace) -> int:
     for name in ("workers", "cohort", "views_per_step", "seed"):
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
-    s = views(args.out, ViewsConfig.preset(args.preset, **over))
+    cfg = ViewsConfig.preset(args.preset, **over)
+    with cluster_executor(args, cfg.workers) as ex:
+        s = views(args.out, cfg, executor=ex)
     print(f"{args.out}: {s['new']} new paths ({s['skipped']} already there), {s['frames']} frames, "
           f"{s['minutes']:.1f} min: {s['frames_per_s']:.1f} frames/s (views alone {s['view_frames_per_s']:.1f} "
           f"frames/s per worker){'; ' + str(len(s['errors'])) + ' failed paths' if s['errors'] else ''}")
@@ -176,6 +181,18 @@ def _run_train(args: argparse.Namespace) -> int:
     return run_train(args)
 
 
+def _build_pretrain(p: argparse.ArgumentParser) -> None:
+    from .train import build_pretrain
+    build_pretrain(p)
+
+
+@command("pretrain", "pre-train the shared image encoder on privileged targets (the expert's state, view "
+                     "scores, success test, stage) from view datasets and demonstrations (resumable)")(_build_pretrain)
+def _run_pretrain(args: argparse.Namespace) -> int:
+    from .train import run_pretrain_cli
+    return run_pretrain_cli(args)
+
+
 def _build_evaluate_offline(p: argparse.ArgumentParser) -> None:
     from .train import build_evaluate
     build_evaluate(p)
@@ -186,6 +203,18 @@ def _build_evaluate_offline(p: argparse.ArgumentParser) -> None:
 def _run_evaluate_offline(args: argparse.Namespace) -> int:
     from .train import run_evaluate
     return run_evaluate(args)
+
+
+def _build_probe(p: argparse.ArgumentParser) -> None:
+    from .train import build_probe
+    build_probe(p)
+
+
+@command("probe", "how well a run's image encoder sees the expert's decision variables (R², error, sign "
+                  "accuracy per variable on val subjects; the noise the decision ceiling takes)")(_build_probe)
+def _run_probe(args: argparse.Namespace) -> int:
+    from .train import run_probe
+    return run_probe(args)
 
 
 def _build_dagger(p: argparse.ArgumentParser) -> None:

@@ -1,8 +1,9 @@
 """Argument builders and runners of ``ultrahit train`` and ``ultrahit evaluate-offline``
-(registered in :mod:`.pipeline`), and of ``dagger`` and ``stop-refit``."""
+(registered in :mod:`.pipeline`), and of ``pretrain``, ``dagger`` and ``stop-refit``."""
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shlex
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 
 from ..models.families import ALL, families, model_choices
 from ..training.presets import PRESETS
+from .common import add_cluster, cluster_executor
 
 #: The specific flags of ``ultrahit train``, each a name for one preset field (``--set``).
 TRAIN_FLAGS = {"device": "device", "policy_epochs": "heads.epochs", "e2e_epochs": "e2e.epochs",
@@ -112,6 +114,60 @@ def run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def build_probe(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="run folder written by `ultrahit train` (its shared encoder is probed)")
+    p.add_argument("--data", required=True, help="dataset with label.expert_state (from `ultrahit generate`)")
+    p.add_argument("--probe", default="ridge", choices=["ridge", "mlp"],
+                   help="linear read-out (ridge) or a small MLP (what the features hold)")
+    p.add_argument("--out", default=None, help="output folder (default: RUN/probe)")
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    from ..evaluation.probe import probe_run
+    res = probe_run(Path(args.run), Path(args.data), Path(args.out) if args.out else None, args.probe)
+    print(res["markdown"])
+    return 0
+
+
+def build_pretrain(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", action="append", default=None, metavar="DATASET",
+                   help="dataset with label.expert_state (`ultrahit views`, `ultrahit generate`); repeat for more; "
+                        "default: the ones OUT/pretrain.json records")
+    # (no argparse choices: listing them would import the training module, and torch with it, at
+    # parser build; get_pretrain_preset refuses an unknown name listing them)
+    p.add_argument("--preset", default=None, help="cpu (this machine) or tiny (tests); default: the settings "
+                                                  "OUT/pretrain.json records, else cpu")
+    p.add_argument("--out", required=True, help="output folder, e.g. runs/enc (pretrained_model/, card, curves)")
+    p.add_argument("--resume", action="store_true", help="continue a killed pre-training from its checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help=f"{_SET_HELP}; a field of PretrainConfig: epochs=20, img_size=64, encoder=resnet_small, "
+                        "state_weight=2, augment=false")
+
+
+def run_pretrain_cli(args: argparse.Namespace) -> int:
+    from ..core.paths import resolve_recorded
+    from ..core.settings import from_saved, override, parse_overrides
+    from ..models.io import CheckpointError
+    from ..training.pretrain import RECORD, PretrainConfig, get_pretrain_preset, pretrain
+    out = Path(args.out)
+    prev = json.loads((out / RECORD).read_text()) if (out / RECORD).is_file() else None
+    # An existing folder continues with the settings and datasets it records, as `train` does.
+    if args.preset is not None or not prev:
+        base = get_pretrain_preset(args.preset or "cpu")
+    else:
+        base = from_saved(PretrainConfig, prev["config"], f"{out / RECORD} config")
+    data = args.data or [resolve_recorded(r["path"]) for r in (prev or {}).get("datasets", [])]
+    if not data:
+        raise ValueError(f"--data is required: {out} holds no pre-training yet (no {RECORD} names its datasets)")
+    cfg = override(base, parse_overrides(args.set), fixed=("name",))
+    cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        pretrain([Path(d) for d in data], cfg, out, args.resume, command=cmd)
+    except CheckpointError as e:
+        raise ValueError(str(e)) from None
+    return 0
+
+
 def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="behaviour-cloned run folder to start from (`ultrahit train --out`)")
     p.add_argument("--out", default=None, help="DAgger folder (default: RUN-dagger); continued when it exists")
@@ -138,6 +194,7 @@ def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help=f"{_SET_HELP}; a field of the DAgger configuration (DaggerConfig): epochs=2, "
                         "history_dropout=0.1, force_band_n=[2.5,6.0]; the flags above are names for some of them")
+    add_cluster(p)
 
 
 def run_dagger_cli(args: argparse.Namespace) -> int:
@@ -167,7 +224,8 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
     run = Path(args.run)
     out = Path(args.out) if args.out else run.with_name(run.name + "-dagger")
     cmd = "ultrahit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    state = run_dagger(run, out, cfg, args.data, command=cmd)
+    with cluster_executor(args, cfg.workers) as ex:
+        state = run_dagger(run, out, cfg, args.data, command=cmd, executor=ex)
     from ..closed_loop.dagger.report import round_table
     print(round_table(state))
     print(f"\nlearning curve: {out / 'learning_curve.png'}")
@@ -197,6 +255,7 @@ def build_stop_refit(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help=f"{_SET_HELP}; a field of the refit's configuration (StopRefitConfig): weight_decay=1e-2, "
                         "epochs=200, seed=1; the flags above are names for some of them")
+    add_cluster(p)
 
 
 def run_stop_refit_cli(args: argparse.Namespace) -> int:
@@ -215,7 +274,8 @@ def run_stop_refit_cli(args: argparse.Namespace) -> int:
         changes["closed_loop"] = False
     changes.update(parse_overrides(args.set))
     cfg = override(StopRefitConfig(), changes)
-    state = run_stop_refit(args.run, args.out, cfg)
+    with cluster_executor(args, cfg.workers) as ex:
+        state = run_stop_refit(args.run, args.out, cfg, executor=ex)
     rt = state["runtime"]
     print(f"\n{args.out}: runtime stop_threshold_s2 = {rt['stop_threshold_s2']}, "
           f"stop_consecutive_s2 = {rt['stop_consecutive_s2']}")

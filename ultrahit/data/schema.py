@@ -61,6 +61,16 @@ EXPERT_STATE_NAMES = (
     "s2_score_up", "s2_score_down",
 )
 EXPERT_STATE_KEY = "label.expert_state"
+#: The features a model fed the expert's state sees (``ultrahit.policies.expert_rule.state_features``):
+#: each error scaled by the rule's tolerance, the stop tests, the focus gains. The privileged
+#: decision-ceiling runs (``--preset state``) train on them in place of image features.
+EXPERT_STATE_FEATURES = (
+    "force", "stage_steps",
+    "s1_reached", "s1_lateral", "s1_yaw", "s1_roll", "s1_pitch", "s1_past_bif",
+    "s2_reached", "s2_score", "s2_stop_margin", "s2_stop_ready",
+    "s2_dx", "s2_dy", "s2_dz", "s2_roll", "s2_pitch", "s2_yaw", "s2_yaw_rotate",
+    "s2_focus_up", "s2_focus_down", "s2_focus_known",
+)
 
 
 class SchemaError(ValueError):

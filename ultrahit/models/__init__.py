@@ -4,6 +4,8 @@
   Corrector, one code path; ``seq_len = 1`` is the single-frame variant.
 * :class:`StopModel` (+ :class:`StopConfig`): ResNet + linear, stage-conditioned.
 * :class:`E2EModel` (+ :class:`E2EConfig`): the UltraBot-style single-frame baseline.
+* :class:`MultiTaskEncoder` (+ :class:`MultiTaskConfig`): an encoder pre-trained on privileged
+  targets (``ultrahit pretrain``), which a Stop Model can start from.
 * :func:`save_pretrained` / :func:`load_pretrained`: LeRobot-style ``pretrained_model`` folders.
 * :mod:`.families`: the table of model families (names, run folders, train functions, runtime
   kinds) and of the learned policies built on them.
@@ -21,6 +23,7 @@ from ..core.lazy import lazy_names
 _HOME = {"E2E_STOP_CLASS": "e2e", "E2EConfig": "e2e", "E2EModel": "e2e",
          "ENCODER_KINDS": "encoders", "EncoderConfig": "encoders", "ImageEncoder": "encoders",
          "CheckpointError": "io", "load_pretrained": "io", "read_config": "io", "save_pretrained": "io",
+         "MultiTaskConfig": "pretrain", "MultiTaskEncoder": "pretrain",
          "StopConfig": "stop", "StopModel": "stop",
          "NUM_ACTIONS": "transformer", "CausalTransformerPolicy": "transformer", "PolicyConfig": "transformer"}
 

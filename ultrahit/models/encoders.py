@@ -10,6 +10,16 @@ All encoders are built from scratch (``pretrained=False``): nothing is downloade
   (128-d, 0.32 M parameters): the ``cpu`` preset's choice. On the shared 2-core machine a
   ResNet-10-T trains at about 13 frames/s at 96 px, this one at about 100 frames/s at 64 px,
   and the ``cpu`` data (a few thousand frames) cannot feed a bigger net anyway.
+* ``resnet_cifar``: ``resnet_small``'s stages and widths (128-d) behind a CIFAR-style stem, one
+  3x3 stride-1 convolution to 16 channels and no max-pool, so the network downsamples 8x, not
+  32x: a 48 px frame ends in a 6x6 map (64 px: 8x8) where the ImageNet stem leaves 2x2, too
+  coarse to place a vessel a few millimetres off the centre line. It costs more per frame
+  (the first stage runs at full resolution); ``bench/bench_encoders.py`` measures by how much.
+* ``expert_state``: not an image encoder. Its input is the privileged expert's state features
+  (``EXPERT_STATE_FEATURES``, read off the simulator) and it passes them through unchanged. The
+  decision-ceiling runs (``--preset state``) train the hierarchy's heads on it to measure how
+  well they decide when perception is perfect; only the privileged ``ultrahit-state`` policy
+  runs them, never a policy that could scan a patient.
 """
 from __future__ import annotations
 
@@ -18,8 +28,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-ENCODER_KINDS = ("deit_tiny", "resnet18", "resnet10t", "resnet_small")
-FEATURE_DIMS = {"deit_tiny": 192, "resnet18": 512, "resnet10t": 512, "resnet_small": 128}
+from ..data.schema import EXPERT_STATE_FEATURES
+
+ENCODER_KINDS = ("deit_tiny", "resnet18", "resnet10t", "resnet_small", "resnet_cifar", "expert_state")
+FEATURE_DIMS = {"deit_tiny": 192, "resnet18": 512, "resnet10t": 512, "resnet_small": 128, "resnet_cifar": 128,
+                "expert_state": len(EXPERT_STATE_FEATURES)}
+STATE_KIND = "expert_state"  #: the privileged pass-through "encoder" of the decision-ceiling runs
 
 
 @dataclass(frozen=True)
@@ -55,7 +69,9 @@ class ImageEncoder(nn.Module):
         super().__init__()
         self.config = config
         self.out_dim = config.out_dim
-        if config.kind == "deit_tiny":
+        if config.kind == STATE_KIND:
+            self.net = nn.Identity()
+        elif config.kind == "deit_tiny":
             import timm
             self.net = timm.create_model("deit_tiny_patch16_224", pretrained=False, in_chans=1,
                                          img_size=config.img_size, num_classes=0)
@@ -63,6 +79,8 @@ class ImageEncoder(nn.Module):
             from timm.models.resnet import BasicBlock, ResNet
             self.net = ResNet(BasicBlock, [1, 1, 1, 1], channels=(16, 32, 64, 128), in_chans=1,
                               num_classes=0, stem_width=32)
+        elif config.kind == "resnet_cifar":
+            self.net = _cifar_resnet()
         elif config.kind == "resnet10t":
             import timm
             self.net = timm.create_model("resnet10t", pretrained=False, in_chans=1, num_classes=0)
@@ -73,9 +91,32 @@ class ImageEncoder(nn.Module):
             net.fc = nn.Identity()
             self.net = net
 
+    @property
+    def privileged(self) -> bool:
+        """True for the ``expert_state`` pass-through, whose input is the simulator's state."""
+        return self.config.kind == STATE_KIND
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        if self.privileged:
+            if frames.dim() != 2 or frames.shape[1] != self.out_dim:
+                raise ValueError(f"the expert_state encoder takes state features [N, {self.out_dim}], "
+                                 f"got {list(frames.shape)}")
+            return frames
         s = self.config.img_size
         if frames.dim() != 4 or frames.shape[1] != 1 or frames.shape[-2:] != (s, s):
             raise ValueError(f"encoder expects frames [N, 1, {s}, {s}], got {list(frames.shape)}")
         # Centre the [0, 1] intensities: from-scratch nets train faster on zero-mean inputs.
         return self.net((frames - 0.5) / 0.25)
+
+
+def _cifar_resnet() -> nn.Module:
+    """``resnet_small`` with a CIFAR stem: 3x3 stride-1 convolution to 16 channels, no max-pool."""
+    from timm.models.resnet import BasicBlock, ResNet
+    net = ResNet(BasicBlock, [1, 1, 1, 1], channels=(16, 32, 64, 128), in_chans=1, num_classes=0)
+    net.conv1 = nn.Conv2d(1, 16, kernel_size=3, stride=1, padding=1, bias=False)
+    net.bn1 = nn.BatchNorm2d(16)
+    net.maxpool = nn.Identity()
+    # timm sizes the first block for its 64-channel stem; with 16 stem channels it needs no projection.
+    net.layer1[0] = BasicBlock(16, 16)
+    net.init_weights(zero_init_last=True)  # timm's init for the replaced modules too
+    return net

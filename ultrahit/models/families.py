@@ -112,6 +112,10 @@ LEARNED_POLICIES: dict[str, LearnedPolicySpec] = {p.name: p for p in (
                       "T from the run"),
     LearnedPolicySpec("ultrahit-single", "hierarchy", f"{_POLICY}:UltraHiTSinglePolicy",
                       "Hier, single-frame (learned): the UltraHiT hierarchy with T = 1"),
+    LearnedPolicySpec("ultrahit-state", "hierarchy", "ultrahit.policies.learned.state:UltraHiTStatePolicy",
+                      "UltraHiT on the expert's state (privileged diagnostic): the hierarchy fed the simulator's "
+                      "decision variables instead of the image, the learned decision ceiling; needs a run of "
+                      "--preset state"),
     LearnedPolicySpec("e2e-single", "e2e", f"{_POLICY}:E2ESinglePolicy",
                       "E2E single-frame (learned, UltraBot-style): one frame -> 12 motions + stop"),
 )}

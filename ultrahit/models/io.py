@@ -23,6 +23,7 @@ from torch import nn
 
 from ..core.atomic import atomic_write_bytes, atomic_write_json
 from .e2e import E2EConfig, E2EModel
+from .pretrain import MultiTaskConfig, MultiTaskEncoder
 from .stop import StopConfig, StopModel
 from .transformer import CausalTransformerPolicy, PolicyConfig
 
@@ -30,6 +31,7 @@ MODEL_TYPES: dict[str, tuple[type, type]] = {
     CausalTransformerPolicy.model_type: (PolicyConfig, CausalTransformerPolicy),
     StopModel.model_type: (StopConfig, StopModel),
     E2EModel.model_type: (E2EConfig, E2EModel),
+    MultiTaskEncoder.model_type: (MultiTaskConfig, MultiTaskEncoder),
 }
 CONFIG_NAME, WEIGHTS_NAME, TRAIN_CONFIG_NAME = "config.json", "model.safetensors", "train_config.json"
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..anatomy import Anatomy, transverse_view
 from ..core.actions import STOP
-from ..data.schema import EXPERT_STATE_NAMES
+from ..data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_NAMES
 from ..env.scan_env import pose_error
 from ..env.scoring import ViewScoring, score_view, stage_reached
 
@@ -206,3 +206,52 @@ def state_from_vector(vec: np.ndarray) -> dict[str, float]:
         raise ValueError(f"an expert state has {len(EXPERT_STATE_NAMES)} values ({', '.join(EXPERT_STATE_NAMES)}), "
                          f"got {vec.shape[0]}")
     return dict(zip(EXPERT_STATE_NAMES, map(float, vec)))
+
+
+def state_features(vectors: np.ndarray, cfg: RuleConfig = RuleConfig()) -> np.ndarray:
+    """``label.expert_state`` rows ``[N, 19]`` -> the features of ``EXPERT_STATE_FEATURES``
+    ``[N, 22]`` (float32) that the privileged decision-ceiling models see.
+
+    Each error is divided by the rule's tolerance for it and passed through ``asinh``: monotone,
+    so the rule's "which error is largest" survives, about linear around the tolerance (where
+    the rule's thresholds lie) and compressed far from it (a probe 40 mm off the ICA must not
+    saturate a small network). The stop tests are given as the rule reads them (reached, the
+    score's margin over the stop score, both at once), and the focus gains as the rise of the
+    score after easing / pressing over the rule's ``focus_gain``; NaN there (stage 1) becomes 0
+    with a flag saying so.
+    """
+    v = np.asarray(vectors, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != len(EXPERT_STATE_NAMES):
+        raise ValueError(f"expert states must be [N, {len(EXPERT_STATE_NAMES)}] ({', '.join(EXPERT_STATE_NAMES)}), "
+                         f"got shape {list(v.shape)}")
+    s = {n: v[:, i] for i, n in enumerate(EXPERT_STATE_NAMES)}
+    lo, hi = cfg.force_band_n
+    margin = s["s2_score"] - s["s2_stop_score"]
+    up, down = s["s2_score_up"] - s["s2_score"], s["s2_score_down"] - s["s2_score"]
+    known = np.isfinite(up) & np.isfinite(down)
+    f = {
+        "force": (s["force_n"] - (lo + hi) / 2) / ((hi - lo) / 2),
+        "stage_steps": s["stage_steps"] / cfg.max_stage2_steps,
+        "s1_reached": s["s1_reached"],
+        "s1_lateral": np.arcsinh(s["s1_lateral_mm"] / cfg.s1_lateral_tol_mm),
+        "s1_yaw": np.arcsinh(s["s1_yaw_deg"] / cfg.s1_yaw_tol_deg),
+        "s1_roll": np.arcsinh(s["s1_roll_deg"] / cfg.s1_tilt_tol_deg),
+        "s1_pitch": np.arcsinh(s["s1_pitch_deg"] / cfg.s1_tilt_tol_deg),
+        "s1_past_bif": np.arcsinh(s["s1_past_bif_mm"] / cfg.s1_overshoot_mm),
+        "s2_reached": s["s2_reached"],
+        "s2_score": s["s2_score"],
+        "s2_stop_margin": np.arcsinh(margin / cfg.focus_gain),
+        "s2_stop_ready": ((s["s2_reached"] >= 0.5) & (margin >= 0)).astype(np.float64),
+        "s2_dx": np.arcsinh(s["s2_dx_mm"] / cfg.s2_offplane_tol_mm),
+        "s2_dy": np.arcsinh(s["s2_dy_mm"] / cfg.s2_inplane_tol_mm),
+        "s2_dz": np.arcsinh(s["s2_dz_mm"] / cfg.s2_inplane_tol_mm),
+        "s2_roll": np.arcsinh(s["s2_roll_deg"] / cfg.s2_tilt_tol_deg),
+        "s2_pitch": np.arcsinh(s["s2_pitch_deg"] / cfg.s2_tilt_tol_deg),
+        "s2_yaw": np.arcsinh(s["s2_yaw_deg"] / cfg.s2_yaw_tol_deg),
+        "s2_yaw_rotate": np.arcsinh((s["s2_yaw_deg"] - cfg.s2_rotate_first_deg) / cfg.s2_yaw_tol_deg),
+        "s2_focus_up": np.where(known, np.arcsinh(np.nan_to_num(up) / cfg.focus_gain), 0.0),
+        "s2_focus_down": np.where(known, np.arcsinh(np.nan_to_num(down) / cfg.focus_gain), 0.0),
+        "s2_focus_known": known.astype(np.float64),
+    }
+    out = np.stack([f[n] for n in EXPERT_STATE_FEATURES], axis=1)
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)

@@ -5,6 +5,10 @@ global dataset index) and the per-frame labels; :func:`windows` builds the seque
 one split and stage with the project's :class:`~ultrahit.data.SequenceSampler` (windows never
 cross an episode or the stage change). Training then encodes each distinct frame of a batch
 once (:func:`unique_frames`) or uses features cached for every frame.
+
+A table loaded with ``inputs="expert_state"`` holds, in place of the frames, the privileged
+expert's state features of every frame (``float32 [N, F]``, from ``label.expert_state``): what
+the decision-ceiling runs train the same heads on. Its images are never decoded.
 """
 from __future__ import annotations
 
@@ -18,8 +22,10 @@ import torch
 
 from ..data import DatasetReader, SequenceConfig, SequenceSampler
 from ..data.frame_cache import iter_decoded
-from ..data.schema import ACTION_KEY, LABEL_ACTION_KEY, ULTRASOUND_IMAGE_KEY
+from ..data.schema import ACTION_KEY, EXPERT_STATE_KEY, LABEL_ACTION_KEY, ULTRASOUND_IMAGE_KEY
 from ..models.frames import resize_levels
+
+INPUTS = ("image", "expert_state")  #: what a FrameTable holds per frame
 
 REQUIRED_FEATURES = (ULTRASOUND_IMAGE_KEY, ACTION_KEY, "label.stage", "label.gate", "label.stop",
                      "label.distances", "label.view_scores")
@@ -44,7 +50,7 @@ class FrameTable:
     """All frames of a dataset at the model input size, with their labels (global index)."""
 
     root: Path
-    frames: np.ndarray  # uint8 [N, S, S]
+    frames: np.ndarray  # uint8 [N, S, S] (inputs "image") or float32 [N, F] (inputs "expert_state")
     source_size: tuple[int, int]
     split: np.ndarray  # str per frame
     subject: np.ndarray  # str per frame
@@ -59,6 +65,7 @@ class FrameTable:
     label_action: np.ndarray | None = None  # expert's action where it differs (policy rollouts)
     contact_force: np.ndarray | None = None  # axial F/T force (N) from observation.state
     state: np.ndarray | None = None  # observation.state [N, 13]
+    inputs: str = "image"
 
     def in_force_band(self, band: tuple[float, float]) -> np.ndarray:
         """Frames whose recorded contact force is inside ``band`` (all, if the state is absent):
@@ -84,8 +91,11 @@ class FrameTable:
 
     @classmethod
     def load(cls, root: str | Path, img_size: int, expected_source_size: tuple[int, int] | None = None,
-             decode_threads: int = 2) -> "FrameTable":
-        """Decode every frame once and resize it (area) to ``img_size``; check what is needed."""
+             decode_threads: int = 2, inputs: str = "image") -> "FrameTable":
+        """Decode every frame once and resize it (area) to ``img_size``; check what is needed.
+        ``inputs="expert_state"``: the expert's state features instead (no image decoded)."""
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {inputs!r}")
         root = Path(root)
         if not (root / "meta" / "info.json").is_file():
             raise TrainingDataError(f"{root} is not a dataset (meta/info.json is missing)")
@@ -103,13 +113,14 @@ class FrameTable:
             raise TrainingDataError(f"dataset {root} has {h}x{w}x{c} images; training needs square grayscale "
                                     f"images of at least the model input size {img_size}")
         n = reader.total_frames_all
-        # Resized group by group as they are decoded: the full-size frames of a large aggregate
-        # (DAgger: 62k frames of 256^2 = 4 GB) are never all in memory at once.
-        frames = np.empty((n, img_size, img_size), dtype=np.uint8)
-        for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, decode_threads):
-            for a in range(0, len(raw), 512):
-                chunk = raw[a:a + 512, :, :, 0]
-                frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].to(torch.uint8).numpy()
+        if inputs == "expert_state":
+            if EXPERT_STATE_KEY not in feats:
+                raise TrainingDataError(f"dataset {root} has no {EXPERT_STATE_KEY}, which a model on the expert's "
+                                        f"state trains on; record one with `ultrahit generate` (it stores it)")
+            from ..policies.expert_rule import state_features
+            frames = state_features(reader.column(EXPERT_STATE_KEY))
+        else:
+            frames = cls._decode(reader, n, img_size, decode_threads)
         split = np.empty(n, dtype=object)
         subject = np.empty(n, dtype=object)
         for r in reader.all_episode_rows:
@@ -124,7 +135,19 @@ class FrameTable:
                    col("label.gate").astype(np.int64), col("label.stop").astype(np.int64),
                    col(ACTION_KEY).astype(np.int64), col("label.distances").astype(np.float32),
                    col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root), label_action,
-                   force, state)
+                   force, state, inputs)
+
+    @staticmethod
+    def _decode(reader: DatasetReader, n: int, img_size: int, threads: int) -> np.ndarray:
+        """Every frame, decoded and area-resized to ``img_size`` (``uint8 [n, S, S]``)."""
+        # Resized group by group as they are decoded: the full-size frames of a large aggregate
+        # (DAgger: 62k frames of 256^2 = 4 GB) are never all in memory at once.
+        frames = np.empty((n, img_size, img_size), dtype=np.uint8)
+        for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, threads):
+            for a in range(0, len(raw), 512):
+                chunk = raw[a:a + 512, :, :, 0]
+                frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].to(torch.uint8).numpy()
+        return frames
 
     def indices(self, split: str | tuple[str, ...], stage: int | None = None) -> np.ndarray:
         """Global indices of the frames of a split or splits (and stage); an empty one is an error."""
@@ -143,7 +166,10 @@ class FrameTable:
         return {s: set(self.subject[self.split == s].tolist()) for s in sorted(set(self.split.tolist()))}
 
     def tensor(self, idx: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
-        """Frames ``idx`` as float ``[n, 1, S, S]`` in [0, 1]."""
+        """Frames ``idx`` as float ``[n, 1, S, S]`` in [0, 1] (state features ``[n, F]`` for a
+        table of ``inputs="expert_state"``)."""
+        if self.inputs == "expert_state":
+            return torch.from_numpy(self.frames[np.asarray(idx)]).to(device)
         return torch.from_numpy(self.frames[np.asarray(idx)]).to(device).float().div_(255.0)[:, None]
 
 

@@ -77,15 +77,27 @@ class StopRecipe:
         imbalance: how the final layer handles the scarce positives, one of
             :data:`STOP_IMBALANCE`; ``auto`` measures every one on the frozen features and keeps
             the best on val.
+        init_encoder: a folder whose encoder the Stop Model starts from (``ultrahit pretrain
+            --out``, a run folder for its Stop Model's, or a ``pretrained_model/``); it must be of
+            this recipe's kind and the preset's ``img_size``. ``None``: a fresh, seeded encoder.
+        freeze_encoder: keep that encoder's weights (batch-norm statistics included) as they
+            are; then only the Stop Model's linear layers train.
     """
 
     encoder: str = "resnet18"
     epochs: int = 10
     aux_weight: float = 0.0
     imbalance: str = "smoothing"
+    init_encoder: str | None = added_later(None, before=None)
+    freeze_encoder: bool = added_later(False, before=False)
 
     def __post_init__(self) -> None:
         _positive_int("stop.epochs", self.epochs)
+        if self.init_encoder is not None and not str(self.init_encoder).strip():
+            raise ValueError("stop.init_encoder is empty: give a model folder from `ultrahit pretrain`, or null")
+        if self.freeze_encoder and self.init_encoder is None:
+            raise ValueError("stop.freeze_encoder needs stop.init_encoder: freezing a fresh encoder would keep its "
+                             "random weights")
         if self.imbalance not in STOP_IMBALANCE + ("auto",):
             raise ValueError(f"stop.imbalance must be one of {', '.join(STOP_IMBALANCE + ('auto',))}, "
                              f"got {self.imbalance!r}")
@@ -174,6 +186,12 @@ class TrainPreset:
         lengths = tuple(sorted(set(self.lengths) | {1, self.seq_len}))
         object.__setattr__(self, "lengths", lengths)
 
+    @property
+    def inputs(self) -> str:
+        """What its models see per frame: ``"image"``, or ``"expert_state"`` for the privileged
+        decision-ceiling preset (``state``), whose encoder kind is the expert's state."""
+        return "expert_state" if self.stop.encoder == "expert_state" else "image"
+
     def to_dict(self) -> dict[str, Any]:
         """The nested layout ``run.json`` records."""
         return asdict(self)
@@ -238,6 +256,15 @@ PRESETS: dict[str, TrainPreset] = {
         stop=StopRecipe("resnet_small", epochs=8, aux_weight=1.0, imbalance="auto"),
         heads=HeadsRecipe("resnet_small", epochs=15, shared_encoder=True),
         e2e=E2ERecipe("resnet_small", epochs=30, stop_weight=4.0, shared_encoder=True), augment=True, threads=1),
+    # The decision ceiling: the cpu preset's heads and recipe, fed the privileged expert's
+    # state features (exact, from the simulator) in place of an image encoder's. What it reaches
+    # closed loop (``ultrahit-state``) bounds what any image encoder could give these heads.
+    "state": TrainPreset(
+        "state", img_size=48, lengths=(1, 5), architecture=Architecture(d_image=128, d_action_embed=64, d_action=128),
+        optimiser=Optimiser(batch_size=64, lr=3e-4, cnn_lr=1e-3),
+        stop=StopRecipe("expert_state", epochs=8, aux_weight=0.0, imbalance="auto"),
+        heads=HeadsRecipe("expert_state", epochs=15, shared_encoder=True),
+        e2e=E2ERecipe("expert_state", epochs=30, stop_weight=4.0, shared_encoder=True), augment=False, threads=1),
     "tiny": TrainPreset(
         "tiny", img_size=32, lengths=(1, 5),
         architecture=Architecture(d_image=32, d_action_embed=16, d_action=32, n_layers=2, n_heads=4, mlp_ratio=2),

@@ -32,6 +32,7 @@ from ..models import (
     save_pretrained,
 )
 from ..models.families import STAGES, families
+from ..models.io import CONFIG_NAME, CheckpointError, read_config
 from .data import FrameTable, WindowSet, unique_frames, windows
 from .loop import FitSpec, fit
 from .metrics import binary_metrics, macro_metrics
@@ -103,6 +104,36 @@ def _logits_in_batches(fn: Callable[[np.ndarray], torch.Tensor], n: int, batch: 
 
 # ----------------------------------------------------------------------------- stop model
 
+def encoder_source(folder: Path, want: EncoderConfig) -> Path:
+    """The ``pretrained_model`` folder ``folder`` names (an ``ultrahit pretrain`` folder, a run
+    folder, whose Stop Model it takes, or a model folder itself), checked to hold an encoder of
+    configuration ``want``; reads only its config."""
+    folder = Path(folder)
+    for sub in ("pretrained_model", "stop/pretrained_model"):
+        if (folder / sub / CONFIG_NAME).is_file():
+            folder = folder / sub
+            break
+    try:
+        kind, cfg = read_config(folder)
+    except CheckpointError as e:
+        raise ValueError(f"stop.init_encoder: {e}") from None
+    have = getattr(cfg, "encoder", None)
+    if not isinstance(have, EncoderConfig):
+        raise ValueError(f"stop.init_encoder: {folder} holds a {kind}, which has no image encoder")
+    if have != want:
+        raise ValueError(f"stop.init_encoder: {folder} holds a {have.kind} encoder at {have.img_size} px; this Stop "
+                         f"Model needs {want.kind} at {want.img_size} px (stop.encoder, img_size)")
+    return folder
+
+
+def load_encoder_weights(encoder: nn.Module, folder: Path) -> Path:
+    """Copy the encoder of the model in ``folder`` (see :func:`encoder_source`) into ``encoder``;
+    returns the folder read."""
+    src = encoder_source(folder, encoder.config)
+    encoder.load_state_dict(load_pretrained(src).encoder.state_dict())
+    return src
+
+
 def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.device, resume: bool,
                train_config: dict[str, Any], log: Callable[[str], None] = print,
                on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -116,6 +147,11 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
                      dropout=preset.architecture.dropout)
     torch.manual_seed(0)  # same initial weights on every run of the preset
     model = StopModel(cfg)
+    if rec.init_encoder:
+        src = load_encoder_weights(model.encoder, Path(rec.init_encoder))
+        log(f"[stop] encoder initialised from {src}{' (frozen)' if rec.freeze_encoder else ''}")
+    if rec.freeze_encoder:
+        model.encoder.requires_grad_(False)
     dist_std = np.nanstd(table.distances[tr], axis=0) + 1e-6
     dist_mean = np.nanmean(table.distances[tr], axis=0)
     y_dense = dense_stop_target(table, np.arange(len(table.frames)), thr)
@@ -127,6 +163,8 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
         if preset.augment:
             x = augment(x)
         x, stage = x.to(device), _t(table.stage[idx], device)
+        if rec.freeze_encoder:
+            model.encoder.eval()  # fit sets train mode each epoch; frozen batch-norm statistics must not move
         if cfg.aux_dims:
             logits, aux = net(x, stage, with_aux=True)
         else:
@@ -158,7 +196,9 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
     opt = preset.optimiser
     spec = FitSpec("stop", out, len(tr), rec.epochs, opt.batch_size, opt.cnn_lr, opt.weight_decay,
                    opt.min_lr, select="f1", train_config={**train_config, "model": "stop",
-                                                             "stop_thresholds": thr, "dense_ramp": DENSE_RAMP})
+                                                             "stop_thresholds": thr, "dense_ramp": DENSE_RAMP,
+                                                             "init_encoder": rec.init_encoder,
+                                                             "encoder_frozen": rec.freeze_encoder})
     res = fit(model, spec, step, validate, device, resume, on_step, log)
     res["imbalance"] = stop_imbalance_study(table, out, preset, device, thr, log)
     return res

@@ -25,12 +25,13 @@ import torch
 from ..core.atomic import atomic_write_json
 from ..core.paths import recorded_path
 from ..core.settings import setting_changes
+from ..models.encoders import EncoderConfig
 from ..models.families import ALL, families, get_family
 from .data import FrameTable
 from .families import RunContext
 from .loop import dist_info, peak_rss_mb, pick_device
 from .presets import TrainPreset, read_preset
-from .recipes import model_dirs
+from .recipes import encoder_source, model_dirs
 from .report import write_card, write_curves
 
 
@@ -87,9 +88,12 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
             raise ValueError(f"{out} was trained with another preset ({prev['preset']['name']}): {', '.join(diff)}; "
                              f"leave the preset options out (the run continues with the preset its run.json records), "
                              f"give the same ones, or use another --out")
+    if preset.stop.init_encoder and "stop" in todo:  # a wrong folder is refused before the data loads
+        encoder_source(Path(preset.stop.init_encoder), EncoderConfig(preset.stop.encoder, preset.img_size))
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
-                            expected_source_size=tuple(prev["source_size"]) if prev else None)
+                            expected_source_size=tuple(prev["source_size"]) if prev else None,
+                            inputs=preset.inputs)
     if prev and prev.get("dataset_fingerprint") not in (None, table.fingerprint):
         # One run's card names one dataset: a model trained on other data beside the others
         # would be described as trained on this one.

@@ -28,7 +28,6 @@ Output folder::
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import shutil
 import sys
 import time
@@ -45,9 +44,11 @@ from ...core.atomic import atomic_write_json
 from ...core.paths import recorded_path, resolve_recorded
 from ...core.settings import added_later, override, setting_changes, values_before
 from ...data import DatasetReader, DatasetWriter, EpisodeMeta, rollout_schema
+from ...data.schema import EXPERT_STATE_KEY, with_expert_state
 from ...models import StopModel, load_pretrained, save_pretrained
 from ...models.stop import select_stage
 from ...policies.learned.config import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
+from ...rollout.executors import Executor, LocalPool
 from ...rollout.jobs import JOB_TAG, jobs_in
 from ...rollout.scan import check_counts
 from ...training.data import FrameTable
@@ -188,6 +189,8 @@ def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> Datase
     episode once, resumable: episodes copied before a kill are kept) in the rollout schema."""
     base = DatasetReader(base_data)
     schema = rollout_schema(*base.schema.features["observation.images.ultrasound"].shape[:2])
+    if EXPERT_STATE_KEY in base.schema.features:  # kept, so that state runs and privileged losses can use it
+        schema = with_expert_state(schema)
     if (root / "meta" / "info.json").exists():
         writer = DatasetWriter.open(root, schema, base.fps, on_incomplete="discard")
     else:
@@ -220,23 +223,20 @@ def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> Datase
 
 
 def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, policy_run: Path,
-                     pop: Population, progress: bool = True) -> dict[str, Any]:
-    """Roll the round's jobs out (skipping those already saved) and save them as episodes."""
+                     pop: Population, progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
+    """Roll the round's jobs out (skipping those already saved) and save them as episodes; the
+    rollouts run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes."""
     ids = pop.split("train")[: cfg.train_subjects]
     jobs = rollout_jobs(round_, ids, cfg.rollouts_per_subject, cfg.beta(round_), cfg.seed)
     finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
     stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": []}
-    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs())
+    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs(),
+                        expert_state=EXPERT_STATE_KEY in writer.schema.features)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo),
                desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})", unit="scan", disable=not progress)
-    pool = None
+    results = (executor or LocalPool(cfg.workers, "fork", maxtasksperchild=40)).map_unordered(_worker_rollout, args)
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
-            results = map(_worker_rollout, args)
-        else:
-            pool = mp.get_context("fork").Pool(cfg.workers, maxtasksperchild=40)
-            results = pool.imap_unordered(_worker_rollout, args)
         for out in results:
             job = out["job"]
             bar.update(1)
@@ -261,8 +261,7 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
             bar.set_postfix(frames=stats["frames"])
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
+        results.close()
     stats["agreement"] = float(np.mean(stats["agreement"])) if stats["agreement"] else None
     return stats
 
@@ -355,31 +354,36 @@ def _round_run_json(base_run: Path, round_dir: Path, table: FrameTable, models: 
 # ----------------------------------------------------------------------------- evaluation
 
 def val_scans(run_dir: str | Path, subjects: list, policy_options: dict[str, Any], seed: int = 0,
-              workers: int = 1, progress: bool = True, env: Any = None) -> list:
-    """The round check's scans: the ``ultrahit`` policy of ``run_dir`` with ``policy_options``
+              workers: int = 1, progress: bool = True, env: Any = None, policy: str = "ultrahit",
+              executor: Executor | None = None) -> list:
+    """The round check's scans: the ``policy`` (``ultrahit``) of ``run_dir`` with ``policy_options``
     on each subject under every start x motion condition, one scan each (seed ``seed + 7919``),
-    in condition order. ``scripts/val_closed_loop.py`` runs the same scans under other options."""
+    in condition order. ``scripts/val_closed_loop.py`` runs the same scans under other options
+    (and the privileged ``ultrahit-state`` ceiling)."""
     from ...evaluation.trials import run_trials
     results = []
     for start, motion in CONDITIONS:
-        results += run_trials("ultrahit", subjects, starts=(start,), motions=(None if motion == "still" else motion,),
+        results += run_trials(policy, subjects, starts=(start,), motions=(None if motion == "still" else motion,),
                               seed=seed + 7919, progress=progress,
                               policy_kwargs={"run": str(run_dir), "device": "cpu", **policy_options},
-                              workers=workers, env=env)
+                              workers=workers, env=env, executor=executor)
     return results
 
 
 def evaluate_round(run_dir: Path, cfg: DaggerConfig, pop: Population, report: Path,
-                   progress: bool = True) -> dict[str, Any]:
+                   progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     """Closed loop on the first ``val_subjects`` val subjects, every condition, one scan each;
     the per-scan records go to ``report`` (JSON)."""
     from ...evaluation.stats import wilson_interval
     subjects = [pop.subject(s) for s in pop.split("val")[: cfg.val_subjects]]
     from ...env import EnvConfig, ScanEnv
-    if cfg.max_scan_time_s is not None and cfg.workers > 1:
-        raise ValueError("max_scan_time_s needs workers = 1 (the trial workers build the default environment)")
+    if cfg.max_scan_time_s is not None and (cfg.workers > 1 or executor is not None):
+        raise ValueError("max_scan_time_s needs workers = 1 and no --cluster (the trial workers build the default "
+                         "environment)")
     env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
-    results = val_scans(run_dir, subjects, cfg.policy_kwargs(), cfg.seed, cfg.workers, progress, env)
+    from ...policies.learned.run import hierarchy_policy_for
+    results = val_scans(run_dir, subjects, cfg.policy_kwargs(), cfg.seed, cfg.workers, progress, env,
+                        policy=hierarchy_policy_for(run_dir), executor=executor)
     by: dict[str, Any] = {}
     for start, motion in CONDITIONS + (("all", "all"),):
         rs = [r for r in results if (start == "all" or (r.start == start and r.motion == motion))]
@@ -421,8 +425,11 @@ def _load_state(out: Path, cfg: DaggerConfig, base_run: Path, data: Path) -> dic
 
 
 def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | Path | None = None,
-               command: str | None = None, progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) DAgger from the run folder ``run``; returns the state with every round."""
+               command: str | None = None, progress: bool = True, log: Callable[[str], None] = print,
+               executor: Executor | None = None) -> dict[str, Any]:
+    """Run (or resume) DAgger from the run folder ``run``; returns the state with every round. The
+    rollouts and val scans run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local
+    processes (the run folders they load must be at the same paths on its workers)."""
     base_run, out = Path(run).resolve(), Path(out)
     rj = base_run / "run.json"
     if not rj.is_file():
@@ -447,7 +454,7 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
     if "0" not in state["rounds"]:
         r0.mkdir(exist_ok=True)
         log(f"round 0: closed loop of the base run {base_run} on {cfg.val_subjects} val subjects x 4 conditions")
-        ev = evaluate_round(base_run, cfg, pop, r0 / "closed_loop_val.json", progress)
+        ev = evaluate_round(base_run, cfg, pop, r0 / "closed_loop_val.json", progress, executor)
         state["rounds"]["0"] = {"run": str(base_run), "closed_loop": ev, "phase": "evaluated"}
         save()
         write_learning_curve(out, state)
@@ -462,17 +469,18 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
             prev = base_run if k == 1 else out / f"round-{k - 1:02d}"
             rd = out / f"round-{k:02d}"
             rd.mkdir(exist_ok=True)
-            stats = collect_rollouts(writer, k, cfg, prev, pop, progress)
+            stats = collect_rollouts(writer, k, cfg, prev, pop, progress, executor)
             t_roll = time.time() - t0
             log(f"round {k}: {stats['new']} new rollouts, {stats['frames']} frames, expert executed "
                 f"{stats['expert_executed']}, policy-expert agreement {stats['agreement']}")
-            table = FrameTable.load(out / "data", preset.img_size, expected_source_size=tuple(base_json["source_size"]))
+            table = FrameTable.load(out / "data", preset.img_size, expected_source_size=tuple(base_json["source_size"]),
+                                    inputs=preset.inputs)
             t1 = time.time()
             models = train_round(table, base_run, prev, rd, preset, seq_len, cfg, device, log)
             t_train = time.time() - t1
             _round_run_json(base_run, rd, table, models, {"dagger_round": k, "beta": cfg.beta(k)})
             t2 = time.time()
-            ev = evaluate_round(rd, cfg, pop, rd / "closed_loop_val.json", progress)
+            ev = evaluate_round(rd, cfg, pop, rd / "closed_loop_val.json", progress, executor)
             n_roll = sum(1 for r in table.reader.all_episode_rows if r.get("operator") == ROLLOUT_OPERATOR)
             rec = {"run": str(rd), "beta": cfg.beta(k), "rollouts": {k2: v for k2, v in stats.items()},
                    "aggregate": {"frames": int(len(table.frames)), "rollout_episodes": n_roll},

@@ -11,7 +11,12 @@ so its action history and stage are always the executed ones, as they will be in
 
 A recorded frame pairs the observation with the executed ``action`` (the history the sequence
 models read) and the expert's labels (``label.gate``, ``label.stop``, ``label.action``), in the
-rollout schema (:func:`~ultrahit.data.rollout_schema`).
+rollout schema (:func:`~ultrahit.data.rollout_schema`), and the expert's state variables
+(``label.expert_state``) when the aggregate records them.
+
+A run trained on the expert's state (the privileged decision ceiling) rolls out through
+``ultrahit-state``, which is handed the simulator's state as it needs; every other run through
+the image policy ``ultrahit``, which never is.
 """
 from __future__ import annotations
 
@@ -24,9 +29,11 @@ import numpy as np
 from ...anatomy import Population
 from ...core.actions import STOP, get_action
 from ...data import LABEL_ACTION_KEY, NO_ACTION
+from ...data.schema import EXPERT_STATE_KEY
 from ...env import ScanEnv
 from ...env.recording import scan_frame
 from ...policies.expert import Expert, ExpertConfig
+from ...rollout.executors import batch_cache
 from ...rollout.scan import ScanTally
 
 CONDITIONS = (("good", "still"), ("good", "moderate"), ("poor", "still"), ("poor", "moderate"))
@@ -61,23 +68,32 @@ def rollout_jobs(round_: int, subject_ids: list[str], per_subject: int, beta: fl
     return jobs
 
 
-def expert_label_frame(obs: dict[str, Any], info: dict[str, Any], label, executed: str) -> dict[str, Any]:
-    """A rollout frame: the expert's labels, the executed action."""
+def expert_label_frame(obs: dict[str, Any], info: dict[str, Any], label, executed: str,
+                       expert_state: bool = False) -> dict[str, Any]:
+    """A rollout frame: the expert's labels, the executed action (and, with ``expert_state``,
+    the expert's state variables at the decision)."""
     frame = scan_frame(obs, info, label)
     frame[LABEL_ACTION_KEY] = frame["action"].copy()
     frame["action"] = np.array([NO_ACTION if executed == STOP else get_action(executed).index], dtype=np.int64)
+    if expert_state:
+        frame[EXPERT_STATE_KEY] = label.extras["expert_state"]
     return frame
 
 
 def run_rollout(env: ScanEnv, policy: Any, job: RolloutJob, population: Population,
-                expert_config: ExpertConfig | None = None) -> dict[str, Any]:
-    """Roll one job out; returns its frames, the scan's outcome and labelling statistics."""
+                expert_config: ExpertConfig | None = None, expert_state: bool = False) -> dict[str, Any]:
+    """Roll one job out; returns its frames, the scan's outcome and labelling statistics
+    (``expert_state``: the frames carry ``label.expert_state``)."""
     subject = population.subject(job.subject_id)
     obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion,
                           seed=job.seed, render_seed=job.seed)  # (whichever worker runs the job)
     expert = Expert(expert_config or ExpertConfig.labelling())
     expert.reset({"anatomy": env.anatomy, "seed": job.seed, "scoring": env.config.scoring})
-    policy.reset({"subject_id": subject.subject_id, "start": job.start, "seed": job.seed})
+    privileged = bool(getattr(policy, "privileged", False))
+    context = {"subject_id": subject.subject_id, "start": job.start, "seed": job.seed}
+    if privileged:  # (the decision-ceiling policy; an image policy is never handed the anatomy)
+        context.update(anatomy=env.anatomy, scoring=env.config.scoring)
+    policy.reset(context)
     rng = np.random.default_rng([job.seed, job.round, 7])
     tally = ScanTally()
     frames: list[dict[str, Any]] = []
@@ -86,14 +102,14 @@ def run_rollout(env: ScanEnv, policy: Any, job: RolloutJob, population: Populati
         stage = int(obs["stage"])
         if getattr(policy, "stage", stage) != stage:
             raise RuntimeError(f"policy stage {policy.stage} out of step with the scan's stage {stage}")
-        mine = policy.act(obs, None)
+        mine = policy.act(obs, info if privileged else None)
         label = expert.act(obs, info)
         executed = label.action if rng.random() < job.beta else mine.action
         if executed != mine.action:
             policy.override_last(executed)
         by_expert += executed == label.action and executed != mine.action
         agree += mine.action == label.action
-        frames.append(expert_label_frame(obs, info, label, executed))
+        frames.append(expert_label_frame(obs, info, label, executed, expert_state))
         tally.note_action(executed, stage)
         obs, info = env.step(executed)
         if tally.note_outcome(info):
@@ -108,31 +124,35 @@ def run_rollout(env: ScanEnv, policy: Any, job: RolloutJob, population: Populati
 
 
 _ENV: ScanEnv | None = None
-_POLICIES: dict[str, Any] = {}
+_POLICIES: dict[str, Any] = batch_cache({})  # per worker process and batch (a cluster's workers outlive a run)
 
 
 def _worker_rollout(args: tuple) -> dict[str, Any]:
     """One rollout in a worker process (env and policy built once per worker and run folder)."""
     global _ENV
-    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs = args
+    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs, expert_state = args
     from ...env import EnvConfig
     from ...policies import make_policy
+    from ...policies.learned.run import hierarchy_policy_for
     try:
         if _ENV is None or _ENV.config.max_scan_time_s != (max_time or EnvConfig().max_scan_time_s):
             _ENV = ScanEnv(EnvConfig(max_scan_time_s=max_time) if max_time else None)
         key = repr((run_dir, sorted(policy_kwargs.items())))
         if key not in _POLICIES:
-            _POLICIES[key] = make_policy("ultrahit", run=run_dir, device="cpu", **policy_kwargs)
-        return run_rollout(_ENV, _POLICIES[key], job, Population(seed=pop_seed, size=pop_size))
+            _POLICIES[key] = make_policy(hierarchy_policy_for(run_dir), run=run_dir, device="cpu", **policy_kwargs)
+        return run_rollout(_ENV, _POLICIES[key], job, Population(seed=pop_seed, size=pop_size),
+                           expert_state=expert_state)
     except (ValueError, RuntimeError) as e:
         # One unreachable start pose must not end a round: report it and go on.
         return {"job": job, "error": f"{type(e).__name__}: {e}"}
 
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
-                 max_scan_time_s: float | None = None, policy_kwargs: dict[str, Any] | None = None) -> list[tuple]:
+                 max_scan_time_s: float | None = None, policy_kwargs: dict[str, Any] | None = None,
+                 expert_state: bool = False) -> list[tuple]:
     """Picklable worker arguments of :func:`_worker_rollout`; ``policy_kwargs`` are the learned
     policy's runtime options (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`: the
-    force guard band, the loop escape), the policy's defaults where absent."""
+    force guard band, the loop escape), the policy's defaults where absent; ``expert_state``:
+    record the expert's state variables with every frame."""
     kw = dict(policy_kwargs or {})
-    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw) for j in jobs]
+    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state) for j in jobs]

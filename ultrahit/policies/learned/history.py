@@ -93,6 +93,15 @@ class FeatureHistory:
         self._frames.append(_Frame(imgs))
         self._seen += 1
 
+    def push_features(self, features: dict[str, torch.Tensor]) -> None:
+        """Add the newest frame as features already computed for every encoder key (a policy
+        fed the simulator's state has no image to encode)."""
+        missing = sorted(set(self.encoders) - set(features))
+        if missing:
+            raise ValueError(f"push_features needs a feature for every encoder key; missing {', '.join(missing)}")
+        self._frames.append(_Frame({}, {k: v.to(self.device, self.dtype) for k, v in features.items()}))
+        self._seen += 1
+
     def set_action(self, action: int | None) -> None:
         """Record the action taken after the newest frame (``None`` or a stop: the pad token)."""
         if not self._frames:

@@ -62,6 +62,7 @@ class _LearnedBase:
             torch.set_num_threads(self.config.threads)
         self.models: LoadedRun = load_run(self.config.run, self._kind, self._seq_len(), self.config.device,
                                           self.config.precision)
+        self._check_inputs()
         self.history = FeatureHistory(self.models.seq_len, self.models.encoders, self.models.device,
                                       self.models.dtype)
         k = self.config.stop_consecutive_s2
@@ -70,6 +71,14 @@ class _LearnedBase:
 
     def _seq_len(self) -> int | None:
         return self.config.seq_len
+
+    def _check_inputs(self) -> None:
+        """Refuse a run whose models see the simulator's state (the ``state`` preset): only the
+        privileged ``ultrahit-state`` runs those."""
+        if any(getattr(m, "privileged", False) for m, _ in self.models.encoders.values()):
+            raise RunFolderError(f"run {self.models.root} was trained on the expert's privileged state (preset "
+                                 f"state): only the privileged ultrahit-state policy runs it, {self.name} needs a "
+                                 f"run trained on images")
 
     def reset(self, context: dict[str, Any] | None = None) -> None:
         """Start a scan: empty history, stage 1 (or ``context["stage"]`` when handed over mid-scan)."""

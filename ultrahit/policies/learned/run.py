@@ -33,8 +33,8 @@ from torch import nn
 from ...models import CausalTransformerPolicy, CheckpointError, E2EModel, StopModel, load_pretrained
 from ...models.families import family_of_folder, runtime_folders
 
-__all__ = ["DEFAULT_RUN_ENV", "PRECISIONS", "LoadedRun", "RunFolderError", "default_run_dir", "load_run",
-           "pick_device", "resolve_run"]
+__all__ = ["DEFAULT_RUN_ENV", "PRECISIONS", "LoadedRun", "RunFolderError", "default_run_dir", "hierarchy_policy_for",
+           "load_run", "pick_device", "resolve_run"]
 
 DEFAULT_RUN_ENV = "ULTRAHIT_MODEL"  #: environment variable naming the default run folder
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -155,6 +155,14 @@ def _runtime(root: Path, meta: dict[str, Any]) -> dict[str, Any]:
                 raise RunFolderError(f"{root / 'run.json'}: runtime {k} must be an integer in {lo}..{hi}, got {v!r}")
             out[k] = v
     return out
+
+
+def hierarchy_policy_for(run: str | os.PathLike[str] | None) -> str:
+    """The hierarchy policy that runs a run folder: ``ultrahit-state`` for a run trained on the
+    expert's state (``--preset state``, privileged), else ``ultrahit``."""
+    root = resolve_run(run)
+    stop = (_run_json(root).get("preset") or {}).get("stop") or {}
+    return "ultrahit-state" if isinstance(stop, dict) and stop.get("encoder") == "expert_state" else "ultrahit"
 
 
 def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:

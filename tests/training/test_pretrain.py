@@ -1,0 +1,170 @@
+"""``ultrahit pretrain``: the tiny preset end to end, resume after a kill, targets masked by stage,
+and a Stop Model started from (and frozen at) the pre-trained encoder."""
+import json
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ultrahit.cli.main import main
+from ultrahit.data.schema import EXPERT_STATE_NAMES
+from ultrahit.models import EncoderConfig, StopConfig, StopModel, load_pretrained
+from ultrahit.training import TrainingDataError, get_preset, train_run
+from ultrahit.training.presets import StopRecipe, read_preset
+from ultrahit.training.pretrain import (
+    STATE_TARGETS,
+    TARGET_NAMES,
+    augment,
+    get_pretrain_preset,
+    pretrain,
+    state_targets,
+)
+from ultrahit.training.recipes import encoder_source, load_encoder_weights
+
+torch.set_num_threads(1)  # 1 thread: far faster on the shared, oversubscribed cores
+QUIET = {"log": lambda s: None}
+# The tiny train preset on the pre-trained encoder's kind, one window length, one epoch per model.
+STOP = {"stop.encoder": "resnet_cifar", "stop.epochs": 1, "stop.imbalance": "none", "seq_len": 1, "lengths": [1],
+        "heads.epochs": 1}
+
+
+@pytest.fixture(scope="module")
+def pre(state_data, tmp_path_factory):
+    """One uninterrupted ``pretrain --preset tiny`` on the 256 px dataset with the expert's state."""
+    out = tmp_path_factory.mktemp("pretrain") / "enc"
+    pretrain([state_data], get_pretrain_preset("tiny"), out, **QUIET)
+    return out
+
+
+def _latest_weights(out):
+    ts = out / "training_state"
+    return load_file(str(ts / json.loads((ts / "latest.json").read_text())["epoch_dir"] / "model.safetensors"))
+
+
+def test_tiny_end_to_end_writes_model_metrics_card_and_curves(pre, state_data):
+    pm = pre / "pretrained_model"
+    assert {p.name for p in pm.iterdir()} == {"config.json", "model.safetensors", "train_config.json"}
+    cfg = json.loads((pm / "config.json").read_text())
+    assert cfg["type"] == "encoder_pretrain" and cfg["encoder"] == {"kind": "resnet_cifar", "img_size": 32}
+    assert tuple(cfg["target_names"]) == TARGET_NAMES
+    rows = [json.loads(x) for x in (pre / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+    assert all("val_state_r2" in r and "val_r2.s1_lateral" in r and "val_sign.s1_lateral" in r for r in rows)
+    rec = json.loads((pre / "pretrain.json").read_text())
+    from ultrahit.training import dataset_fingerprint
+    assert rec["datasets"][0]["fingerprint"] == dataset_fingerprint(state_data)
+    card = (pre / "README.md").read_text()
+    for must in ("command:", "commit:", dataset_fingerprint(state_data), "wall time", "| state `s1_lateral` |",
+                 "sign accuracy", "stop.init_encoder=", "curves.png"):
+        assert must in card, must
+    assert (pre / "curves.png").stat().st_size > 1000
+    model = load_pretrained(pm)
+    x = torch.rand(3, 1, 32, 32)
+    assert model(x).shape == (3, len(TARGET_NAMES))
+
+
+def test_state_targets_count_on_their_stage_only_and_never_where_the_state_is_nan():
+    col = {n: i for i, n in enumerate(EXPERT_STATE_NAMES)}
+    raw = np.ones((2, len(EXPERT_STATE_NAMES)), np.float32)
+    raw[0, col["s2_score_up"]] = raw[0, col["s2_score_down"]] = np.nan  # stage 1: no focus scores
+    raw[1, col["s2_dx_mm"]] = np.nan
+    vals, mask = state_targets(raw, np.array([1, 2]))
+    j = {n: i for i, n in enumerate(STATE_TARGETS)}
+    assert np.isfinite(vals).all()
+    assert mask[0, j["force"]] and mask[1, j["force"]] and mask[0, j["stage_steps"]]
+    assert mask[0, j["s1_lateral"]] and not mask[1, j["s1_lateral"]]
+    assert not mask[0, j["s2_dy"]] and mask[1, j["s2_dy"]] and mask[1, j["s2_focus_up"]]
+    assert not mask[1, j["s2_dx"]]  # NaN raw value: left out, though state_features stores it as 0
+    assert "s2_focus_known" not in STATE_TARGETS
+
+
+def test_augmentation_is_seeded_bounded_and_changes_the_frames():
+    cfg = get_pretrain_preset("tiny")
+    x = torch.rand(4, 1, 32, 32)
+    torch.manual_seed(3)
+    a = augment(x, cfg)
+    torch.manual_seed(3)
+    assert torch.equal(a, augment(x, cfg))
+    assert a.min() >= 0 and a.max() <= 1 and not torch.allclose(a, x)
+
+
+def test_a_killed_pretraining_resumes_to_the_uninterrupted_weights(pre, state_data, tmp_path):
+    class Kill(Exception):
+        pass
+
+    def kill(epoch, step):
+        if epoch == 1 and step == 0:
+            raise Kill
+
+    cfg = get_pretrain_preset("tiny")
+    with pytest.raises(Kill):
+        pretrain([state_data], cfg, tmp_path / "a", on_step=kill, **QUIET)
+    with pytest.raises(Exception, match="--resume"):
+        pretrain([state_data], cfg, tmp_path / "a", **QUIET)
+    with pytest.raises(ValueError, match=r"other settings: lr \(saved 0\.001, now 0\.01\)"):
+        pretrain([state_data], get_pretrain_preset("tiny", {"lr": 1e-2}), tmp_path / "a", resume=True, **QUIET)
+    pretrain([state_data], cfg, tmp_path / "a", resume=True, **QUIET)
+    wa, wb = _latest_weights(tmp_path / "a"), _latest_weights(pre)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wb)
+    rows = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2]
+
+
+def test_a_stop_model_starts_from_the_pretrained_encoder_and_a_frozen_one_stays_exact(pre, state_data, tmp_path):
+    enc = load_pretrained(pre / "pretrained_model").encoder.state_dict()
+    torch.manual_seed(0)
+    stop = StopModel(StopConfig(EncoderConfig("resnet_cifar", 32)))
+    load_encoder_weights(stop.encoder, pre)
+    assert all(torch.equal(stop.encoder.state_dict()[k], v) for k, v in enc.items())
+    preset = get_preset("tiny", {**STOP, "stop.init_encoder": str(pre), "stop.freeze_encoder": True})
+    run = tmp_path / "run"
+    train_run(state_data, preset, run, "stop", **QUIET)
+    trained = load_pretrained(run / "stop" / "pretrained_model").encoder.state_dict()
+    assert all(torch.equal(trained[k], v) for k, v in enc.items())  # batch-norm statistics included
+    tc = json.loads((run / "stop" / "pretrained_model" / "train_config.json").read_text())
+    assert tc["init_encoder"] == str(pre) and tc["encoder_frozen"] is True
+    train_run(state_data, preset, run, "gate", **QUIET)  # the shared cached features, unchanged downstream
+    assert (run / "gate_s2_T1" / "pretrained_model" / "config.json").is_file()
+    assert "ultrahit pretrain" in (run / "README.md").read_text()
+    # a run folder names its Stop Model's encoder, so another run can start from it
+    assert encoder_source(run, EncoderConfig("resnet_cifar", 32)) == run / "stop" / "pretrained_model"
+
+
+def test_another_kind_or_size_and_data_without_the_expert_state_are_clear_errors(pre, learn_data, tmp_path, capsys):
+    small = get_preset("tiny", {**STOP, "stop.encoder": "resnet_small", "stop.init_encoder": str(pre)})
+    with pytest.raises(ValueError, match=r"holds a resnet_cifar encoder at 32 px; this Stop Model needs resnet_small"):
+        train_run(learn_data, small, tmp_path / "r", "stop", **QUIET)
+    assert not (tmp_path / "r").exists()  # refused before the data loads
+    assert main(["train", "--data", str(learn_data), "--preset", "tiny", "--out", str(tmp_path / "r2"), "--model",
+                 "stop", "--set", "stop.encoder=resnet_cifar", "--set", "img_size=48",
+                 "--set", f"stop.init_encoder={pre}"]) == 2
+    err = capsys.readouterr().err
+    assert "resnet_cifar at 48 px" in err and err.count("\n") == 1
+    with pytest.raises(TrainingDataError, match="has no label.expert_state"):
+        pretrain([learn_data], get_pretrain_preset("tiny"), tmp_path / "p", **QUIET)
+    with pytest.raises(ValueError, match="stop.freeze_encoder needs stop.init_encoder"):
+        StopRecipe(freeze_encoder=True)
+
+
+def test_runs_saved_before_the_init_fields_load_with_a_fresh_encoder():
+    saved = asdict(get_preset("tiny"))
+    for k in ("init_encoder", "freeze_encoder"):
+        del saved["stop"][k]
+    p = read_preset(saved)
+    assert p.stop.init_encoder is None and p.stop.freeze_encoder is False
+
+
+def test_command_line_pretrains_and_resumes_with_the_recorded_settings(state_data, tmp_path, capsys):
+    out = tmp_path / "enc"
+    assert main(["pretrain", "--data", str(state_data), "--preset", "tiny", "--out", str(out),
+                 "--set", "epochs=1"]) == 0
+    assert json.loads((out / "pretrain.json").read_text())["config"]["epochs"] == 1
+    assert main(["pretrain", "--out", str(out), "--resume"]) == 0  # data and settings from pretrain.json
+    capsys.readouterr()
+    assert main(["pretrain", "--out", str(out), "--resume", "--set", "lr=0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "lr (saved 0.001, now 0.5)" in err and err.count("\n") == 1
+    assert main(["pretrain", "--out", str(tmp_path / "x"), "--preset", "nope", "--data", str(state_data)]) == 2
+    assert "choose one of cpu, tiny" in capsys.readouterr().err
