@@ -41,6 +41,7 @@ services:
   #   docker compose up -d scheduler worker --scale worker=N
   # and send jobs from the console's container (or any machine that reaches the scheduler):
   #   docker compose exec console ultrahit table1 --cluster tcp://scheduler:8786 --out /data/datasets/t1 ...
+  # and the console's scripted trials: POST /api/trials with "cluster": "tcp://scheduler:8786".
   # Paths a job names (run folders, report folders) must be the same on every container: the
   # volumes below are the console's.
   scheduler:

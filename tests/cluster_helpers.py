@@ -101,3 +101,10 @@ def busy_worker_pid(client: Any) -> int:
     if not busy:
         raise RuntimeError("no worker is running a task")
     return client.run(os.getpid, workers=busy[:1])[busy[0]]
+
+
+def suicide_job(arg: int) -> int:
+    """A job that kills the worker running it (SIGKILL to its own process), every time."""
+    import signal
+    os.kill(os.getpid(), signal.SIGKILL)
+    return arg

@@ -19,6 +19,7 @@ from cluster_helpers import (
     set_tag,
     square_job,
     starts,
+    suicide_job,
     tag_job,
     wait_for_workers,
     worker_pids,
@@ -142,6 +143,15 @@ def test_a_worker_killed_mid_run_costs_no_job_and_repeats_none(cluster, tmp_path
     wait_for_workers(cluster.scheduler_address, 2)  # the nanny restarted it
 
 
+@pytest.mark.timeout(120)
+def test_a_job_that_keeps_killing_its_workers_stops_the_run_with_one_line() -> None:
+    # allowed-failures 0: the first worker lost with the job makes the scheduler give up on it.
+    with DaskCluster("local", workers=1, retries=0) as ex:
+        with pytest.raises(executors.ClusterJobLost, match="allowed-failures.*run again to resume"):
+            list(ex.map_unordered(suicide_job, [1]))
+    assert issubclass(executors.ClusterJobLost, OSError)  # what the command line prints in one line
+
+
 def _episodes_by_job(root) -> dict[str, dict[str, np.ndarray]]:
     """Every episode's frames, column by column, keyed by its job id (episodes are saved in the
     order jobs finish, which depends on the scheduling); a job saved twice is a failure."""
@@ -212,3 +222,88 @@ def test_table1_through_both_executors_gives_the_same_scans(cluster, tmp_path) -
         dask = run_table1(Table1Config(**cfg), tmp_path / "dask", executor=ex)
     strip = lambda recs: [{k: v for k, v in r.items() if k != "wall_s"} for r in recs]  # noqa: E731
     assert len(pool) == 2 and strip(pool) == strip(dask)
+
+
+def test_distributed_is_imported_only_when_asked_for() -> None:
+    # Every program that takes --cluster, imported and run without one, leaves Dask alone.
+    import subprocess
+    code = ("import argparse, sys\n"
+            "import ultrahit.cli.main, ultrahit.rollout.generate, ultrahit.rollout.views, ultrahit.evaluation.trials\n"
+            "import ultrahit.evaluation.table1.run, ultrahit.closed_loop.stop_refit, ultrahit.closed_loop.dagger.loop\n"
+            "import server.trial_jobs, server.api.models\n"
+            "from ultrahit.cli.common import cluster_executor\n"
+            "with cluster_executor(argparse.Namespace(cluster=None), 2) as ex:\n"
+            "    assert ex is None\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n")
+    env = {k: v for k, v in os.environ.items() if k != executors.ENV_VAR}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                         cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"
+
+
+def _trial_manager():
+    from server.policies import PolicyPool
+    from server.subjects import SubjectCatalog
+    from server.trial_jobs import TrialManager
+    from ultrahit.anatomy import Population
+    return TrialManager(SubjectCatalog(Population()), pool=PolicyPool())
+
+
+def _wait_for_batch(trials, trial_id: str, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        job = trials.get(trial_id)
+        if job["state"] in ("done", "failed", "cancelled"):
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"batch {trial_id} still {job['state']} after {timeout_s} s")
+
+
+@pytest.mark.timeout(120)
+def test_the_consoles_trials_take_a_cluster_address_and_refuse_a_bad_one(monkeypatch) -> None:
+    from pydantic import ValidationError
+
+    from server.api.models import TrialBody
+    from server.errors import InvalidRequest
+    from server.trial_jobs import TrialSpec
+    assert TrialBody(policy="rule-based", split="test", cluster="tcp://127.0.0.1:8786").cluster == "tcp://127.0.0.1:8786"
+    assert TrialBody(policy="rule-based", split="test").cluster is None
+    for bad in ("local", "tcp://host", "http://x:1", " tcp://x:1", "tcp://hé:1"):
+        with pytest.raises(ValidationError):
+            TrialBody(policy="rule-based", split="test", cluster=bad)
+    monkeypatch.setattr(executors, "CONNECT_TIMEOUT_S", 2.0)
+    trials = _trial_manager()
+    try:
+        with pytest.raises(InvalidRequest, match="running Dask scheduler"):
+            trials.submit(TrialSpec("rule-based", ("standard",), cluster="local"))
+        address = f"tcp://127.0.0.1:{free_port()}"
+        job = trials.submit(TrialSpec("rule-based", ("standard",), cluster=address))
+        assert job["cluster"] == address
+        end = _wait_for_batch(trials, job["trial_id"], 60)
+        assert end["state"] == "failed" and end["completed"] == 0 and "\n" not in end["error"]
+        assert f"{address}: no Dask scheduler answered within 2 s" in end["error"]
+    finally:
+        trials.shutdown()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_consoles_trials_on_a_cluster_are_the_scans_of_ultrahit_trials(cluster) -> None:
+    from server.trial_jobs import TrialSpec
+    from ultrahit.anatomy import Population
+    from ultrahit.evaluation.trials import run_trials
+    pop = Population()
+    ids = tuple(pop.split("test")[:2])
+    trials = _trial_manager()
+    try:
+        job = trials.submit(TrialSpec("rule-based", ids, seed=3, cluster=cluster.scheduler_address))
+        end = _wait_for_batch(trials, job["trial_id"], 540)
+    finally:
+        trials.shutdown()
+    assert end["state"] == "done", end["error"]
+    assert end["completed"] == 2 and end["progress"] == 1.0 and end["summary"]["scans"] == 2
+    here = [r.to_dict() for r in run_trials("rule-based", [pop.subject(s) for s in ids], seed=3, progress=False)]
+    for r in here:
+        r["n_actions"] = len(r.pop("actions"))
+    assert end["results"] == here

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..anatomy import Subject
-from ..env import ScanEnv
+from ..env import EnvConfig, ScanEnv
 from ..policies import Policy, make_policy
 from ..rollout.executors import Executor, LocalPool, batch_cache
 from ..rollout.scan import FAILURE_CLASSES, ScanResult, check_counts, run_scan
@@ -46,14 +46,22 @@ def _worker_policy(policy_name: str, policy_kwargs: dict) -> Policy:
 
 
 def _trial_job(job: tuple) -> ScanResult:
-    """One scan in a worker process (its own ScanEnv, reused across that worker's jobs)."""
+    """One scan in a worker process (its own ScanEnv, reused across that worker's jobs). ``job``
+    may end with the :class:`~ultrahit.env.EnvConfig` to scan in (the console's), else the
+    default one."""
     global _WORKER_ENV
-    policy_name, policy_kwargs, subject, start, motion, seed = job
-    if _WORKER_ENV is None:
-        _WORKER_ENV = ScanEnv()
+    policy_name, policy_kwargs, subject, start, motion, seed, *config = job
+    env_config = config[0] if config else EnvConfig()
+    if _WORKER_ENV is None or _WORKER_ENV.config != env_config:
+        _WORKER_ENV = ScanEnv(env_config)
     # (The renderer seeded by the scan's own seed: the same images whichever worker runs it.)
     return run_scan(_WORKER_ENV, _worker_policy(policy_name, policy_kwargs), subject, start, motion, seed,
                     render_seed=seed)
+
+
+#: The job function of a scripted batch, for an executor: ``trial_job((policy, policy_kwargs,
+#: subject, start, motion, seed[, env_config]))`` is one scan, its renderer seeded by ``seed``.
+trial_job = _trial_job
 
 
 def run_trials(policy_name: str, subjects: Iterable[Subject], starts: Iterable[str] = ("good",),

@@ -11,9 +11,11 @@ never depends on which one ran it.
   process when there is one worker or one job), a fresh pool for each batch of jobs.
 - :class:`DaskCluster`: tasks on the Dask scheduler at an address (``tcp://host:8786``), or on
   a cluster of ``workers`` processes it starts on this machine's loopback (``"local"``). A task
-  whose worker dies is rescheduled by the scheduler, at most ``retries`` times (its
-  ``allowed-failures``; an exception in the task itself is retried as often through ``retries=``).
-  ``distributed`` is the optional extra ``[cluster]``, imported only here, only when asked for.
+  whose worker dies is rescheduled by the scheduler, and the death logged; a task that has lost
+  more workers than the scheduler's ``allowed-failures`` (``retries`` for ``"local"``; 3, Dask's
+  default, on a scheduler of one's own) stops the run. An exception raised by the job itself is
+  not retried, as in the pool: the same job would raise it again. ``distributed`` is the
+  optional extra ``[cluster]``, imported only here, only when asked for.
 
 A worker keeps one environment (and policies) per process, as the programs' per-process caches
 assume; a Dask worker of several threads therefore runs its tasks one at a time. A Dask worker
@@ -37,9 +39,17 @@ LOCAL = "local"  # the --cluster value that starts a cluster on this machine's l
 ENV_VAR = "ULTRAHIT_CLUSTER"  # the address the CLI uses when --cluster is not given
 CONNECT_TIMEOUT_S = 10.0  # how long a scheduler may take to answer before the run is refused
 INSTALL_HINT = "pip install -e '.[cluster]'"
-_ADDRESS = re.compile(r"^((tcp|tls|ws|wss)://)?[\w.\-\[\]:]+:\d+$")
+#: A scheduler address as :func:`check_address` takes it (ASCII only, and the same pattern in a
+#: JSON Schema: the console's ``POST /api/trials`` declares it for its ``cluster`` field).
+ADDRESS_PATTERN = r"^((tcp|tls|ws|wss)://)?[A-Za-z0-9_.\[\]:-]+:[0-9]+$"
+_ADDRESS = re.compile(ADDRESS_PATTERN)
 
 Init = tuple[Callable[..., None], tuple] | None  # run once per worker process before its first job
+
+
+class ClusterJobLost(OSError):
+    """A job the scheduler gave up on because the workers running it kept dying: a fault of the
+    machines (killed, out of memory), not of the job, so the command line reports it in one line."""
 
 
 def check_address(address: str) -> str:
@@ -188,7 +198,10 @@ class DaskCluster(Executor):
     processes started on 127.0.0.1 for ``address = "local"``; a missing ``distributed`` or a
     scheduler that does not answer within ``timeout_s`` is a one-line ``ValueError`` here,
     before any job is sent. At most ``2 x threads + 2`` tasks are out at a time, so finished
-    results wait on the workers only briefly, however slow the writer."""
+    results wait on the workers only briefly, however slow the writer. ``retries``: the
+    worker deaths a job survives on the cluster this starts (``"local"``); a scheduler of one's
+    own has its own ``allowed-failures``. ``stats`` counts the tasks sent, the workers lost while
+    this executor's tasks ran, and the tasks of this executor they held (rescheduled)."""
 
     def __init__(self, address: str, workers: int = 2, retries: int = 3, timeout_s: float | None = None,
                  log: Callable[[str], None] | None = None):
@@ -269,7 +282,7 @@ class DaskCluster(Executor):
                 return False
             i, a = nxt
             key = f"ultrahit-{name}-{batch}-{i}"
-            out[key] = self.client.submit(_dask_task, fn, a, batch, init, key=key, pure=False, retries=self.retries)
+            out[key] = self.client.submit(_dask_task, fn, a, batch, init, key=key, pure=False)
             done.add(out[key])
             self.stats["tasks"] += 1
             return True
@@ -281,6 +294,11 @@ class DaskCluster(Executor):
                 try:
                     res = fut.result()
                 except Exception as e:
+                    if type(e).__name__ == "KilledWorker":  # the scheduler gave up on it: workers died, not the job
+                        raise ClusterJobLost(
+                            f"job {fut.key.rsplit('-', 1)[1]} of {name} was lost with more workers than the "
+                            "scheduler's allowed-failures (workers killed or out of memory while running it); "
+                            "the jobs finished so far are kept: run again to resume") from e
                     raise RuntimeError(f"job {fut.key.rsplit('-', 1)[1]} of {name} failed on the cluster "
                                        f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
                                        "the jobs finished so far are kept: run again to resume") from e
