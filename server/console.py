@@ -251,7 +251,7 @@ class ConsoleService:
             st = self.loop.call("check_motion")
             if st["mode"] != "autonomous":
                 raise Conflict("switch the console to autonomous mode to start a scan (PUT /api/mode)")
-            pol, key = self.policies.take(policy, run)  # RunFolderError (ValueError) -> 422
+            pol, key = self.policies.take_requested(policy, run)  # a folder that does not load: 4xx
             handed_over = False
             try:
                 prepared = self._prepare(spec)
@@ -300,7 +300,7 @@ class ConsoleService:
     # --- trials --------------------------------------------------------------------------------
     def submit_trials(self, policy: str, subjects: list[str] | None, split: str | None, count: int | None,
                       starts: list[str], motions: list[str], repeats: int, seed: int,
-                      run: str | None = None) -> dict[str, Any]:
+                      run: str | None = None, cluster: str | None = None) -> dict[str, Any]:
         for s in starts:
             self._check_choice("start condition", s, ("good", "poor"))
         for m in motions:
@@ -315,7 +315,7 @@ class ConsoleService:
             raise InvalidRequest("give the subjects: a list of ids, or a split (and optionally a count)")
         if not ids:
             raise InvalidRequest("the batch has no subjects")
-        spec = TrialSpec(policy, tuple(ids), tuple(starts), tuple(motions), int(repeats), int(seed), run)
+        spec = TrialSpec(policy, tuple(ids), tuple(starts), tuple(motions), int(repeats), int(seed), run, cluster)
         return self.trials.submit(spec)
 
     # --- emergency stop --------------------------------------------------------------------------

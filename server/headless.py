@@ -1,5 +1,6 @@
-"""Headless Chromium over the DevTools protocol, for the browser test, benchmarks and
-screenshots (no selenium/playwright: Chromium + the ``websockets`` package).
+"""Headless Chromium over the DevTools protocol, for the console benchmarks and soak
+(``bench/console_clients.py``, ``bench/soak_console.py``): Chromium + the ``websockets`` package.
+The browser tests drive Chromium through Playwright instead (``tests/server/test_browser.py``).
 
     with HeadlessChromium() as browser:
         page = browser.open("http://127.0.0.1:8000/")

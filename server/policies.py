@@ -13,7 +13,10 @@ instances: a scan takes one out and the scan's policy thread gives it back when 
 scans never share an instance, so a late ``act`` of an aborted scan cannot touch the history of
 the next one). A missing or mismatched run folder is a
 :class:`~ultrahit.policies.learned.run.RunFolderError` (a ``ValueError`` with one line), which
-the REST API answers with 422 and the CLI with exit status 2.
+the CLI answers with exit status 2. The REST API says whose folder it was
+(:meth:`PolicyPool.take_requested`): a folder the client named that is not there is a 404, one
+that does not fit the policy a 422, and the console's own model not fitting it a 409 (the
+request is fine; the console, as configured, cannot serve it).
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from typing import Any
 from ultrahit.policies import Policy, available_policies, make_policy
 from ultrahit.policies.registry import LEARNED_POLICIES, takes_run_folder
 
-from .errors import InvalidRequest
+from .errors import Conflict, ConsoleError, InvalidRequest, NotFound
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +67,23 @@ def _run_key(run: str | os.PathLike[str] | None) -> str | None:
     return None if run is None else str(Path(run).expanduser().resolve())
 
 
+def _named_run_key(run: str | os.PathLike[str]) -> str:
+    """The key of a run folder a client named; NotFound when no run folder is there (nothing,
+    a file, or a folder that holds no trained model, such as ``~`` or ``/``)."""
+    from ultrahit.policies.learned.run import PRETRAINED  # torch: a learned policy loads it next anyway
+    try:
+        path = Path(run).expanduser()
+        if path.is_dir():
+            if any(path.glob(f"*/{PRETRAINED}/config.json")):
+                return str(path.resolve())
+            what = f"holds no trained model (*/{PRETRAINED}/), so it is not a run folder"
+        else:
+            what = "is a file, not a run folder" if path.exists() else "does not exist"
+    except (OSError, ValueError, RuntimeError):  # no file system holds it (a NUL byte, too long, ~nobody)
+        what = "does not exist"
+    raise NotFound(f"run folder {str(run)!r} {what} (a folder written by `ultrahit train --out`)")
+
+
 class PolicyPool:
     """Loaded policy instances by ``(name, run)``, taken by a scan and given back after it.
 
@@ -89,14 +109,15 @@ class PolicyPool:
         self._lock = threading.Lock()
 
     def key(self, name: str, run: str | os.PathLike[str] | None = None) -> tuple[str, str | None]:
-        """The pool key; a run folder for a policy that takes none is an :class:`InvalidRequest`."""
+        """The pool key; a run folder for a policy that takes none is an :class:`InvalidRequest`,
+        a named run folder that is not there a :class:`NotFound`."""
         check_policy_name(name)
         if not takes_run_folder(name):
             if run is not None:
                 raise InvalidRequest(f"policy {name!r} takes no run folder; the learned policies "
                                      f"({', '.join(LEARNED_POLICIES)}) do")
             return name, None
-        return name, _run_key(run if run is not None else self.default_run)
+        return name, (_named_run_key(run) if run is not None else _run_key(self.default_run))
 
     def take(self, name: str, run: str | os.PathLike[str] | None = None) -> tuple[Policy, tuple[str, str | None]]:
         """An idle instance, or a new one (loads a learned run: RunFolderError when it cannot)."""
@@ -110,6 +131,17 @@ class PolicyPool:
         pol = make_policy(name, run=k[1], evaluate_all=self.evaluate_all)
         self._check_fits(pol)
         return pol, k
+
+    def take_requested(self, name: str, run: str | None = None) -> tuple[Policy, tuple[str, str | None]]:
+        """:meth:`take` for a client's request: a run folder that does not load is refused with
+        the status that says whose it is (see the module docstring)."""
+        try:
+            return self.take(name, run)
+        except ValueError as e:  # RunFolderError: one line saying what is wrong with the folder
+            if run is None:
+                raise Conflict(f"{e} (this console's model cannot run {name!r}: name a run folder that fits "
+                               "with 'run')") from None
+            raise InvalidRequest(str(e)) from None
 
     def _check_fits(self, policy: Policy) -> None:
         """A run trained on other image sizes cannot read this simulator's frames."""
@@ -144,7 +176,7 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
     if policy is not None:
         try:
             k = pool.key(policy, run)
-        except InvalidRequest as e:
+        except ConsoleError as e:  # an unknown name, a run folder it does not take or that is not there
             raise ValueError(e.message) from None
         if takes_run_folder(policy):
             from ultrahit.policies.learned.run import default_run_dir  # torch: only for a learned policy

@@ -5,6 +5,11 @@ A batch never touches the live robot: it runs on one worker thread with its own
 numbers are the same as ``ultrahit trials``). Batches run one at a time in submission order;
 each reports progress, a results table (one row per scan) and the Table-I summary, and can be
 cancelled between two decisions.
+
+A batch that names a Dask scheduler (``cluster``, docs/cluster.md) runs its scans there instead,
+as tasks of the job ``ultrahit trials --cluster`` runs (:func:`ultrahit.evaluation.trials.trial_job`,
+in the console's simulator configuration, each scan's renderer seeded by its own seed); this
+thread still writes every row, in job order, and a cancel takes effect at the next finished scan.
 """
 from __future__ import annotations
 
@@ -14,7 +19,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterator
 
 from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.evaluation.trials import summarize
@@ -42,6 +47,7 @@ class TrialSpec:
     repeats: int = 1
     seed: int = 0
     run: str | None = None  # run folder of a learned policy (None: the console's default)
+    cluster: str | None = None  # a Dask scheduler's address (tcp://HOST:PORT): the scans run there
 
     @property
     def total(self) -> int:
@@ -67,7 +73,7 @@ class TrialJob:
     def public(self, with_results: bool = True) -> dict[str, Any]:
         s = self.spec
         d = {"trial_id": self.trial_id, "state": self.state, "policy": s.policy, "run": s.run,
-             "run_folder": self.run_folder, "subjects": list(s.subjects),
+             "run_folder": self.run_folder, "cluster": s.cluster, "subjects": list(s.subjects),
              "starts": list(s.starts), "motions": list(s.motions), "repeats": s.repeats, "seed": s.seed,
              "total": s.total, "completed": self.completed, "progress": round(self.completed / s.total, 4),
              "current": self.current, "summary": self.summary, "error": self.error,
@@ -96,17 +102,22 @@ class TrialManager:
 
     def submit(self, spec: TrialSpec) -> dict[str, Any]:
         """Validate and queue a batch; InvalidRequest names the bad field. A learned policy's
-        run folder is loaded here, so a missing or mismatched one is refused now (422) rather
-        than failing the batch later."""
+        run folder is loaded here, so a missing or mismatched one is refused now (404 / 422 /
+        409, :meth:`PolicyPool.take_requested`) rather than failing the batch later."""
         self.pool.key(spec.policy, spec.run)  # unknown policy, or a run folder it does not take
         for sid in spec.subjects:
             self.catalog.validate(sid)
         if spec.total > self.max_scans:
             raise InvalidRequest(f"a batch of {spec.total} scans is more than the {self.max_scans} allowed")
-        try:
-            pol, key = self.pool.take(spec.policy, spec.run)
-        except ValueError as e:  # RunFolderError: one line saying what is wrong with the folder
-            raise InvalidRequest(str(e)) from None
+        if spec.cluster is not None:  # (whether its scheduler answers, the batch finds out when it starts)
+            from ultrahit.rollout.executors import LOCAL, check_address, import_distributed
+            try:
+                if check_address(spec.cluster) == LOCAL:
+                    raise ValueError("cluster: give the address of a running Dask scheduler (tcp://HOST:PORT)")
+                import_distributed()
+            except ValueError as e:
+                raise InvalidRequest(str(e)) from None
+        pol, key = self.pool.take_requested(spec.policy, spec.run)
         self.pool.give_back(key, pol)
         with self._lock:
             tid = f"T{next(self._ids):04d}"
@@ -151,6 +162,21 @@ class TrialManager:
         self._q.put(None)
         self._thread.join(timeout=10)
 
+    def _cluster_scans(self, s: TrialSpec, jobs: list[tuple]) -> Iterator[Any]:
+        """The batch's scans on the Dask scheduler ``s.cluster``, in job order (connected at the
+        first one: an unreachable scheduler fails the batch with a one-line error)."""
+        from ultrahit.evaluation.trials import trial_job
+        from ultrahit.policies.registry import takes_run_folder
+        from ultrahit.rollout.executors import DaskCluster
+        kwargs: dict[str, Any] = {}
+        if takes_run_folder(s.policy):  # the run folder by its path, the same on every worker
+            from ultrahit.policies.learned.run import default_run_dir
+            kwargs["run"] = self.pool.key(s.policy, s.run)[1] or str(default_run_dir())
+        args = [(s.policy, kwargs, self.catalog.resolve(sid), st, None if m == "still" else m,
+                 s.seed + 1000 * r + i, self.env_config) for i, (sid, st, m, r) in enumerate(jobs)]
+        with DaskCluster(s.cluster, log=log.warning) as ex:
+            yield from ex.map_ordered(trial_job, args)
+
     # --- worker ------------------------------------------------------------------------------
     def _run(self) -> None:
         env: ScanEnv | None = None
@@ -174,18 +200,25 @@ class TrialManager:
             time.sleep(0)  # let the real-time simulation thread have the interpreter
 
         policy, key = None, None
+        jobs = [(sid, st, m, r) for sid in s.subjects for st in s.starts for m in s.motions
+                for r in range(s.repeats)]
+        remote = self._cluster_scans(s, jobs) if s.cluster is not None else None
         try:
-            policy, key = self.pool.take(s.policy, s.run)
-            jobs = [(sid, st, m, r) for sid in s.subjects for st in s.starts for m in s.motions
-                    for r in range(s.repeats)]
+            if remote is None:
+                policy, key = self.pool.take(s.policy, s.run)
             for i, (sid, st, m, r) in enumerate(jobs):
                 if job.cancel.is_set():
                     raise _Cancelled()
                 with self._lock:
                     job.current = f"{sid} {st} {m} #{r}"
-                subj = self.catalog.resolve(sid)
-                res = run_scan(env, policy, subj, st, None if m == "still" else m, seed=s.seed + 1000 * r + i,
-                               on_step=check)
+                if remote is not None:
+                    res = next(remote)
+                    if job.cancel.is_set():
+                        raise _Cancelled()
+                else:
+                    subj = self.catalog.resolve(sid)
+                    res = run_scan(env, policy, subj, st, None if m == "still" else m, seed=s.seed + 1000 * r + i,
+                                   on_step=check)
                 row = res.to_dict()
                 row["n_actions"] = len(row.pop("actions"))
                 with self._lock:
@@ -197,6 +230,9 @@ class TrialManager:
         except Exception as e:  # a failing policy ends its batch, not the console
             log.exception("trial %s failed", job.trial_id)
             state, job.error = "failed", f"{type(e).__name__}: {e}"
+        finally:
+            if remote is not None:
+                remote.close()  # cancels the scans still out and closes the connection
         if policy is not None and key is not None:
             self.pool.give_back(key, policy)
         with self._lock:

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from ..console import ConsoleService
-from ..errors import ConsoleError
 from .frames import DisplayFrames
-from .guard import BodyLimit, validation_detail
-from .openapi import install_value_enums
+from .guard import BodyLimit
+from .openapi import install_document
+from .refusals import install_error_handlers
 from .routers import control, mode, recordings, safety, scans, state, stream, subjects, teleop, trials
 
 WEB_STATIC = Path(__file__).resolve().parents[2] / "web_static"
@@ -22,17 +21,6 @@ WEB_STATIC = Path(__file__).resolve().parents[2] / "web_static"
 # groups on the /docs page.
 ROUTERS = (state.router, subjects.router, scans.router, teleop.router, mode.router, control.router,
            recordings.router, trials.router, safety.router, stream.router)
-
-
-async def console_error(_req: Request, exc: ConsoleError) -> JSONResponse:
-    """A :class:`~server.errors.ConsoleError` as its status and ``{"detail": message}``."""
-    return JSONResponse(status_code=exc.status, content={"detail": exc.message})
-
-
-async def invalid_request(_req: Request, exc: RequestValidationError) -> JSONResponse:
-    """A validation failure as a 422 naming each field, safe to serialise (NaN included)."""
-    detail, errs = validation_detail(exc.errors())
-    return JSONResponse(status_code=422, content={"detail": detail, "errors": errs})
 
 
 def index() -> FileResponse:
@@ -48,13 +36,12 @@ def create_app(service: ConsoleService) -> FastAPI:
                               "`Authorization: Bearer <token>` and the control lease (`X-Lease`).")
     app.state.service = service  # what server.api.deps.get_service hands the handlers
     app.state.frames = DisplayFrames(service)
-    app.exception_handler(ConsoleError)(console_error)
-    app.exception_handler(RequestValidationError)(invalid_request)
+    install_error_handlers(app)
     app.add_middleware(BodyLimit, max_bytes=service.config.max_body_bytes)
     for router in ROUTERS:
         app.include_router(router)
     if WEB_STATIC.is_dir():
         app.mount("/static", StaticFiles(directory=WEB_STATIC), name="static")
     app.add_api_route("/", index, methods=["GET"], include_in_schema=False)
-    install_value_enums(app)
+    install_document(app, service.catalog.pattern())
     return app

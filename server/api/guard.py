@@ -1,5 +1,5 @@
 """What stands between the network and the API's handlers: the request-body size limit,
-the WebSocket Origin check, the error body of every refusal, and the e-stop's body parser.
+the WebSocket Origin check, JSON-safe copies of what a client sent, and the e-stop's body parser.
 
 - **Body limit**: a body larger than ``max_body_bytes`` is a 413 before anything parses it
   (a 5 MB JSON used to be parsed). The emergency stop is never refused: its body is cut to
@@ -8,9 +8,9 @@ the WebSocket Origin check, the error body of every refusal, and the e-stop's bo
   covered by CORS; without a check any page a sonographer visits could read the console's
   state. Accepted: the API's own origin, the viser console's (same host, its port), and the
   configured ``allowed_origins``. Clients without an ``Origin`` (scripts) are not browsers.
-- **Errors**: a 422 names the field; non-finite numbers (``NaN``, ``Infinity``, which Python's
-  JSON parser accepts) are named as such and never echoed raw (that made the 422 handler
-  itself fail with a 500).
+- **Echoes**: non-finite numbers (``NaN``, ``Infinity``, which Python's JSON parser accepts)
+  are never echoed raw (that made the 422 handler itself fail with a 500): :func:`finite_safe`.
+  The refusals themselves are in :mod:`server.api.refusals`.
 """
 from __future__ import annotations
 
@@ -19,8 +19,6 @@ import math
 import urllib.parse
 from typing import Any, Awaitable, Callable, Iterable
 
-from pydantic import BaseModel, Field
-
 #: Bytes of an e-stop request body that are looked at (the rest is read and dropped).
 ESTOP_BODY_BYTES = 4096
 ESTOP_PATH = "/api/estop"
@@ -28,27 +26,6 @@ ESTOP_PATH = "/api/estop"
 Scope = dict[str, Any]
 Receive = Callable[[], Awaitable[dict[str, Any]]]
 Send = Callable[[dict[str, Any]], Awaitable[None]]
-
-
-class ErrorBody(BaseModel):
-    """Every refusal (4xx) of the API."""
-
-    detail: str = Field(..., description="what was wrong and what is allowed")
-
-
-#: What each documented status means (OpenAPI ``responses``).
-STATUS_TEXT = {
-    401: "no console token given", 403: "wrong console token", 404: "no such scan / trial / path",
-    409: "the console's state refuses it (e-stop latched, wrong mode, busy, another client has control)",
-    413: "request body too large", 422: "a value is wrong; `detail` names the field and what is allowed",
-    428: "the control lease is needed (`X-Lease` from POST /api/control/acquire)",
-    503: "the simulation thread did not answer",
-}
-
-
-def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` for the given statuses, each with :class:`ErrorBody`."""
-    return {c: {"model": ErrorBody, "description": STATUS_TEXT[c]} for c in codes}
 
 
 def finite_safe(v: Any) -> Any:
@@ -63,29 +40,6 @@ def finite_safe(v: Any) -> Any:
     if isinstance(v, (list, tuple)):
         return [finite_safe(x) for x in v]
     return str(v)
-
-
-def validation_detail(errors: Iterable[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
-    """``(detail, errors)`` of a request validation failure: one ``field: message`` per
-    error, non-finite numbers named; ``errors`` safe to serialise."""
-    parts, safe = [], []
-    for e in errors:
-        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
-        msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
-        inp = e.get("input")
-        if isinstance(inp, float) and not math.isfinite(inp):
-            msg = f"must be a finite number, got {inp} (NaN and Infinity are not allowed)"
-        if e.get("type") == "json_invalid":
-            # (pydantic's loc here is the character offset, and its message "JSON decode error")
-            err = (e.get("ctx") or {}).get("error", "")
-            parts.append(f"the body is not valid JSON (at character {loc or '?'}{': ' + str(err) if err else ''}); "
-                         "send a JSON object with Content-Type: application/json")
-        elif e.get("type") == "model_attributes_type" or (e.get("type") == "dict_type" and not loc):
-            parts.append("the body must be a JSON object with Content-Type: application/json")
-        else:
-            parts.append(f"{loc}: {msg}" if loc else msg)
-        safe.append(finite_safe({k: v for k, v in e.items() if k in ("type", "loc", "msg", "input")}))
-    return "; ".join(parts) or "invalid request", safe
 
 
 def estop_source(body: bytes, content_type: str) -> str:

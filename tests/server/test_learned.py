@@ -1,7 +1,7 @@
 """The console runs the learned policies: the default autonomous policy (a model that loads ->
 ``ultrahit``, none -> ``expert`` with the reason), a scan with ``ultrahit`` through the console
 that keeps the 1 kHz loop on time, the gate / corrector / stop display fields in the state and
-on the WebSocket, and a bad run folder refused (422 from the API, exit 2 from ``ultrahit serve``).
+on the WebSocket, and a bad run folder refused (404 / 422 / 409 from the API, exit 2 from ``ultrahit serve``).
 
 The model is a tiny run trained here on synthetic 256 px frames (the simulator's size), as in
 tests/policies/test_learned.py; a 32 px run (conftest ``tiny_run``) is the mismatched folder.
@@ -158,18 +158,40 @@ def test_non_learned_policy_decision_has_no_probabilities(api):
     api.ok(api.put("/api/mode", {"mode": "teleop"}))
 
 
-@pytest.mark.parametrize("body,words", [
-    ({"policy": "ultrahit", "run": "/nonexistent/run"}, "does not exist"),
-    ({"policy": "expert", "run": "/nonexistent/run"}, "takes no run folder"),
+@pytest.mark.parametrize("body,status,words", [
+    ({"policy": "ultrahit", "run": "/nonexistent/run"}, 404, "does not exist"),  # names what is not there
+    ({"policy": "ultrahit", "run": "a\u0000b"}, 404, "does not exist"),  # no file system holds that name
+    ({"policy": "expert", "run": "/nonexistent/run"}, 422, "takes no run folder"),  # a wrong value
 ])
-def test_bad_run_folder_is_a_422_for_scans_and_trials(api, body, words):
+def test_bad_run_folder_is_refused_for_scans_and_trials(api, body, status, words):
     api.acquire()
     api.ok(api.put("/api/mode", {"mode": "autonomous"}))
     r = api.post("/api/scans", {**body, "subject": "standard"})
-    assert r.status_code == 422 and words in r.json()["detail"], r.text
+    assert r.status_code == status and words in r.json()["detail"], r.text
     r = api.post("/api/trials", {**body, "subjects": ["standard"]})
-    assert r.status_code == 422 and words in r.json()["detail"], r.text
+    assert r.status_code == status and words in r.json()["detail"], r.text
     api.ok(api.put("/api/mode", {"mode": "teleop"}))
+
+
+def test_a_folder_holding_no_model_is_no_run_folder(api, tmp_path):
+    """A folder that is there but holds no trained model (``~``, ``/``, an empty one) is no
+    run folder either: a 404 naming why, as for a path that does not exist."""
+    (tmp_path / "notes").mkdir()
+    api.acquire()
+    api.ok(api.put("/api/mode", {"mode": "autonomous"}))
+    for path, extra in (("/api/scans", {"subject": "standard"}), ("/api/trials", {"subjects": ["standard"]})):
+        r = api.post(path, {"policy": "ultrahit", "run": str(tmp_path), **extra})
+        assert r.status_code == 404 and "holds no trained model" in r.json()["detail"], r.text
+    api.ok(api.put("/api/mode", {"mode": "teleop"}))
+
+
+def test_the_consoles_own_model_not_fitting_the_policy_is_a_409(api, sim_run):
+    """No run named: the console's model is asked to serve the policy, and ``ultrahit-state``
+    needs a state-trained run: the request is fine, the console as configured cannot serve it."""
+    if "ultrahit-state" not in api.ok(api.get("/api/policies"))["policies"]:
+        pytest.skip("no ultrahit-state policy registered")
+    r = api.post("/api/trials", {"policy": "ultrahit-state", "subjects": ["standard"]})
+    assert r.status_code == 409 and "name a run folder" in r.json()["detail"], r.text
 
 
 def test_mismatched_run_folder_is_a_422(api, tiny_run):

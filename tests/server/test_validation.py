@@ -33,6 +33,8 @@ BAD = [
     ("post", "/api/episode/reset", {"subject": "standard", "seed": -1}, "seed"),
     ("post", "/api/episode/reset", {"subject": "standard", "seed": "many"}, "seed"),
     ("post", "/api/episode/reset", {"subject": "standard", "seed": 1e30}, "seed"),
+    ("post", "/api/episode/reset", {"subject": "standard", "seed": "5"}, "seed"),  # a JSON integer, not text
+    ("post", "/api/episode/reset", {"subject": "standard", "seed": True}, "seed"),
     ("post", "/api/recordings/start", {"subject": "S0001"}, "operator"),
     ("post", "/api/recordings/start", {"subject": "S0001", "operator": ""}, "operator"),
     ("post", "/api/recordings/start", {"subject": "bogus", "operator": "Dr X"}, "unknown subject"),
@@ -41,6 +43,11 @@ BAD = [
     ("post", "/api/trials", {"policy": "rule-based", "split": "test", "count": 0}, "count"),
     ("post", "/api/trials", {"policy": "rule-based", "subjects": ["S0001", "nobody"]}, "unknown subject"),
     ("post", "/api/trials", {"policy": "rule-based"}, "subjects"),
+    ("post", "/api/trials", {"policy": "rule-based", "subjects": []}, "subjects"),
+    ("post", "/api/trials", {"policy": "rule-based", "split": "test", "repeats": True}, "repeats"),
+    # 1000 x 2 x 2 x 20 scans: the limit multiplies four fields, which the document cannot state
+    ("post", "/api/trials", {"policy": "rule-based", "subjects": ["S0001"] * 1000, "starts": ["good", "poor"],
+                             "motions": ["still", "moderate"], "repeats": 20}, "more than the 2000 allowed"),
     ("post", "/api/trials", {"policy": "rule-based", "subjects": ["S0001"], "split": "test"}, "not both"),
     ("post", "/api/trials", {"policy": "rule-based", "count": 3}, "count needs a split"),
     ("post", "/api/trials", {"policy": "rule-based", "split": "test", "starts": ["good", "good"]}, "twice"),
@@ -74,6 +81,21 @@ def test_malformed_json_and_wrong_content(api):
     r = api.http.post("/api/teleop/action", content=b"[1, 2]", headers={**api.headers(),
                                                                          "Content-Type": "application/json"})
     assert r.status_code == 422
+
+
+def test_a_method_the_path_does_not_serve_is_a_405_naming_all_it_does(api):
+    for method, path, allow in [("OPTIONS", "/api/mode", "GET, PUT"), ("DELETE", "/api/trials", "GET, POST"),
+                                ("PATCH", "/api/scans/A0001", "GET")]:
+        r = api.http.request(method, path, headers=api.headers())
+        assert r.status_code == 405 and r.headers["allow"] == allow, (method, path, r.headers.get("allow"))
+        assert allow in r.json()["detail"]
+
+
+def test_a_body_that_is_not_utf8_is_a_400_saying_what_to_send(api):
+    r = api.http.post("/api/teleop/action", content=b"\xc3\x28\xa0", headers={**api.headers(),
+                                                                              "Content-Type": "application/json"})
+    assert r.status_code == 400, r.text
+    assert "JSON object" in r.json()["detail"] and "UTF-8" in r.json()["detail"]
 
 
 def test_unknown_ids_are_404(api):

@@ -1,14 +1,13 @@
 """``control``: the control lease -- who holds it, taking it (or over), keeping it, giving it
-back. Taking and giving back check the lease themselves, so they take the headers directly."""
+back. Taking and giving back need the token only; they look at a lease given (to renew it, or
+to know which one is given back) themselves."""
 from __future__ import annotations
 
-from typing import Optional
+from fastapi import APIRouter
 
-from fastapi import APIRouter, Header
-
-from ..deps import AUTH, MOTION, LeaseDep, ServiceDep, bearer
-from ..guard import error_responses
+from ..deps import AUTH, LEASE_OPTIONAL, MOTION, REQUEST, CredentialsDep, LeaseDep, ServiceDep
 from ..models import AcquireBody
+from ..refusals import error_responses
 
 router = APIRouter(tags=["control"])
 
@@ -18,11 +17,10 @@ def control(service: ServiceDep) -> dict:
     return {"lease": service.leases.public(), "watchdog_s": service.config.teleop_watchdog_s}
 
 
-@router.post("/api/control/acquire", responses=error_responses(*AUTH, 409),
+@router.post("/api/control/acquire", responses=error_responses(*REQUEST, *AUTH, 409), openapi_extra=LEASE_OPTIONAL,
              summary="Take the control lease (send your current X-Lease to renew it; force to take over)")
-def acquire(body: AcquireBody, service: ServiceDep, authorization: Optional[str] = Header(None),
-            x_lease: Optional[str] = Header(None)) -> dict:
-    return service.acquire_control(bearer(authorization), body.client, body.force, lease_id=x_lease)
+def acquire(body: AcquireBody, service: ServiceDep, creds: CredentialsDep) -> dict:
+    return service.acquire_control(creds.token, body.client, body.force, lease_id=creds.lease_id)
 
 
 @router.post("/api/control/heartbeat", responses=error_responses(*MOTION))
@@ -30,9 +28,9 @@ def heartbeat(service: ServiceDep, _lease: LeaseDep) -> dict:
     return {"lease": service.leases.public()}
 
 
-@router.post("/api/control/release", responses=error_responses(401, 403))
-def release(service: ServiceDep, authorization: Optional[str] = Header(None),
-            x_lease: Optional[str] = Header(None)) -> dict:
-    service.check_token(bearer(authorization))
-    service.leases.release(x_lease)
+@router.post("/api/control/release", responses=error_responses(*REQUEST, *AUTH), openapi_extra=LEASE_OPTIONAL,
+             summary="Give the control lease back (the one sent as X-Lease; another one is left alone)")
+def release(service: ServiceDep, creds: CredentialsDep) -> dict:
+    service.check_token(creds.token)
+    service.leases.release(creds.lease_id)
     return {"lease": service.leases.public()}

@@ -7,9 +7,9 @@ from fastapi import APIRouter
 from ultrahit.policies import available_policies
 from ultrahit.policies.registry import takes_run_folder
 
-from ..deps import MOTION_ERRORS, LeaseDep, ServiceDep, checked
-from ..guard import error_responses
+from ..deps import MOTION, MOTION_ERRORS, LeaseDep, ServiceDep, checked
 from ..models import ScanBody
+from ..refusals import error_responses
 
 router = APIRouter(tags=["scans"])
 
@@ -21,7 +21,9 @@ def policies(service: ServiceDep) -> dict:
             "default": service.autonomy.public()}
 
 
-@router.post("/api/scans", responses=MOTION_ERRORS, summary="Start an autonomous scan (console in autonomous mode)")
+# 404: a run folder named that is not there; 409 also: the console's own model cannot run the policy.
+@router.post("/api/scans", responses=error_responses(*MOTION, 404),
+             summary="Start an autonomous scan (console in autonomous mode)")
 def scan_start(body: ScanBody, service: ServiceDep, _lease: LeaseDep) -> dict:
     return checked(service.start_scan, body.policy, body.subject, body.start, body.motion, body.seed, body.record,
                    body.operator, body.notes, body.run)

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 
 from ..deps import FramesDep, ServiceDep
-from ..guard import error_responses
+from ..refusals import error_responses
 
 router = APIRouter(tags=["state"])
 
@@ -32,7 +32,7 @@ def config(service: ServiceDep) -> dict:
 
 
 @router.get("/api/image.png", summary="Latest display ultrasound frame (PNG)", response_class=Response,
-            responses=error_responses(409))
+            responses=error_responses(409, 422))
 def image(frames: FramesDep, annotated: bool = False, labels: bool = False) -> Response:
     """The plain frame; ``annotated``: with the depth scale (cm) and orientation marker,
     ``labels``: and the vessel names (simulation only)."""

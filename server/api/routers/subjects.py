@@ -4,7 +4,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from ..deps import ServiceDep
-from ..guard import error_responses
+from ..refusals import error_responses
 
 router = APIRouter(tags=["subjects"])
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..deps import AUTH, ServiceDep, TokenDep, checked
-from ..guard import error_responses
+from ..deps import AUTH, REQUEST, ServiceDep, TokenDep, checked
 from ..models import TrialBody
+from ..refusals import error_responses
 
 router = APIRouter(tags=["trials"])
 
@@ -16,11 +16,12 @@ def trials(service: ServiceDep) -> dict:
     return {"trials": service.trials.list()}
 
 
-@router.post("/api/trials", responses=error_responses(*AUTH),
+# 404: a run folder named that is not there; 409: the console's own model cannot run the policy.
+@router.post("/api/trials", responses=error_responses(*REQUEST, *AUTH, 404, 409),
              summary="Queue a batch of scans over subjects (own simulator, not the live robot)")
 def trial_submit(body: TrialBody, service: ServiceDep, _auth: TokenDep) -> dict:
     return checked(service.submit_trials, body.policy, body.subjects, body.split, body.count, list(body.starts),
-                   list(body.motions), body.repeats, body.seed, body.run)
+                   list(body.motions), body.repeats, body.seed, body.run, body.cluster)
 
 
 @router.get("/api/trials/{trial_id}", responses=error_responses(404))
@@ -28,6 +29,6 @@ def trial_get(trial_id: str, service: ServiceDep) -> dict:
     return service.trials.get(trial_id)
 
 
-@router.post("/api/trials/{trial_id}/cancel", responses=error_responses(401, 403, 404, 409))
+@router.post("/api/trials/{trial_id}/cancel", responses=error_responses(*REQUEST, *AUTH, 404, 409))
 def trial_cancel(trial_id: str, service: ServiceDep, _auth: TokenDep) -> dict:
     return service.trials.cancel(trial_id)
