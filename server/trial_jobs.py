@@ -217,7 +217,11 @@ class TrialManager:
                         raise _Cancelled()
                 else:
                     subj = self.catalog.resolve(sid)
-                    res = run_scan(env, policy, subj, st, None if m == "still" else m, seed=s.seed + 1000 * r + i,
+                    # The renderer seeded per scan as `ultrahit trials` and the cluster path seed it, so
+                    # a batch gives the same figures wherever it runs (a repeated subject otherwise
+                    # keeps its renderer's speckle stream across scans).
+                    sd = s.seed + 1000 * r + i
+                    res = run_scan(env, policy, subj, st, None if m == "still" else m, seed=sd, render_seed=sd,
                                    on_step=check)
                 row = res.to_dict()
                 row["n_actions"] = len(row.pop("actions"))

@@ -290,20 +290,24 @@ def test_the_consoles_trials_take_a_cluster_address_and_refuse_a_bad_one(monkeyp
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_the_consoles_trials_on_a_cluster_are_the_scans_of_ultrahit_trials(cluster) -> None:
+    # A repeated subject: the console's own simulator keeps its renderer across the repeats, so
+    # the local batch gives the same scans only if it seeds the renderer per scan as the others do.
     from server.trial_jobs import TrialSpec
     from ultrahit.anatomy import Population
     from ultrahit.evaluation.trials import run_trials
     pop = Population()
-    ids = tuple(pop.split("test")[:2])
-    trials = _trial_manager()
-    try:
-        job = trials.submit(TrialSpec("rule-based", ids, seed=3, cluster=cluster.scheduler_address))
-        end = _wait_for_batch(trials, job["trial_id"], 540)
-    finally:
-        trials.shutdown()
-    assert end["state"] == "done", end["error"]
-    assert end["completed"] == 2 and end["progress"] == 1.0 and end["summary"]["scans"] == 2
-    here = [r.to_dict() for r in run_trials("rule-based", [pop.subject(s) for s in ids], seed=3, progress=False)]
+    ids = tuple(pop.split("test")[:1])
+    here = [r.to_dict() for r in run_trials("rule-based", [pop.subject(s) for s in ids], repeats=2, seed=3,
+                                            progress=False)]
     for r in here:
         r["n_actions"] = len(r.pop("actions"))
-    assert end["results"] == here
+    for where in (cluster.scheduler_address, None):
+        trials = _trial_manager()
+        try:
+            job = trials.submit(TrialSpec("rule-based", ids, repeats=2, seed=3, cluster=where))
+            end = _wait_for_batch(trials, job["trial_id"], 540)
+        finally:
+            trials.shutdown()
+        assert end["state"] == "done", end["error"]
+        assert end["completed"] == 2 and end["progress"] == 1.0 and end["summary"]["scans"] == 2
+        assert end["results"] == here, where
