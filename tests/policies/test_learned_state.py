@@ -69,3 +69,9 @@ def test_neither_policy_runs_the_other_kind_of_run(state_run, sim_run):
         UltraHiTPolicy(run=str(state_run))
     with pytest.raises(RunFolderError, match="trained on images"):
         UltraHiTStatePolicy(run=str(sim_run))
+
+
+def test_a_state_runs_card_says_it_reads_the_simulators_state(state_run):
+    card = (state_run / "README.md").read_text()
+    assert "Privileged decision ceiling" in card and "never scan a patient" in card
+    assert "tiny test preset" not in card and "features cached once per frame" not in card

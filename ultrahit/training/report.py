@@ -77,7 +77,12 @@ def write_card(run: Path, s: dict[str, Any]) -> Path:
          "- Corrector trained on corrective frames only (label.gate == 1); gate on every frame of its stage; "
          "one gate and one corrector per stage; windows restart at the stage change.",
          ]
-    if preset.heads.shared_encoder:
+    if preset.inputs == "expert_state":
+        L.append("- Privileged decision ceiling: every model reads the expert's state features "
+                 "(`label.expert_state`, exact, from the simulator) in place of an image encoder's; the "
+                 "\"encoder\" passes them through unchanged. It can never scan a patient: it bounds what an "
+                 "image encoder could give these heads.")
+    elif preset.heads.shared_encoder:
         L.append("- The gate and corrector use the Stop Model's encoder **frozen**, on features cached once per "
                  "frame; that encoder was pre-trained on the stop label plus privileged auxiliary targets "
                  f"(view scores, d1..d6, stage, gate; weight {preset.stop.aux_weight}). Its auxiliary head is "
@@ -107,7 +112,11 @@ def write_card(run: Path, s: dict[str, Any]) -> Path:
         L += ["", "## Offline evaluation (Table II)", "", table2.read_text()]
     if preset.name != "paper":
         L += ["", "## Deviations from the paper's recipe", ""]
-        L += [f"- {d}" for d in (CPU_DEVIATIONS if preset.name == "cpu" else ("tiny test preset: every size reduced",))]
+        deviations = {"cpu": CPU_DEVIATIONS,
+                      "state": ("the cpu preset's heads and optimiser, fed the expert's state in place of images "
+                                "(a diagnostic; the paper has no such model)",),
+                      "tiny": ("tiny test preset: every size reduced",)}
+        L += [f"- {d}" for d in deviations.get(preset.name, (f"preset {preset.name!r}: see its settings below",))]
     L += ["", "## Preset", "", "```json", json.dumps(p, indent=1), "```", ""]
     atomic_write_bytes(run / "README.md", "\n".join(L).encode())
     return run / "README.md"
