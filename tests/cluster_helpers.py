@@ -108,3 +108,8 @@ def suicide_job(arg: int) -> int:
     import signal
     os.kill(os.getpid(), signal.SIGKILL)
     return arg
+
+
+def environment_variable(name: str) -> str | None:
+    """The value of an environment variable in the worker process that runs this job."""
+    return os.environ.get(name)

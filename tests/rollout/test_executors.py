@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from cluster_helpers import (
     busy_worker_pid,
+    environment_variable,
     free_port,
     inet_addresses,
     loopback_cluster,
@@ -311,3 +312,16 @@ def test_the_consoles_trials_on_a_cluster_are_the_scans_of_ultrahit_trials(clust
         assert end["state"] == "done", end["error"]
         assert end["completed"] == 2 and end["progress"] == 1.0 and end["summary"]["scans"] == 2
         assert end["results"] == here, where
+
+
+
+@pytest.mark.timeout(120)
+def test_a_local_clusters_workers_keep_the_default_allocator(monkeypatch) -> None:
+    # Dask's default trims the heap on every free, which slowed a scan by half inside a worker;
+    # the one-thread BLAS setting (one worker process per core) stays. A nanny writes its
+    # variables into its own process's environment, so an earlier cluster of this test process
+    # left it there: a command starts from a clean one.
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with DaskCluster("local", workers=1) as ex:
+        got = list(ex.map_ordered(environment_variable, ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS"]))
+    assert got == [None, "1"]
