@@ -217,10 +217,10 @@ class DaskCluster(Executor):
         self._threads, self._threads_at = 0, 0.0
         if address == LOCAL:
             # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc hand
-            # every freed frame buffer back to the kernel: a scan then spent 8.7 s inside a worker
-            # against 5.6 s in a pool worker (bench/bench_cluster.py), and the same once it was left
-            # out. The one-thread BLAS settings stay (one process per core).
-            # (None unsets a variable there; one set in the driver's own environment still passes on.)
+            # every freed frame buffer back to the kernel: a scan inside such a worker ran about
+            # half again as long as in a pool worker (bench/bench_cluster.py). The one-thread BLAS
+            # settings stay (one process per core). None unsets a variable there; one set in the
+            # driver's own environment still passes on.
             with dask.config.set({"distributed.scheduler.allowed-failures": self.retries,
                                   "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
                 self._cluster = distributed.LocalCluster(host="127.0.0.1", n_workers=max(self.workers, 1),
