@@ -41,6 +41,8 @@ class ConsoleConfig:
         token: control token for motion and recording endpoints (None: ``ULTRAHIT_TOKEN``,
             else generated at start).
         dataset_root: where recordings are saved (``datasets/console``).
+        reports_root: where each autonomous scan's end-of-scan report is saved (``None``: beside
+            the dataset, ``<dataset_root>-reports``, e.g. ``datasets/console-reports``).
         population_seed, population_size: the subject population (ids S0000.., splits).
         default_subject: the subject loaded at start, so teleop works at once (``standard``).
         display_fps: ultrasound display frames rendered per second (20; >= 15 required).
@@ -76,6 +78,7 @@ class ConsoleConfig:
     public_host: str | None = None
     token: str | None = None
     dataset_root: Path = Path("datasets/console")
+    reports_root: Path | None = None
     population_seed: int = 2025
     population_size: int = 200
     default_subject: str = "standard"
@@ -125,6 +128,15 @@ class ConsoleConfig:
                              "(created if missing)")
         if not isinstance(self.max_trial_scans, int) or self.max_trial_scans < 1:
             raise ValueError(f"ConsoleConfig.max_trial_scans must be a positive integer, got {self.max_trial_scans!r}")
+
+    @property
+    def reports_dir(self) -> Path:
+        """The folder of the end-of-scan reports (:mod:`server.scan_report`)."""
+        if self.reports_root is not None:
+            return Path(self.reports_root)
+        root = Path(self.dataset_root)
+        root = root if root.name else root.resolve()  # "." or "/" has no name to extend
+        return root.with_name(f"{root.name or 'console'}-reports")
 
     def resolved(self) -> tuple["ConsoleConfig", bool]:
         """A copy with the token filled in, and whether it was generated here."""

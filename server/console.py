@@ -15,6 +15,7 @@ import logging
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from ultrahit.anatomy import Population
@@ -27,9 +28,12 @@ from .control import ControlLeases, Lease, check_token
 from .errors import Conflict, ConsoleError, InvalidRequest, NotFound, Unavailable
 from .policies import AutonomyChoice, PolicyPool, choose_default
 from .recorder import RecorderService
+from .replay import ReplayLibrary
+from .scan_report import ScanReports
 from .scan_run import ScanRun
 from .sim_loop import MODES, SimulationLoop
 from .subjects import SubjectCatalog, public_subject_id
+from .timeline import ScanTimeline, gate_threshold, stop_thresholds
 from .trial_jobs import TrialManager, TrialSpec
 
 log = logging.getLogger(__name__)
@@ -54,8 +58,13 @@ class ConsoleService:
         self.backend = SimBackend(self.env_config, cfg.estop_stiffness_scale)
         self.leases = ControlLeases(cfg.lease_timeout_s)
         self.recorder = RecorderService(cfg.dataset_root, fps=1.0 / self.env_config.decision_period_s)
+        #: Saved episodes read back for replay (REST and the viser replay tab; never the tick path).
+        self.replay = ReplayLibrary(cfg.dataset_root)
         self.loop = SimulationLoop(self.backend, cfg, self.recorder, self.leases)
         self.loop.autonomy = self.autonomy.public()
+        #: Each autonomous scan's report, written on its own thread when the scan ends.
+        self.reports = ScanReports(cfg.reports_dir)
+        self.loop.scan_ended = self.reports.submit
         self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans,
                                    pool=PolicyPool(cfg.run, image_size=size))
         self._prep_lock = threading.Lock()
@@ -80,6 +89,7 @@ class ConsoleService:
         self.leases.revoke()
         self.trials.shutdown()
         self.loop.stop()
+        self.reports.close()
         self.recorder.close()
 
     # --- who is asking ---------------------------------------------------------------------
@@ -257,7 +267,8 @@ class ConsoleService:
                 prepared = self._prepare(spec)
                 scan_id = f"A{next(self._scan_ids):04d}"
                 scan = ScanRun(scan_id, policy, spec, bool(record), bool(getattr(pol, "privileged", False)),
-                               run_folder=key[1])
+                               run_folder=key[1], timeline=ScanTimeline(scan_id, policy, stop_thresholds(pol),
+                                                                        gate_threshold(pol)))
                 if record:
                     motion_json = json.dumps({"motion": spec.motion or "still", "seed": spec.seed})
                     who = (operator or f"policy:{policy}").strip()
@@ -285,7 +296,7 @@ class ConsoleService:
     def abort_scan(self) -> dict[str, Any]:
         return self.loop.call("abort_scan")
 
-    def scan(self, scan_id: str) -> dict[str, Any]:
+    def _scan_state(self, scan_id: str) -> dict[str, Any]:
         snap = self.loop.snapshot.get("scan")
         if snap and snap.get("scan_id") == scan_id:
             return snap
@@ -294,8 +305,31 @@ class ConsoleService:
             raise NotFound(f"no scan {scan_id!r}")
         return found
 
+    def scan(self, scan_id: str) -> dict[str, Any]:
+        """A scan's state and result, with its report's state and links."""
+        return self.reports.annotate(self._scan_state(scan_id))
+
     def current_scan(self) -> dict[str, Any] | None:
-        return self.loop.snapshot.get("scan")
+        snap = self.loop.snapshot.get("scan")
+        return None if snap is None else self.reports.annotate(snap)
+
+    # --- decision timeline and end-of-scan report (server.timeline, server.scan_report) ------------
+    def scan_timeline(self, scan_id: str, since: int = 0) -> dict[str, Any]:
+        """The scan's decisions from index ``since`` on: live for the console's current (or
+        last) scan, from its saved report for an earlier one."""
+        run = self.loop.scan
+        if run is not None and run.scan_id == scan_id and run.timeline is not None:
+            return run.timeline.public(since)
+        self._scan_state(scan_id)  # NotFound for a scan this console never ran
+        return self.reports.saved_timeline(scan_id, since)
+
+    def scan_report(self, scan_id: str) -> dict[str, Any]:
+        return self.reports.view(self._scan_state(scan_id))
+
+    def report_file(self, scan_id: str, name: str) -> Path:
+        """The path of a written report file (``name``: a key of server.scan_report.FILES)."""
+        self._scan_state(scan_id)
+        return self.reports.path(scan_id, name)
 
     # --- trials --------------------------------------------------------------------------------
     def submit_trials(self, policy: str, subjects: list[str] | None, split: str | None, count: int | None,

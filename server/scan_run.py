@@ -22,9 +22,10 @@ from typing import Any, Callable
 
 from ultrahit.env.backend import EpisodeSpec
 from ultrahit.policies import Decision, Policy
-from ultrahit.rollout.scan import ScanTally
+from ultrahit.rollout.scan import FAILURE_CLASSES, ScanTally
 
 from .subjects import public_subject_id
+from .timeline import ScanTimeline
 
 log = logging.getLogger(__name__)
 
@@ -51,15 +52,21 @@ class ScanRun:
     run_folder: str | None = None  # the learned policy's run folder
     #: What the last decision carried for display (see :func:`decision_view`).
     last_view: dict[str, Any] | None = None
+    #: Every decision of the scan, for the timeline plots and the end-of-scan report.
+    timeline: ScanTimeline | None = None
 
-    def note_decision(self, dec: Decision, stage: int, wait_ms: float | None = None) -> None:
+    def note_decision(self, dec: Decision, stage: int, wait_ms: float | None = None,
+                      obs: dict[str, Any] | None = None, info: dict[str, Any] | None = None) -> None:
         """Count a decision taken in ``stage`` (before it executes); ``wait_ms``: how long the
-        simulation waited for it (the policy thread's answer time)."""
+        simulation waited for it (the policy thread's answer time); ``obs`` / ``info``: the
+        observation it was taken on, for the timeline (``info``: simulation only)."""
         self.decisions += 1
         self.last_gate = dec.gate
         self.last_note = dec.note
         self.last_view = decision_view(dec, stage, wait_ms)
         self.tally.note_action(dec.action, stage)
+        if self.timeline is not None:
+            self.timeline.note(self.last_view, obs, info)
 
     def note_outcome(self, info: dict[str, Any]) -> bool:
         """Track consecutive lost views; True when the manual-abort rule fires."""
@@ -131,6 +138,9 @@ def build_result(run: ScanRun, summary: dict[str, Any], final_info: dict[str, An
                            int(spec.seed), summary, final_info, interrupted)
     out = res.to_dict()
     out["ended_by"] = interrupted or ("lost view" if run.tally.aborted else (final_info.get("reason") or "stopped"))
+    # The paper's class of a failed scan; None on success and for an interrupted scan (an
+    # emergency stop or abort is named in "failure" and "ended_by": nobody let it finish).
+    out["failure_class"] = res.failure if res.failure in FAILURE_CLASSES else None
     return out
 
 

@@ -130,7 +130,7 @@ class SimulationCommands:
         b = self.backend
         try:
             stage = int(b.last_obs["stage"])
-            run.note_decision(decision, stage, wait_ms)
+            run.note_decision(decision, stage, wait_ms, b.last_obs, b.last_info)
             res = self._begin(decision.action, decision)
         except (ValueError, RuntimeError) as e:
             self._end_scan(f"policy error: {e}")

@@ -77,6 +77,9 @@ class SimulationLoop(SimulationCommands):
         self.scans: dict[str, dict[str, Any]] = {}  # scan id -> public state (finished ones kept)
         #: The default autonomous policy and why (:class:`server.policies.AutonomyChoice`).
         self.autonomy: dict[str, Any] | None = None
+        #: Called on this thread when a scan ends (the console's end-of-scan report,
+        #: :meth:`server.scan_report.ScanReports.submit`): it must only hand the work on.
+        self.scan_ended: Callable[[ScanRun, SimBackend], None] | None = None
         self.watchdog_hold: str | None = None
         self.last_action: str | None = None
         self.last_result: dict[str, Any] | None = None  # teleop episode summary when it ends
@@ -375,6 +378,11 @@ class SimulationLoop(SimulationCommands):
         if self.worker is not None:
             self.worker.stop()
             self.worker = None
+        if self.scan_ended is not None:
+            try:
+                self.scan_ended(run, b)
+            except Exception:  # a report that cannot be queued must not stop the control loop
+                log.exception("queueing the report of scan %s failed", run.scan_id)
         if run.record and self.recorder.active and interrupted is None and run.result is not None:
             # A scan that ran to its end is saved as it went; an interrupted one stays open for
             # the operator to save (as a failure) or discard.

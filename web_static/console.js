@@ -231,11 +231,12 @@ function render(s) {
   const sc = s.scan;
   if (sc) {
     let t = `${sc.scan_id}: ${sc.policy} on ${sc.subject_id} — ${sc.state}, ${sc.decisions} decisions, ${sc.corrections} corrections`;
-    if (sc.result) t += ` — Final-ICA ${sc.result.final_ica ? "yes" : "no"}, Pass-ICA ${sc.result.pass_ica ? "yes" : "no"}, ${sc.result.scan_time_s.toFixed(1)} s, failure: ${sc.result.failure || "none"}`;
+    if (sc.state !== "running") t += " — " + uhTimeline.outcome(sc);  // names the failure class (timeline.js)
     $("scan-status").textContent = t;
   }
   renderAutonomy(s.autonomy);
   renderDecision(s.decision);
+  uhTimeline.update(s);  // the decision timeline and the end-of-scan report (timeline.js)
 }
 
 // --- the default autonomous policy and the policy's last decision -------------------------------

@@ -13,14 +13,14 @@ from .frames import DisplayFrames
 from .guard import BodyLimit
 from .openapi import install_document
 from .refusals import install_error_handlers
-from .routers import control, mode, recordings, safety, scans, state, stream, subjects, teleop, trials
+from .routers import control, mode, recordings, reports, safety, scans, state, stream, subjects, teleop, trials
 
 WEB_STATIC = Path(__file__).resolve().parents[2] / "web_static"
 
 # In this order the tags first appear in the OpenAPI document, which is the order of the
 # groups on the /docs page.
-ROUTERS = (state.router, subjects.router, scans.router, teleop.router, mode.router, control.router,
-           recordings.router, trials.router, safety.router, stream.router)
+ROUTERS = (state.router, subjects.router, scans.router, reports.router, teleop.router, mode.router,
+           control.router, recordings.router, trials.router, safety.router, stream.router)
 
 
 def index() -> FileResponse:

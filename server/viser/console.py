@@ -15,8 +15,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..image_overlay import ImageGeometry, annotate
+from ..scan_report import outcome_line
+from .camera import Framing, place_camera
 from .panel import ClientPanel
 from .scene import SceneView
+from .timeline import TimelineFeed
 
 if TYPE_CHECKING:
     from ..console import ConsoleService
@@ -135,19 +138,19 @@ def scan_markdown(snap: dict[str, Any]) -> str:
         return "No scan yet." + (f"\n\n{extra}" if extra else "")
     txt = f"**{s['scan_id']}** {s['policy']} on {s['subject_id']}: **{s['state']}**, {s['decisions']} decisions, " \
           f"{s['corrections']} corrections"
-    r = s.get("result")
-    if r:
-        txt += (f"\n\nFinal-ICA **{'yes' if r['final_ica'] else 'no'}**, Pass-ICA {'yes' if r['pass_ica'] else 'no'}, "
-                f"{r['scan_time_s']:.1f} s, failure: {r['failure'] or 'none'}")
+    if s.get("state") != "running":  # the outcome, naming the failure class (server.scan_report)
+        txt += f"\n\n**{_md(outcome_line(s))}**"
     return txt + (f"\n\n{extra}" if extra else "")
 
 
 class ViserConsole:
     """Starts the viser server and keeps every client's view current."""
 
-    #: From the patient's right side and above: arm, neck and probe in view (world frame:
-    #: robot base at the origin, the neck ~0.45 m out along +x, the feet toward +y).
+    #: Before the robot is known only (world frame: robot base at the origin, the neck ~0.45 m
+    #: out along +x, the feet toward +y); otherwise the camera frames the probe (.camera).
     CAMERA = ((1.00, 0.42, 0.50), (0.40, 0.0, 0.15))
+    #: Follow-the-probe camera updates per second (each one makes the tab re-render).
+    FOLLOW_HZ = 10.0
 
     def __init__(self, service: "ConsoleService", host: str, port: int, update_hz: float = 40.0,
                  detail: str = "full"):
@@ -165,6 +168,8 @@ class ViserConsole:
         self.scene = SceneView(self.server, probe.footprint_mm * 1e-3, probe.depth_mm * 1e-3,
                                service.env_config.sim.workspace, detail=detail)
         self.server.initial_camera.position, self.server.initial_camera.look_at = self.CAMERA
+        self._episode_key: Any = None  # the episode the initial camera (viser's own reset view) frames
+        self._reframe_at: float | None = None
         self.geometry = ImageGeometry(depth_mm=float(probe.depth_mm), width_mm=float(probe.footprint_mm))
         self.panels: dict[int, ClientPanel] = {}
         self._lock = threading.Lock()
@@ -172,6 +177,8 @@ class ViserConsole:
         self.server.on_client_disconnect(self._disconnect)
         self.update_hz = update_hz
         self._quit = threading.Event()
+        self.timeline = TimelineFeed()  # the current scan's decisions, for every panel's timeline chart
+        self._last_follow = 0.0
         self._thread = threading.Thread(target=self._run, name="viser-update", daemon=True)
         self._thread.start()
 
@@ -186,17 +193,17 @@ class ViserConsole:
             self.panels[client.client_id] = panel
 
     def _place_camera(self, client: Any) -> None:
-        """Point a new client's camera at the scene (the initial-camera defaults were not
-        applied reliably). Viser knows a client's camera only after its first report, so
-        if it has none yet, do it on that first report."""
+        """Point a new client's camera at the probe on the neck (the initial-camera defaults
+        were not applied reliably). Viser knows a client's camera only after its first
+        report, so if it has none yet, do it on that first report."""
         def place(_cam: Any = None) -> None:
             if getattr(client, "_ultrahit_camera_set", False):
                 return
-            try:
-                client.camera.position, client.camera.look_at = self.CAMERA
+            framing = self.scene.framing(self.service.state())
+            if framing is None:
+                framing = Framing(np.array(self.CAMERA[0]), np.array(self.CAMERA[1]), "default", False)
+            if place_camera(client, framing):
                 client._ultrahit_camera_set = True
-            except AssertionError:  # no camera state yet
-                pass
         place()
         if not getattr(client, "_ultrahit_camera_set", False):
             client.camera.on_update(place)
@@ -206,6 +213,20 @@ class ViserConsole:
             panel = self.panels.pop(client.client_id, None)
         if panel is not None:
             panel.release()  # its lease goes: a teleop motion in progress is then held by the watchdog
+
+    def _frame_episode(self, snap: dict[str, Any], now: float) -> None:
+        """Aim viser's own *Reset view* (the initial camera) at the probe of a new episode,
+        once the probe has settled at its start (1 s after the episode changed)."""
+        ep = snap.get("episode") or {}
+        key = (id(self.service.backend.env), ep.get("subject_id"), ep.get("start"), ep.get("seed"))
+        if key != self._episode_key:
+            self._episode_key, self._reframe_at = key, now + 1.0
+        if self._reframe_at is not None and now >= self._reframe_at:
+            self._reframe_at = None
+            framing = self.scene.framing(snap)
+            if framing is not None:
+                self.server.initial_camera.position = framing.eye
+                self.server.initial_camera.look_at = framing.target
 
     def stop(self) -> None:
         self._quit.set()
@@ -237,6 +258,7 @@ class ViserConsole:
             self.scene.update_robot(np.array(rob["q"]), np.array(rob["pose"]))
             if rob.get("patient_pose"):
                 self.scene.update_patient(np.array(rob["patient_pose"]))
+            self._frame_episode(snap, now)
         fid, img = svc.loop.display_frame()
         if img is not None and fid != last_frame:
             # Depth scale (cm) and orientation marker always; vessel labels for the panels
@@ -260,8 +282,17 @@ class ViserConsole:
             t, v = svc.loop.history.series()
             safe = float((rob or {}).get("safe_force_n", 10.0))
             banner, status, scan = banner_html(snap), status_html(snap), scan_markdown(snap)
+            run = svc.loop.scan  # its timeline's chart data are rebuilt only when a decision arrived
+            self.timeline.update(run.timeline if run is not None else None)
             for p in panels:  # (no lease renewal here: each tab heartbeats itself, see server.viser.js)
                 p.show_state(snap, banner, status, scan)
                 p.show_plots(t, v, safe)
+                p.show_timeline(self.timeline)
             last_slow = now
+        if now - self._last_follow >= 1.0 / self.FOLLOW_HZ:
+            self._last_follow = now
+            for p in panels:
+                if rob:
+                    p.follower.update(np.array(rob["pose"][:3]))
+                p.replay.tick()
         return last_frame, last_slow, last_plane

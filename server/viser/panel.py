@@ -5,7 +5,9 @@ Top to bottom: status banner and EMERGENCY STOP (always visible, large, Space / 
 ultrasound (depth scale, orientation marker, optional vessel labels), status (stage, actions,
 gate, force, scan timer, real-time factor, recording), force and torque plots of the last 10 s
 with the safe-force line, then Control (token, take control, mode), Episode (subject from the
-cohort lists, start condition) and tabs Teleop / Autonomous / Recording / Scene.
+cohort lists, start condition) and tabs Teleop / Autonomous / Recording / Replay (a saved
+episode frame by frame: :mod:`server.viser.replay`) / Scene (follow the probe, reset view,
+vessels).
 
 One click: with the token entered, *Start scan* takes control, switches to autonomous mode
 and starts; *Start recording* likewise in teleop mode. Controls that cannot act say why.
@@ -22,7 +24,10 @@ import numpy as np
 from ultrahit.policies import available_policies
 
 from ..errors import ConsoleError, LeaseRequired
+from .camera import ProbeFollower, place_camera
 from .js import ESTOP_LABEL, estop_js, lease_heartbeat_js, run_js
+from .replay import ReplayControls
+from .timeline import TimelineFeed, add_timeline_plot, legend_html
 
 if TYPE_CHECKING:
     from ..console import ConsoleService
@@ -158,6 +163,10 @@ class ClientPanel:
             self.abort_btn.on_click(lambda _e: self._do("Abort scan", self.service.abort_scan))
             self.scan_why = gui.add_markdown("")
             self.scan_md = gui.add_markdown("No scan yet.")
+            # The scan's decisions (server.viser.timeline), redrawn as they arrive.
+            self.timeline_plot = add_timeline_plot(gui)
+            gui.add_html(legend_html())
+            self._timeline_key: tuple[str, int] | None = None
         with tabs.add_tab("Recording"):
             self.notes = gui.add_text("Notes", "", multiline=True)
             self.rec_btn = gui.add_button("Start recording", color="grape", icon=viser.Icon.PLAYER_RECORD,
@@ -171,7 +180,16 @@ class ClientPanel:
                                                           ok="discarded"))
             self.rec_why = gui.add_markdown("")
             gui.add_markdown("In teleop, press *Stop stage (x)* to end stage 1, then again to end stage 2.")
+        with tabs.add_tab("Replay"):
+            probe = service.env_config.probe
+            self.replay = ReplayControls(client, service.replay, probe.footprint_mm * 1e-3, probe.depth_mm * 1e-3)
         with tabs.add_tab("Scene"):
+            # The 3-D view: back to the probe on the neck, or keep it in view as it moves.
+            self.follower = ProbeFollower(client)
+            self.follow = gui.add_checkbox("Follow the probe", False, hint="the camera moves with the probe")
+            self.follow.on_update(lambda _e: self.follower.set_enabled(self.follow.value))
+            reset = gui.add_button("Reset view", hint="the camera back to the probe on the neck")
+            reset.on_click(lambda _e: self._reset_view())
             vs = gui.add_checkbox("Show vessels", scene.vessels_visible)
             vs.on_update(lambda _e: scene.set_vessels_visible(vs.value))
             self.labels_on = gui.add_checkbox("Vessel labels on the image", False,
@@ -267,6 +285,11 @@ class ClientPanel:
     def _start_recording(self) -> None:
         self.service.start_recording(*self._episode(), operator=self.operator.value.strip(), notes=self.notes.value)
 
+    def _reset_view(self) -> None:
+        framing = self.scene.framing(self.service.state())
+        if framing is not None:
+            place_camera(self.client, framing)
+
     def release(self) -> None:
         """Give the lease back (the tab went away)."""
         if self.lease_id:
@@ -290,6 +313,12 @@ class ClientPanel:
         x, v = x[keep], v[keep]
         self.force_plot.data = (x, v[:, 0], v[:, 7], np.full_like(x, safe))
         self.torque_plot.data = (x, v[:, 4], v[:, 5], v[:, 6])
+
+    def show_timeline(self, feed: TimelineFeed) -> None:
+        """The current scan's decisions, sent only when this tab has not seen them."""
+        if feed.key != self._timeline_key:
+            self.timeline_plot.data = feed.data
+            self._timeline_key = feed.key
 
     def show_state(self, snap: dict[str, Any], banner: str, status: str, scan_md: str) -> None:
         latched = bool((snap.get("estop") or {}).get("latched"))

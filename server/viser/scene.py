@@ -5,7 +5,8 @@ Frames (viser scene tree, world = robot base, z up):
 - ``/robot/<link>``: one frame per Panda link (posed from the snapshot's joint angles) with
   the link's visual mesh; ``/robot/probe`` carries the F/T sensor and probe housing.
 - ``/probe_tip``: the probe frame (ARCHITECTURE.md); the live B-mode image is drawn in its
-  y-z plane, from the face to the display depth -- where the beam actually looks.
+  y-z plane, from the face to the display depth -- where the beam actually looks -- with a
+  yellow outline that stays readable when the texture is small or dim (software WebGL).
 - ``/patient``: the patient frame (moves with patient motion), with the semi-transparent neck
   skin, the vessels (a toggle) and the workspace box the probe commands are clipped to.
 """
@@ -22,11 +23,14 @@ from ultrahit.robot.arm import ToolConfig, arm_description
 from ultrahit.robot.sim import WorkspaceBox
 
 from ..meshes import MeshPart, box_edges, link_meshes, link_poses, tube
+from .camera import Framing, ViewFramer
 
 log = logging.getLogger(__name__)
 
 VESSEL_COLORS = {"CCA": (200, 30, 40), "ICA": (235, 90, 40), "ECA": (220, 120, 160), "IJV": (40, 80, 200)}
 SKIN_COLOR = (236, 190, 160)
+#: The image plane's outline: a colour nothing else in the scene has.
+PLANE_COLOR = (255, 210, 0)
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -80,6 +84,12 @@ class SceneView:
                                         render_height=self.depth, format="jpeg", jpeg_quality=70,
                                         wxyz=_wxyz(np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])),
                                         position=(0.0, 0.0, self.depth / 2), cast_shadow=False)
+        hw = self.footprint / 2
+        corners = np.array([[0, -hw, 0], [0, hw, 0], [0, hw, self.depth], [0, -hw, self.depth]], dtype=np.float32)
+        sc.add_line_segments("/probe_tip/outline", np.stack([corners, np.roll(corners, -1, axis=0)], axis=1),
+                             colors=PLANE_COLOR, thickness=4.0, thickness_units="screen")
+        #: Where a tab's camera goes (on connect, *Reset view*, a new episode): see .camera.
+        self.framer = ViewFramer(self.arm, self.depth)
         self.patient = sc.add_frame("/patient", show_axes=False)
         # The bed under the neck (SceneConfig defaults: 2.0 x 0.6 x 0.05 m, top 0.10 m below P).
         sc.add_box("/patient/bed", dimensions=(2.0, 0.6, 0.05), position=(0.35 - 1.0, 0.0, -0.10 - 0.025),
@@ -123,6 +133,15 @@ class SceneView:
         self.probe.position = probe_pose7[:3]
         self.probe.wxyz = probe_pose7[3:]
 
+    def framing(self, snap: dict[str, Any]) -> Framing | None:
+        """The view of the probe on the neck for this snapshot (None: no robot yet)."""
+        rob = snap.get("robot")
+        if not rob:
+            return None
+        patient = rob.get("patient_pose")
+        return self.framer.frame(np.array(rob["q"]), np.array(rob["pose"]),
+                                 np.array(patient) if patient else None)
+
     def update_patient(self, pose7: np.ndarray) -> None:
         if self._last_patient is not None and np.allclose(pose7, self._last_patient, atol=1e-7):
             return
@@ -158,7 +177,7 @@ class SceneView:
         ws = self.workspace
         if ws.frame == "patient":
             sc.add_line_segments("/patient/workspace", box_edges(np.array(ws.lower), np.array(ws.upper)),
-                                 colors=(90, 160, 90), line_width=1.5)
+                                 colors=(90, 160, 90), thickness=1.5, thickness_units="screen")
 
     def _add_skin(self, anatomy: Anatomy, sectors: int = 16, slabs: int = 4) -> list[Any]:
         """The neck skin as translucent patches, each its own scene node.

@@ -1,6 +1,7 @@
 """End to end in a real headless Chromium, driven by Playwright: the operator page and the viser
 tab as a sonographer uses them: e-stop, one click, disabled controls that say why, the live force
-plot, the viser tab's own lease heartbeat and its e-stop shortcut.
+plot, the viser tab's own lease heartbeat and its e-stop shortcut, its 3-D view of the probe on
+the neck (follow, reset) and its replay of a recorded episode.
 
 Playwright (the ``dev`` extra) drives the system's Chromium (``executable_path``, installed by
 ``scripts/install_test_deps.sh``): no browser of Playwright's own is downloaded
@@ -16,8 +17,13 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+import cv2
+import numpy as np
 import pytest
 from console_helpers import TOKEN, Api, fresh_state, live_console, wait_until
+
+from server.viser.camera import ViewFramer, quat_wxyz_to_matrix, segment_hits
+from ultrahit.data import ULTRASOUND_IMAGE_KEY, DatasetReader
 
 pytestmark = pytest.mark.browser
 
@@ -289,3 +295,266 @@ def test_operator_page_shows_the_learned_policy_live(tmp_path, sim_run, browser)
         if not page.evaluate("document.getElementById('abort-scan').disabled"):
             Clicks(page)("#abort-scan")
         page.context.close()
+
+
+# --- The viser tab's 3-D view and replay (issue 28 §1, §4) -----------------------------------
+# The view opens on the probe on the neck: with the camera pose and field of view the tab itself
+# reports to viser, the probe's face and its image plane project into the part of the canvas the
+# control panel leaves free, large enough to read, with no Panda link on the lines of sight; the
+# screenshot shows the image plane's outline there. Follow the probe / Reset view act. A recorded
+# episode replays in the tab frame for frame as the dataset reader reads it.
+
+ESTOP_SHOWN = "[...document.querySelectorAll('button')].some(b => b.textContent.includes('EMERGENCY STOP'))"
+
+
+def _camera(client: Any, timeout: float = 30.0) -> dict[str, Any]:
+    """The camera the tab reports (pose, vertical fov, canvas size in pixels)."""
+    def get() -> dict[str, Any] | None:
+        try:
+            c = client.camera
+            return {"position": np.array(c.position), "wxyz": np.array(c.wxyz), "look_at": np.array(c.look_at),
+                    "fov": float(c.fov), "width": int(c.image_width), "height": int(c.image_height)}
+        except AssertionError:  # no report yet
+            return None
+    return wait_until(get, timeout, what="the tab's camera state")
+
+
+def project(cam: dict[str, Any], points: np.ndarray) -> np.ndarray:
+    """Pixel coordinates ``(N, 3)``: u (right), v (down), depth, of world points seen by ``cam``
+    (viser's camera: OpenCV axes, x right, y down, z forward; ``fov`` vertical)."""
+    R = quat_wxyz_to_matrix(cam["wxyz"])
+    p = (np.atleast_2d(points) - cam["position"]) @ R  # world -> camera: R^T (p - t)
+    f = cam["height"] / 2 / np.tan(cam["fov"] / 2)
+    u = cam["width"] / 2 + f * p[:, 0] / p[:, 2]
+    v = cam["height"] / 2 + f * p[:, 1] / p[:, 2]
+    return np.stack([u, v, p[:, 2]], axis=1)
+
+
+def plane_corners(probe7: np.ndarray, footprint: float, depth: float) -> np.ndarray:
+    p, R = np.asarray(probe7[:3]), quat_wxyz_to_matrix(probe7[3:7])
+    return np.array([p + R @ np.array([0.0, y, z]) for y in (-footprint / 2, footprint / 2) for z in (0.0, depth)])
+
+
+def changed_pixels(a_path: Any, b_path: Any, right: float) -> np.ndarray:
+    """Where two screenshots differ (left of ``right``: the canvas the panel leaves free)."""
+    a, b = (cv2.imread(str(p)).astype(int) for p in (a_path, b_path))
+    mask = np.abs(a - b).max(axis=2) > 40
+    mask[:, int(right):] = False
+    return mask
+
+
+def settled_shot(page: Any, tmp_path: Path, name: str, right: float, box: tuple[int, int, int, int],
+                 timeout: float = 60.0) -> Path:
+    """A screenshot once the rendering has settled: two in a row that differ outside ``box``
+    in under 0.2 % of the free canvas (software WebGL finishes loading the scene's lighting
+    and textures seconds after the first frames)."""
+    x0, y0, x1, y1 = box
+    prev, end, n = None, time.monotonic() + timeout, 0
+    while True:
+        n += 1
+        path = _shot(page, tmp_path, f"{n}-{name}")
+        if prev is not None:
+            changed = changed_pixels(prev, path, right)
+            changed[max(0, y0):y1, max(0, x0):x1] = False
+            if changed.sum() < 0.002 * right * changed.shape[0] or time.monotonic() > end:
+                final = tmp_path / name
+                final.write_bytes(path.read_bytes())
+                return final
+        prev = path
+        time.sleep(1.0)
+
+
+def test_viser_view_frames_the_probe_on_the_neck(tmp_path, browser):
+    with live_console(tmp_path, viser=True, viser_detail="light") as srv:
+        page = open_page(browser, srv.viser_url + "/", 1000, 700)
+        page.set_default_timeout(180_000)  # screenshots of software WebGL on a loaded machine
+        wait_js(page, ESTOP_SHOWN, timeout=180)
+        _settled(page, timeout=180)
+        panel = _viser_panel(srv)
+        client, scene = panel.client, srv.viser.scene
+        framing = scene.framing(srv.service.state())
+        assert framing is not None and framing.clear, framing
+        # The server placed the tab's camera: the tab reports it back.
+        cam = wait_until(lambda: (lambda c: c if np.linalg.norm(c["look_at"] - framing.target) < 1e-3 and
+                                  np.linalg.norm(c["position"] - framing.eye) < 1e-3 else None)(_camera(client)),
+                         60, what="the tab's camera at the probe framing")
+        width, height = page.evaluate("[innerWidth, innerHeight]")
+        assert (cam["width"], cam["height"]) == (width, height)
+        # The projection is the tab's: what it looks at is the canvas centre.
+        u, v, d = project(cam, cam["look_at"])[0]
+        assert abs(u - width / 2) < 2 and abs(v - height / 2) < 2 and d > 0
+
+        snap = srv.service.state()
+        probe7, q = np.array(snap["robot"]["pose"]), np.array(snap["robot"]["q"])
+        free_right = page.evaluate("[...document.querySelectorAll('button')].find(b => b.textContent.includes("
+                                   "'EMERGENCY STOP')).getBoundingClientRect().left") - 10
+        corners = plane_corners(probe7, scene.footprint, scene.depth)
+        pts = project(cam, np.vstack([probe7[:3], corners]))
+        assert (pts[:, 2] > 0.05).all(), "the probe is behind the camera or inside its near range"
+        assert ((pts[:, 0] > 0) & (pts[:, 0] < free_right) & (pts[:, 1] > 0) & (pts[:, 1] < height)).all(), \
+            f"the probe or its image plane lies outside the free canvas (x < {free_right:.0f}): {pts[:, :2]}"
+        span = np.ptp(pts[:, :2], axis=0)
+        assert span.max() > 60, f"the image plane spans only {span} px: the probe is a speck in the distance"
+        # No Panda link between the camera and the probe face, image plane or housing; the eye
+        # is not inside the arm.
+        framer = ViewFramer(scene.arm, scene.depth)
+        tris = framer.arm_triangles(q)
+        for target in framer.sight_targets(probe7):
+            assert not segment_hits(tris, cam["position"], target), f"an arm link hides {target}"
+        assert np.min(np.linalg.norm(tris.reshape(-1, 3) - cam["position"], axis=1)) > 0.05
+
+        # The screenshot shows the probe's image plane (texture, outline, axes) where the
+        # projection puts it: hidden, then shown again, the pixels that change lie in its box.
+        x0, y0 = np.floor(pts[:, :2].min(axis=0)).astype(int) - 15
+        x1, y1 = np.ceil(pts[:, :2].max(axis=0)).astype(int) + 15
+        box = (int(x0), int(y0), int(x1), int(y1))
+        shown = settled_shot(page, tmp_path, "viser_view.png", free_right, box)
+        scene.probe.visible = False
+        try:
+            hidden = settled_shot(page, tmp_path, "viser_view_plane_hidden.png", free_right, box)
+        finally:
+            scene.probe.visible = True
+        changed = changed_pixels(hidden, shown, free_right)
+        inside = int(changed[max(0, y0):y1, max(0, x0):x1].sum())
+        assert inside >= 500, f"the image plane is not seen where the probe projects ({inside} px in {box})"
+        assert inside >= 0.9 * changed.sum(), f"{changed.sum() - inside} changed pixels lie outside the probe's box"
+        assert np.ptp(cv2.imread(str(shown))[:, :int(free_right)]) > 100  # a rendered scene, not a blank canvas
+
+        # Follow the probe (the Scene tab's checkbox; set here as its click would, since a click
+        # into a tab busy with software WebGL can wait for minutes): the camera follows the probe.
+        page.get_by_role("tab", name="Scene").click()
+        panel.follow.value = True
+        assert panel.follower.enabled
+        api = Api(srv, "view-test")
+        api.acquire()
+        before_cam, before_probe = _camera(client)["look_at"], probe7[:3]
+        for _ in range(2):  # 2 mm sideways, one decision after the other
+            api.ok(api.post("/api/teleop/action", {"action": "right", "wait": True}))
+            wait_until(lambda: not (lambda a: a["current"] or a["queued"])(api.state()["action"]), 60,
+                       what="the motion to finish")
+        after_probe = np.array(srv.service.state()["robot"]["pose"][:3])
+        assert np.linalg.norm(after_probe - before_probe) > 1e-3  # it moved
+
+        def followed() -> bool:
+            moved = _camera(client)["look_at"] - before_cam
+            return bool(np.linalg.norm(moved - (np.array(srv.service.state()["robot"]["pose"][:3]) - before_probe))
+                        < 1e-3)
+        wait_until(followed, 10, what="the camera to follow the probe")
+        # Reset view: the camera somewhere else, then back at the probe framing.
+        panel.follow.value = False
+        assert not panel.follower.enabled
+        client.camera.position = (1.5, 1.5, 1.5)
+        client.camera.look_at = (0.0, 0.0, 0.0)
+        wait_until(lambda: np.linalg.norm(_camera(client)["position"] - 1.5) < 1e-3, 10, what="the camera moved away")
+        panel._reset_view()  # what the Reset view button runs
+        again = scene.framing(srv.service.state())
+        wait_until(lambda: np.linalg.norm(_camera(client)["position"] - again.eye) < 1e-3, 10,
+                   what="the camera back at the probe")
+        api.close()
+        page.context.close()
+
+
+def test_viser_replays_a_recorded_episode(tmp_path, browser):
+    with live_console(tmp_path, viser=True, viser_detail="light") as srv:
+        api = Api(srv, "replay-test")
+        api.acquire()
+        api.ok(api.post("/api/recordings/start", {"subject": "standard", "start": "good", "operator": "Dr Ada"}))
+        for a in ("forward", "l", "stop", "yaw+", "x"):
+            api.ok(api.post("/api/teleop/action", {"action": a, "wait": True}))
+        wait_until(lambda: api.state()["recording"]["frames"] == 5, 10, what="5 frames")
+        api.ok(api.post("/api/recordings/save", {"notes": "replay in viser"}))
+        api.close()
+        page = open_page(browser, srv.viser_url + "/", 1100, 1100)
+        page.set_default_timeout(180_000)  # screenshots of software WebGL on a loaded machine
+        wait_js(page, ESTOP_SHOWN, timeout=180)
+        _settled(page, timeout=180)
+        panel = _viser_panel(srv)
+        rp = panel.replay
+        page.get_by_role("tab", name="Replay").click()
+        wait_until(lambda: rp.index == 0, 30, what="the saved episode listed and its first frame shown")
+
+        reader = DatasetReader(srv.config.dataset_root)
+        positions = reader.episode_positions(0)
+        # The playback buttons' clicks run command() (called here: a click into a tab busy with
+        # software WebGL can wait for minutes).
+        rp.command("step ▶")
+        rp.command("step ▶")
+        assert rp.index == 2 and rp.slider.value == 2 and "stop" in rp.info.content
+        rp.command("◀ step")
+        assert rp.index == 1
+        rp.command("play")
+        wait_until(lambda: rp.index == len(positions) - 1 and not rp.playing, 30, what="play to the end")
+        time.sleep(0.5)
+        _shot(page, tmp_path, "viser_replay.png")
+        # Frame for frame: the image shown, the 3-D probe pose and the labels are the reader's.
+        for i, p in enumerate(positions):
+            rp.show(i)
+            want = reader.frame(p)
+            assert np.array_equal(rp.image.image[:, :, 0], want[ULTRASOUND_IMAGE_KEY][:, :, 0]), i
+            assert rp.shown.png == reader.image_bytes(ULTRASOUND_IMAGE_KEY, reader.global_index(p))
+            assert np.allclose(rp.ghost.position, want["observation.state"][:3], atol=0, rtol=0)
+            assert np.allclose(rp.ghost.wxyz, want["observation.state"][3:7] / np.linalg.norm(
+                want["observation.state"][3:7]), atol=1e-6)
+            assert rp.shown.action == int(want["action"]) and rp.shown.labels["stage"] == int(want["label.stage"])
+            assert rp.ghost.visible
+        page.context.close()
+
+
+SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "ultrahit-cpu"
+
+
+def test_learned_scan_shows_its_timeline_and_links_its_report(tmp_path, browser):
+    """A learned scan (the shipped model; scans cut at 8 s of scan time, so it ends by the
+    timeout): the decision timeline fills as the decisions arrive, and when the scan ends its
+    outcome line names the failure class and the end-of-scan report is linked, its PNGs loading."""
+    if not (SHIPPED_MODEL / "stop").is_dir():
+        pytest.skip("the shipped model models/ultrahit-cpu is not in this checkout")
+    from console_helpers import make_config
+
+    from server.app import ConsoleServer
+    from ultrahit.env import EnvConfig
+    srv = ConsoleServer(make_config(tmp_path, policy="ultrahit"), EnvConfig(max_scan_time_s=8.0)).start()
+    try:
+        api = Api(srv, "observer")
+        page = open_page(browser, srv.api_url + "/", 1400, 1700)
+        _live(page)
+        wait_js(page, "document.getElementById('policy').value === 'ultrahit'", timeout=20)
+        _type(page, "#token", TOKEN)
+        wait_js(page, "!document.getElementById('start-scan').disabled", timeout=5)
+        Clicks(page)("#start-scan")
+        # During the scan: the decisions reach the plot (P(stop), its threshold, the action lane).
+        wait_js(page, "window.uhTimeline.rows().length >= 3", timeout=120)
+        lit = page.evaluate("(() => { const c = document.getElementById('timeline-plot'); const d = c.getContext('2d')"
+                            ".getImageData(0, 0, c.width, c.height).data; let n = 0;"
+                            " for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 0) n++; return n; })()")
+        assert lit > 1500
+        page.hover("#timeline-plot")
+        hover = wait_js(page, "document.getElementById('timeline-hover').textContent", timeout=5)
+        assert "P(stop)" in hover and "stage 1" in hover and "view scores (sim only)" in hover
+        legend = page.evaluate("document.getElementById('timeline-legend').textContent")
+        for text in ("P(stop)", "stop threshold", "P(corrective)", "corrective yaw", "force guard", "loop escape",
+                     "revisit", "sim only"):
+            assert text in legend, (text, legend)
+        scores = page.evaluate("document.getElementById('timeline-scores').parentElement.textContent")
+        assert "simulation only" in scores
+        # The scan ends by the timeout: a failure, named by its class; the report is linked.
+        line = wait_js(page, "document.getElementById('scan-status').textContent.includes('failure class') && "
+                       "document.getElementById('scan-status').textContent", timeout=180)
+        assert "FAILED" in line and ("timeout" in line or "motion loop" in line)
+        wait_js(page, "document.getElementById('report-png') !== null", timeout=300)
+        sid = api.state()["scan"]["scan_id"]
+        assert page.evaluate("document.getElementById('report-png').getAttribute('href')") == \
+            f"/api/scans/{sid}/report.png"
+        for link in ("report-png", "timeline-png"):  # each figure loads and decodes in the page
+            size = page.evaluate("(id) => new Promise((ok) => { const im = new Image(); im.onload = () => "
+                                 "ok([im.naturalWidth, im.naturalHeight]); im.onerror = () => ok(null); "
+                                 "im.src = document.getElementById(id).href; })", link)
+            assert size and size[0] > 1000 and size[1] > 400, (link, size)
+        assert "saved in" in page.evaluate("document.getElementById('scan-report').textContent")
+        # Every decision of the scan is on the plot.
+        decisions = api.ok(api.get(f"/api/scans/{sid}"))["decisions"]
+        assert page.evaluate("window.uhTimeline.rows().length") == decisions
+        _shot(page, tmp_path, "operator_timeline_report.png")
+        page.context.close()
+    finally:
+        srv.stop()

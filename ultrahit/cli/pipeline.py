@@ -142,6 +142,9 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
                    help="3-D detail: 'light' for browsers without a GPU (coarse robot meshes)")
     p.add_argument("--public-host", default=None, help="host name the operator page links the 3-D console with")
     p.add_argument("--dataset", default="datasets/console", help="where recordings are saved")
+    p.add_argument("--reports", default=None, metavar="DIR",
+                   help="where each autonomous scan's end-of-scan report is saved (default: beside the dataset, "
+                        "DATASET-reports)")
     p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
     p.add_argument("--policy", default=None,
                    help="default autonomous policy (default: ultrahit when its model folder loads, else expert)")
@@ -162,6 +165,7 @@ def _run_serve(args: argparse.Namespace) -> int:
     cfg = ConsoleConfig(host=args.host, api_port=args.port, viser_port=args.viser_port, viser=not args.no_viser,
                         viser_detail=args.viser_detail,
                         public_host=args.public_host, dataset_root=Path(args.dataset),
+                        reports_root=None if args.reports is None else Path(args.reports),
                         population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,
                         display_fps=args.display_fps, log_level=args.log_level,
