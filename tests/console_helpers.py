@@ -97,3 +97,16 @@ def fresh_state(api: Api) -> dict[str, Any]:
     """A snapshot taken after this call (the loop publishes every 20 ms)."""
     t = time.time()
     return wait_until(lambda: (lambda s: s if s["wall_time"] > t else None)(api.state()), 5.0, 0.01, "a new snapshot")
+
+
+@contextmanager
+def polite_client(srv: ConsoleServer) -> Iterator[Api]:
+    """A client of ``srv`` that hands control back on leaving, so the next test's client takes
+    it without force."""
+    a = Api(srv)
+    try:
+        yield a
+    finally:
+        if a.lease:
+            a.post("/api/control/release")
+        a.close()

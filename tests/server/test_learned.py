@@ -9,7 +9,7 @@ tests/policies/test_learned.py; a 32 px run (conftest ``tiny_run``) is the misma
 import json
 
 import pytest
-from console_helpers import Api, make_config, wait_until
+from console_helpers import make_config, polite_client, wait_until
 
 from server.app import ConsoleServer
 from server.policies import PolicyPool, choose_default
@@ -34,11 +34,8 @@ def srv(sim_run, tmp_path_factory):
 
 @pytest.fixture()
 def api(srv):
-    a = Api(srv)
-    yield a
-    if a.lease:  # the next test's client takes control without force
-        a.post("/api/control/release")
-    a.close()
+    with polite_client(srv) as a:
+        yield a
 
 
 def test_default_policy_is_ultrahit_when_the_model_loads(sim_run, monkeypatch):

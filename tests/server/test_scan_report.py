@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from console_helpers import Api, make_config, wait_until
+from console_helpers import Api, make_config, polite_client, wait_until
 
 from server.report_figures import render_timeline
 from server.scan_report import outcome_line
@@ -48,11 +48,8 @@ def srv(tmp_path_factory):
 
 @pytest.fixture()
 def api(srv):
-    a = Api(srv)
-    yield a
-    if a.lease:  # the next test's client takes control without force
-        a.post("/api/control/release")
-    a.close()
+    with polite_client(srv) as a:
+        yield a
 
 
 def _ended(api: Api, scan_id: str, timeout: float = 300.0) -> dict:
