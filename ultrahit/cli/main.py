@@ -42,10 +42,32 @@ def _version() -> str:
         return "(not installed)"
 
 
+#: How to continue each long command after Ctrl-C (what it has saved is kept in every case).
+RESUME_HINTS = {
+    "generate": "run the same command again to continue where it stopped",
+    "views": "run the same command again to continue where it stopped",
+    "table1": "run the same command again to continue where it stopped",
+    "dagger": "run the same command again to continue where it stopped",
+    "stop-refit": "run the same command again to continue where it stopped",
+    "train": "add --resume to the same command to continue from the last checkpoints",
+    "pretrain": "add --resume to the same command to continue from the last checkpoint",
+}
+
+
+def interrupted_line(command: str) -> str:
+    """The one line ``ultrahit COMMAND`` prints when Ctrl-C stops it."""
+    hint = RESUME_HINTS.get(command)
+    return f"ultrahit {command}: interrupted" + (f"; what was saved is kept: {hint}" if hint else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command][2](args)
+    except KeyboardInterrupt:
+        # Ctrl-C is how people stop a long run: a traceback would read as a crash.
+        print(f"\n{interrupted_line(args.command)}", file=sys.stderr)
+        return 130
     except (ValueError, OSError) as e:  # bad input (or a path that cannot be written): a message, not a traceback
         print(f"ultrahit {args.command}: error: {e}", file=sys.stderr)
         return 2

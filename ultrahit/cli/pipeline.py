@@ -72,6 +72,9 @@ def _build_views(p: argparse.ArgumentParser) -> None:
                                              "(checked to be none of its val/test subjects)")
     p.add_argument("--views-per-step", type=int,
                    help="views per expert decision: the path pose and K-1 perturbed poses (default: the preset's)")
+    p.add_argument("--paths-per-subject", type=float,
+                   help="expert paths per subject, a mean (fractions spread the extra paths; default: the "
+                        "preset's): 1 gives the most distinct anatomies for the same rendering time")
     p.add_argument("--seed", type=int)
     add_population(p)
     add_cluster(p)
@@ -84,7 +87,7 @@ def _run_views(args: argparse.Namespace) -> int:
     if not args.out.strip():
         raise ValueError("--out is empty: give the dataset folder to create or resume")
     over: dict = {"population_seed": args.population_seed, "population_size": args.population_size}
-    for name in ("workers", "cohort", "views_per_step", "seed"):
+    for name in ("workers", "cohort", "views_per_step", "paths_per_subject", "seed"):
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
     cfg = ViewsConfig.preset(args.preset, **over)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import re
+import signal
 import sys
 import threading
 import time
@@ -125,6 +126,9 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _pool_init(parent: int, init: Init) -> None:
+    # Ctrl-C reaches the whole process group: the parent alone handles it (it ends the pool and
+    # keeps what it saved), so workers do not each print a KeyboardInterrupt traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     if init is not None:
         init[0](*init[1])
