@@ -132,6 +132,36 @@ def test_a_stop_model_starts_from_the_pretrained_encoder_and_a_frozen_one_stays_
     assert encoder_source(run, EncoderConfig("resnet_cifar", 32)) == run / "stop" / "pretrained_model"
 
 
+def test_an_estimated_state_run_reads_the_pretrained_heads_estimates_and_serves_the_image_policy(pre, state_data,
+                                                                                                   tmp_path):
+    from ultrahit.models.encoders import BINARY_ESTIMATES, ESTIMATE_NAMES
+    from ultrahit.policies.learned.policy import UltraHiTPolicy
+    src = load_pretrained(pre / "pretrained_model")
+    preset = get_preset("tiny", {**STOP, "stop.encoder": "estimated_state", "stop.init_encoder": str(pre),
+                                 "stop.freeze_encoder": True})
+    run = tmp_path / "run"
+    for model in ("stop", "gate", "corrector"):
+        train_run(state_data, preset, run, model, **QUIET)
+    stop = load_pretrained(run / "stop" / "pretrained_model")
+    x = torch.rand(4, 1, 32, 32)
+    with torch.no_grad():
+        est, raw = stop.encoder.eval()(x), src.eval()(x)
+    # The features are the pre-trained head's estimates, 0/1 targets as probabilities.
+    binary = torch.tensor([n in BINARY_ESTIMATES for n in ESTIMATE_NAMES])
+    assert est.shape == (4, len(ESTIMATE_NAMES))
+    assert torch.allclose(est[:, ~binary], raw[:, ~binary], atol=1e-5)
+    assert torch.allclose(est[:, binary], torch.sigmoid(raw[:, binary]), atol=1e-5)
+    # The runtime image policy runs it: the image is all it reads.
+    policy = UltraHiTPolicy(run=run)
+    rng = np.random.default_rng(0)
+    d = policy.act({"image": rng.integers(0, 255, (256, 256), dtype=np.uint8)})
+    assert 0.0 <= d.extras["stop_prob"] <= 1.0
+    with pytest.raises(ValueError, match="estimated_state reads a pre-trained encoder"):
+        StopRecipe(encoder="estimated_state")
+    with pytest.raises(ValueError, match="an estimated_state encoder reads a resnet_cifar pre-trained at 48 px"):
+        encoder_source(pre, EncoderConfig("estimated_state", 48))
+
+
 def test_another_kind_or_size_and_data_without_the_expert_state_are_clear_errors(pre, learn_data, tmp_path, capsys):
     small = get_preset("tiny", {**STOP, "stop.encoder": "resnet_small", "stop.init_encoder": str(pre)})
     with pytest.raises(ValueError, match=r"holds a resnet_cifar encoder at 32 px; this Stop Model needs resnet_small"):

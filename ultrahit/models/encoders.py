@@ -15,6 +15,13 @@ All encoders are built from scratch (``pretrained=False``): nothing is downloade
   32x: a 48 px frame ends in a 6x6 map (64 px: 8x8) where the ImageNet stem leaves 2x2, too
   coarse to place a vessel a few millimetres off the centre line. It costs more per frame
   (the first stage runs at full resolution); ``bench/bench_encoders.py`` measures by how much.
+* ``estimated_state``: a ``resnet_cifar`` pre-trained by ``ultrahit pretrain``, read through the
+  multi-task head it was pre-trained with: per frame, its estimates of the privileged targets
+  (:data:`ESTIMATE_NAMES`: the expert's state features, the view scores, the success test and
+  the stage; 0/1 targets as probabilities). The heads that read it see a small, supervised,
+  named bottleneck in place of 128 free features, the same quantities the decision-ceiling
+  heads are fed exactly. It is an image encoder like the others (the image is all it reads),
+  and is only ever initialised from a pre-training (``stop.init_encoder``).
 * ``expert_state``: not an image encoder. Its input is the privileged expert's state features
   (``EXPERT_STATE_FEATURES``, read off the simulator) and it passes them through unchanged. The
   decision-ceiling runs (``--preset state``) train the hierarchy's heads on it to measure how
@@ -30,10 +37,23 @@ from torch import nn
 
 from ..data.schema import EXPERT_STATE_FEATURES
 
-ENCODER_KINDS = ("deit_tiny", "resnet18", "resnet10t", "resnet_small", "resnet_cifar", "expert_state")
-FEATURE_DIMS = {"deit_tiny": 192, "resnet18": 512, "resnet10t": 512, "resnet_small": 128, "resnet_cifar": 128,
-                "expert_state": len(EXPERT_STATE_FEATURES)}
 STATE_KIND = "expert_state"  #: the privileged pass-through "encoder" of the decision-ceiling runs
+ESTIMATE_KIND = "estimated_state"  #: a pre-trained encoder read through its privileged-target head
+#: The privileged targets a pre-trained encoder's head estimates, one column each: the expert's
+#: state features less ``s2_focus_known`` (the stage in disguise), the two view scores, the
+#: success test of each stage and the stage.
+STATE_TARGET_NAMES = tuple(f for f in EXPERT_STATE_FEATURES if f != "s2_focus_known")
+ESTIMATE_NAMES = (*(f"state:{n}" for n in STATE_TARGET_NAMES), "view_score:stage1", "view_score:stage2",
+                  "success:stage1", "success:stage2", "stage:2")
+#: The 0/1 targets among them (trained as logits; an ``estimated_state`` encoder gives probabilities).
+BINARY_ESTIMATES = ("state:s1_reached", "state:s2_reached", "state:s2_stop_ready", "success:stage1",
+                    "success:stage2", "stage:2")
+ENCODER_KINDS = ("deit_tiny", "resnet18", "resnet10t", "resnet_small", "resnet_cifar", ESTIMATE_KIND, STATE_KIND)
+FEATURE_DIMS = {"deit_tiny": 192, "resnet18": 512, "resnet10t": 512, "resnet_small": 128, "resnet_cifar": 128,
+                ESTIMATE_KIND: len(ESTIMATE_NAMES), STATE_KIND: len(EXPERT_STATE_FEATURES)}
+#: Kinds ``ultrahit pretrain`` cannot train: the transformer, and the two whose output is fixed
+#: to the targets themselves.
+NON_TRAINABLE_KINDS = ("deit_tiny", ESTIMATE_KIND, STATE_KIND)
 
 
 @dataclass(frozen=True)
@@ -81,6 +101,11 @@ class ImageEncoder(nn.Module):
                               num_classes=0, stem_width=32)
         elif config.kind == "resnet_cifar":
             self.net = _cifar_resnet()
+        elif config.kind == ESTIMATE_KIND:
+            self.net = _cifar_resnet()
+            self.head = nn.Linear(FEATURE_DIMS["resnet_cifar"], len(ESTIMATE_NAMES))
+            binary = torch.tensor([n in BINARY_ESTIMATES for n in ESTIMATE_NAMES])
+            self.register_buffer("binary", binary, persistent=False)
         elif config.kind == "resnet10t":
             import timm
             self.net = timm.create_model("resnet10t", pretrained=False, in_chans=1, num_classes=0)
@@ -106,7 +131,11 @@ class ImageEncoder(nn.Module):
         if frames.dim() != 4 or frames.shape[1] != 1 or frames.shape[-2:] != (s, s):
             raise ValueError(f"encoder expects frames [N, 1, {s}, {s}], got {list(frames.shape)}")
         # Centre the [0, 1] intensities: from-scratch nets train faster on zero-mean inputs.
-        return self.net((frames - 0.5) / 0.25)
+        f = self.net((frames - 0.5) / 0.25)
+        if self.config.kind != ESTIMATE_KIND:
+            return f
+        y = self.head(f)
+        return torch.where(self.binary, torch.sigmoid(y), y)
 
 
 def _cifar_resnet() -> nn.Module:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from .encoders import STATE_KIND, EncoderConfig, ImageEncoder
+from .encoders import NON_TRAINABLE_KINDS, EncoderConfig, ImageEncoder
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class MultiTaskConfig:
         if isinstance(self.encoder, dict):
             object.__setattr__(self, "encoder", EncoderConfig(**self.encoder))
         object.__setattr__(self, "target_names", tuple(self.target_names))
-        if self.encoder.kind in ("deit_tiny", STATE_KIND):
+        if self.encoder.kind in NON_TRAINABLE_KINDS:
             raise ValueError(f"encoder pre-training trains a ResNet kind, got {self.encoder.kind!r}")
         if not self.target_names or len(set(self.target_names)) != len(self.target_names):
             raise ValueError("target_names must name every output column once")

@@ -70,7 +70,8 @@ class StopRecipe:
     """The Stop Model (and, with ``aux_weight``, the run's shared encoder).
 
     Attributes:
-        encoder: encoder kind (an ImageNet-style ResNet).
+        encoder: encoder kind (an ImageNet-style ResNet; ``estimated_state``: a pre-trained
+            ``resnet_cifar`` read through its privileged-target head, needs ``init_encoder``).
         epochs: training epochs.
         aux_weight: weight of the privileged-label loss (view scores, d1..d6, stage, gate); 0:
             stop labels only.
@@ -95,6 +96,9 @@ class StopRecipe:
         _positive_int("stop.epochs", self.epochs)
         if self.init_encoder is not None and not str(self.init_encoder).strip():
             raise ValueError("stop.init_encoder is empty: give a model folder from `ultrahit pretrain`, or null")
+        if self.encoder == "estimated_state" and self.init_encoder is None:
+            raise ValueError("stop.encoder estimated_state reads a pre-trained encoder's privileged-target head: give "
+                             "stop.init_encoder (an `ultrahit pretrain` folder of a resnet_cifar at img_size)")
         if self.freeze_encoder and self.init_encoder is None:
             raise ValueError("stop.freeze_encoder needs stop.init_encoder: freezing a fresh encoder would keep its "
                              "random weights")

@@ -40,6 +40,7 @@ from ..core.paths import recorded_path
 from ..core.settings import override, setting_changes
 from ..data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_KEY
 from ..models import EncoderConfig, MultiTaskConfig, MultiTaskEncoder, load_pretrained
+from ..models.encoders import BINARY_ESTIMATES, ESTIMATE_NAMES, STATE_TARGET_NAMES
 from ..policies.expert_rule import state_features
 from .data import FrameTable, TrainingDataError
 from .loop import FitSpec, fit, pick_device
@@ -47,8 +48,8 @@ from .metrics import binary_metrics
 from .report import write_pretrain_card, write_pretrain_curves
 from .run import git_commit
 
-STATE_TARGETS = tuple(f for f in EXPERT_STATE_FEATURES if f != "s2_focus_known")
-BINARY_STATE = ("s1_reached", "s2_reached", "s2_stop_ready")
+STATE_TARGETS = STATE_TARGET_NAMES
+BINARY_STATE = tuple(n.split(":", 1)[1] for n in BINARY_ESTIMATES if n.startswith("state:"))
 #: The signed errors the rule corrects; their sign accuracy counts frames beyond the tolerance,
 #: which is asinh(1) in feature units.
 SIGNED = ("s1_lateral", "s1_yaw", "s1_roll", "s1_pitch", "s2_dx", "s2_dy", "s2_roll", "s2_pitch", "s2_yaw")
@@ -56,8 +57,7 @@ SIGN_BEYOND = float(np.arcsinh(1.0))
 SUCCESS_KEY = "label.success"
 RECORD = "pretrain.json"
 NS = len(STATE_TARGETS)
-TARGET_NAMES = (*(f"state:{n}" for n in STATE_TARGETS), "view_score:stage1", "view_score:stage2",
-                "success:stage1", "success:stage2", "stage:2")
+TARGET_NAMES = ESTIMATE_NAMES  # the head's columns; an ``estimated_state`` encoder reads the same
 
 
 @dataclass(frozen=True)

@@ -25,12 +25,15 @@ from ..models import (
     E2EConfig,
     E2EModel,
     EncoderConfig,
+    MultiTaskConfig,
+    MultiTaskEncoder,
     PolicyConfig,
     StopConfig,
     StopModel,
     load_pretrained,
     save_pretrained,
 )
+from ..models.encoders import ESTIMATE_KIND, ESTIMATE_NAMES
 from ..models.families import STAGES, families
 from ..models.io import CONFIG_NAME, CheckpointError, read_config
 from .data import FrameTable, WindowSet, unique_frames, windows
@@ -107,7 +110,9 @@ def _logits_in_batches(fn: Callable[[np.ndarray], torch.Tensor], n: int, batch: 
 def encoder_source(folder: Path, want: EncoderConfig) -> Path:
     """The ``pretrained_model`` folder ``folder`` names (an ``ultrahit pretrain`` folder, a run
     folder, whose Stop Model it takes, or a model folder itself), checked to hold an encoder of
-    configuration ``want``; reads only its config."""
+    configuration ``want``; reads only its config. An ``estimated_state`` encoder is taken from
+    a pre-training of a ``resnet_cifar`` at the same size (its encoder and its head) or from a
+    run's ``estimated_state`` Stop Model."""
     folder = Path(folder)
     for sub in ("pretrained_model", "stop/pretrained_model"):
         if (folder / sub / CONFIG_NAME).is_file():
@@ -120,6 +125,13 @@ def encoder_source(folder: Path, want: EncoderConfig) -> Path:
     have = getattr(cfg, "encoder", None)
     if not isinstance(have, EncoderConfig):
         raise ValueError(f"stop.init_encoder: {folder} holds a {kind}, which has no image encoder")
+    if want.kind == ESTIMATE_KIND and isinstance(cfg, MultiTaskConfig):
+        if have != EncoderConfig("resnet_cifar", want.img_size) or cfg.hidden or cfg.target_names != ESTIMATE_NAMES:
+            raise ValueError(f"stop.init_encoder: an estimated_state encoder reads a resnet_cifar pre-trained at "
+                             f"{want.img_size} px with a linear head over the current targets; {folder} holds a "
+                             f"{have.kind} at {have.img_size} px (head hidden={cfg.hidden}, "
+                             f"{len(cfg.target_names)} targets)")
+        return folder
     if have != want:
         raise ValueError(f"stop.init_encoder: {folder} holds a {have.kind} encoder at {have.img_size} px; this Stop "
                          f"Model needs {want.kind} at {want.img_size} px (stop.encoder, img_size)")
@@ -130,7 +142,12 @@ def load_encoder_weights(encoder: nn.Module, folder: Path) -> Path:
     """Copy the encoder of the model in ``folder`` (see :func:`encoder_source`) into ``encoder``;
     returns the folder read."""
     src = encoder_source(folder, encoder.config)
-    encoder.load_state_dict(load_pretrained(src).encoder.state_dict())
+    model = load_pretrained(src)
+    if encoder.config.kind == ESTIMATE_KIND and isinstance(model, MultiTaskEncoder):
+        encoder.net.load_state_dict(model.encoder.net.state_dict())
+        encoder.head.load_state_dict(model.head.state_dict())
+    else:
+        encoder.load_state_dict(model.encoder.state_dict())
     return src
 
 
