@@ -57,7 +57,7 @@ def test_tiny_end_to_end_writes_model_metrics_card_and_curves(pre, state_data):
     assert rec["datasets"][0]["fingerprint"] == dataset_fingerprint(state_data)
     card = (pre / "README.md").read_text()
     for must in ("command:", "commit:", dataset_fingerprint(state_data), "wall time", "| state `s1_lateral` |",
-                 "sign accuracy", "stop.init_encoder=", "curves.png"):
+                 "sign accuracy", "stop.init_encoder=", "stop.encoder=estimated_state", "curves.png"):
         assert must in card, must
     assert (pre / "curves.png").stat().st_size > 1000
     model = load_pretrained(pm)

@@ -168,6 +168,10 @@ def write_pretrain_card(out: Path, s: dict[str, Any]) -> Path:
          f"ultrahit train --data D --preset cpu --out runs/NAME --set stop.encoder={c['encoder']} "
          f"--set img_size={c['img_size']} --set stop.init_encoder={recorded_path(out)}  "
          "# --set stop.freeze_encoder=true: head only", "```", "",
+         *(["or, for heads that read this head's estimates of the targets (frozen):", "", "```bash",
+            f"ultrahit train --data D --preset cpu --out runs/NAME --set stop.encoder=estimated_state "
+            f"--set img_size={c['img_size']} --set stop.init_encoder={recorded_path(out)} "
+            "--set stop.freeze_encoder=true", "```", ""] if c["encoder"] == "resnet_cifar" and not c["hidden"] else []),
          "## Validation (val subjects, saved epoch)", "",
          "Each state feature counts on the frames of its stage. Sign accuracy: on frames whose error is beyond the "
          "rule's tolerance, how often the prediction has its sign (the direction to correct). An empty R²: the "
