@@ -15,19 +15,9 @@ from typing import Any
 from .api.app import create_app
 from .config import TOKEN_ENV, ConsoleConfig
 from .console import ConsoleService
+from .heap import limit_malloc_arenas
 
 log = logging.getLogger(__name__)
-
-
-def limit_malloc_arenas(arenas: int = 2) -> None:
-    """Cap glibc's malloc arenas (like MALLOC_ARENA_MAX=2): with a dozen threads allocating
-    large numpy/MuJoCo buffers per episode, per-thread arenas fragment and resident memory
-    creeps up over a long session. No-op where glibc's mallopt is unavailable."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").mallopt(-8, int(arenas))  # M_ARENA_MAX
-    except (OSError, AttributeError):
-        pass
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -13,6 +13,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 TOKEN_ENV = "ULTRAHIT_TOKEN"
+#: Largest ``subjects_kept`` accepted: at ~50 MB a subject, eight already take 400 MB of the
+#: console's 1.5 GiB budget.
+MAX_SUBJECTS_KEPT = 8
 
 
 def _positive(name: str, value: float) -> None:
@@ -45,6 +48,11 @@ class ConsoleConfig:
             the dataset, ``<dataset_root>-reports``, e.g. ``datasets/console-reports``).
         population_seed, population_size: the subject population (ids S0000.., splits).
         default_subject: the subject loaded at start, so teleop works at once (``standard``).
+        subjects_kept: subjects whose anatomy (its ~50 MB label grid; 1-3 s to build) stays in
+            memory after use, so that returning to one is quick (2). Older ones are let go when
+            another subject loads, and built again, identically, when chosen again; a subject in
+            use (the robot's, a running trial batch's) is never let go. Process-wide: the
+            library's anatomy cache (``ultrahit.anatomy.AnatomyCacheConfig``) while the console runs.
         display_fps: ultrasound display frames rendered per second (20; >= 15 required).
         snapshot_hz: state snapshots published per second (50; plots sample at this rate).
         stream_hz: WebSocket state messages per second (20; >= 10 required).
@@ -82,6 +90,7 @@ class ConsoleConfig:
     population_seed: int = 2025
     population_size: int = 200
     default_subject: str = "standard"
+    subjects_kept: int = 2
     display_fps: float = 20.0
     snapshot_hz: float = 50.0
     stream_hz: float = 20.0
@@ -126,6 +135,10 @@ class ConsoleConfig:
             # somewhere to go before the operator records them.
             raise ValueError(f"dataset folder {root}: {blocker} is a file; give a folder for the recordings "
                              "(created if missing)")
+        if isinstance(self.subjects_kept, bool) or not isinstance(self.subjects_kept, int) or not \
+                1 <= self.subjects_kept <= MAX_SUBJECTS_KEPT:
+            raise ValueError(f"ConsoleConfig.subjects_kept must be an integer in 1..{MAX_SUBJECTS_KEPT}, "
+                             f"got {self.subjects_kept!r}")
         if not isinstance(self.max_trial_scans, int) or self.max_trial_scans < 1:
             raise ValueError(f"ConsoleConfig.max_trial_scans must be a positive integer, got {self.max_trial_scans!r}")
 

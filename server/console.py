@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ultrahit.anatomy import Population
+from ultrahit.anatomy import ANATOMY_CACHE, AnatomyCacheConfig, Population
 from ultrahit.core.actions import get_action
 from ultrahit.env import EnvConfig
 from ultrahit.env.backend import EpisodeSpec, SimBackend
@@ -26,6 +26,7 @@ from ultrahit.env.backend import EpisodeSpec, SimBackend
 from .config import ConsoleConfig
 from .control import ControlLeases, Lease, check_token
 from .errors import Conflict, ConsoleError, InvalidRequest, NotFound, Unavailable
+from .heap import return_freed_memory
 from .policies import AutonomyChoice, PolicyPool, choose_default
 from .recorder import RecorderService
 from .replay import ReplayLibrary
@@ -72,12 +73,16 @@ class ConsoleService:
         self.started_at = time.time()
         #: The viser console's port once it listens (its pages may open the API's WebSockets).
         self.viser_port: int | None = None
+        self._anatomy_cache_before: AnatomyCacheConfig | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
         # The simulation thread must win the interpreter quickly when it wakes (default 5 ms
         # would let a busy thread delay a control batch by that much).
         sys.setswitchinterval(0.0005)
+        # Every subject the console loads (episodes, scans, trial batches) builds its anatomy
+        # through the library's one cache; bounding it bounds the console over a day of subjects.
+        self._anatomy_cache_before = ANATOMY_CACHE.configure(AnatomyCacheConfig(self.config.subjects_kept))
         self.loop.start()
         try:
             self.reset_episode(self.config.default_subject, "good", "still", 0, _internal=True)
@@ -91,6 +96,9 @@ class ConsoleService:
         self.loop.stop()
         self.reports.close()
         self.recorder.close()
+        if self._anatomy_cache_before is not None:
+            ANATOMY_CACHE.configure(self._anatomy_cache_before)
+            self._anatomy_cache_before = None
 
     # --- who is asking ---------------------------------------------------------------------
     def check_token(self, token: str | None) -> None:
@@ -164,7 +172,9 @@ class ConsoleService:
             spec = self._spec(subject, start, motion, seed)
             self.loop.call("check_motion")
             prepared = self._prepare(spec)
-            return self.loop.call("adopt", spec=spec, prepared=prepared)
+            out = self.loop.call("adopt", spec=spec, prepared=prepared)
+            return_freed_memory()  # the previous episode's world was freed as this one was adopted
+            return out
         finally:
             self._prep_lock.release()
 
@@ -217,6 +227,7 @@ class ConsoleService:
             except Exception:
                 self.recorder.discard()
                 raise
+            return_freed_memory()
             return {"episode_index": ep, "subject_id": public_subject_id(spec.subject.subject_id),
                     "start": spec.start_label,
                     "split": split, "operator": operator.strip()}
@@ -279,6 +290,7 @@ class ConsoleService:
                                          context_extra={"scoring": self.env_config.scoring},
                                          on_exit=lambda p: self.policies.give_back(key, p))
                     handed_over = True
+                    return_freed_memory()
                     return out
                 except Unavailable:
                     handed_over = True  # the command may still run and start the policy's thread

@@ -154,7 +154,16 @@ class PolicyPool:
                              f"simulator renders {self.image_size[0]}x{self.image_size[1]}")
 
     def give_back(self, key: tuple[str, str | None], policy: Policy) -> None:
-        """Return an instance whose scan thread has exited (called from that thread)."""
+        """Return an instance whose scan thread has exited (called from that thread).
+
+        It is reset without a context first: idle, it holds nothing of its last scan (a
+        privileged policy would keep that subject's anatomy alive past ``subjects_kept``). One
+        that cannot reset without a context (the expert) is not kept: it is cheap to make again.
+        """
+        try:
+            policy.reset()
+        except Exception:
+            return
         with self._lock:
             idle = self._idle.setdefault(key, [])
             if len(idle) < self.keep:

@@ -2,8 +2,8 @@
 
 When a scan ends (it stopped, timed out, lost the carotid, or was aborted / emergency-stopped),
 the simulation thread hands :meth:`ScanReports.submit` what the report needs: references to the
-scan's bookkeeping, the environment's trace and anatomy and the frames its timeline kept, no
-copies and no drawing. A writer thread of its own, at the policy thread's lowered OS priority,
+scan's bookkeeping, the environment's trace, the anatomy's vessel tree and the frames its
+timeline kept, no copies and no drawing. A writer thread of its own, at the policy thread's lowered OS priority,
 then writes one folder per scan under the console's reports folder
 (:attr:`server.config.ConsoleConfig.reports_dir`, beside the recordings' dataset); it draws the
 two figures in a child process (:mod:`server.report_figures`: matplotlib holds the interpreter
@@ -85,7 +85,7 @@ class _Job:
 
     run: ScanRun
     trace: list[dict[str, Any]]
-    anatomy: Any
+    tree: VesselTree | None  # not the anatomy: a report waiting in the queue must not keep its label grid
     safe_force_n: float
 
 
@@ -114,7 +114,8 @@ class ScanReports:
             run.timeline.note_final(backend.last_obs, len(trace) - 1)
         with self._lock:
             self._status[run.scan_id] = {"state": "writing", "folder": None, "error": None}
-        self._queue.put(_Job(run, trace, env.anatomy if env is not None else None,
+        anatomy = env.anatomy if env is not None else None
+        self._queue.put(_Job(run, trace, None if anatomy is None else VesselTree.of(anatomy),
                              float(backend.env_config.sim.impedance.safe_force_n)))
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="scan-reports", daemon=True)
@@ -196,6 +197,9 @@ class ScanReports:
                     job.run.timeline.release_frames()
             with self._lock:
                 self._status[sid] = {**self._status[sid], **update}
+            # Else the finished job (its trace and vessel tree) would stay referenced while the
+            # thread waits for the next scan.
+            del job
 
     def _folder(self, run: ScanRun) -> Path:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(run.started_wall))
@@ -224,7 +228,7 @@ class ScanReports:
         # The figures in a child process (server.report_figures says why), fed on its stdin.
         figures = {"folder": str(tmp), "final": str(final), "title": title, "timeline": timeline, "trace": job.trace,
                    "frames": dict(run.timeline.frames) if run.timeline is not None else {},
-                   "tree": None if job.anatomy is None else VesselTree.of(job.anatomy),
+                   "tree": job.tree,
                    "safe_force_n": job.safe_force_n}
         proc = subprocess.run([sys.executable, "-m", "server.report_figures"], input=pickle.dumps(figures),
                               capture_output=True, timeout=FIGURES_TIMEOUT_S, check=False)

@@ -26,6 +26,7 @@ from ultrahit.evaluation.trials import summarize
 from ultrahit.rollout.scan import run_scan
 
 from .errors import Conflict, InvalidRequest, NotFound
+from .heap import return_freed_memory
 from .policies import PolicyPool
 from .subjects import SubjectCatalog
 
@@ -179,15 +180,17 @@ class TrialManager:
 
     # --- worker ------------------------------------------------------------------------------
     def _run(self) -> None:
-        env: ScanEnv | None = None
         while True:
             job = self._q.get()
             if job is None:
                 return
             if job.cancel.is_set():
                 continue
-            env = env or ScanEnv(self.env_config)
-            self._run_job(job, env)
+            # One environment per batch, let go when it ends: kept, it would hold its last
+            # subject's world (physics, renderer, anatomy: ~180 MB) while no batch runs. A new
+            # one costs the batch a robot build; its scans rebuild their renderers anyway.
+            self._run_job(job, ScanEnv(self.env_config))
+            return_freed_memory()  # (its scans rebuilt a renderer each)
 
     def _run_job(self, job: TrialJob, env: ScanEnv) -> None:
         s = job.spec

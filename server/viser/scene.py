@@ -13,6 +13,7 @@ Frames (viser scene tree, world = robot base, z up):
 from __future__ import annotations
 
 import logging
+import weakref
 from typing import Any
 
 import numpy as np
@@ -62,7 +63,9 @@ class SceneView:
         self.workspace = workspace or WorkspaceBox()
         self.detail = detail
         self._frames: dict[str, Any] = {}
-        self._anatomy_id: int | None = None
+        # Weak: the scene must not keep a subject the console has let go alive, and an id()
+        # could be a new subject's once the old one is freed (its neck would then not be drawn).
+        self._anatomy: weakref.ref[Anatomy] | None = None
         self._vessel_nodes: list[Any] = []
         self._neck_nodes: list[Any] = []
         self._last_robot: np.ndarray | None = None
@@ -156,9 +159,9 @@ class SceneView:
     # --- patient -------------------------------------------------------------------------------
     def set_anatomy(self, anatomy: Anatomy) -> None:
         """(Re)build neck and vessels when the subject changes."""
-        if id(anatomy) == self._anatomy_id:
+        if self._anatomy is not None and self._anatomy() is anatomy:
             return
-        self._anatomy_id = id(anatomy)
+        self._anatomy = weakref.ref(anatomy)
         sc = self.server.scene
         for node in self._neck_nodes:
             node.remove()

@@ -1,8 +1,11 @@
 """ScanEnv behaviour that policies, the expert and the console rely on."""
+import hashlib
+import weakref
+
 import numpy as np
 import pytest
 
-from ultrahit.anatomy import Subject
+from ultrahit.anatomy import ANATOMY_CACHE, AnatomyCacheConfig, Subject
 from ultrahit.env import EnvConfig, MotionEvent, MotionSchedule, ScanEnv
 from ultrahit.rollout.scan import _motion_loop, classify_failure
 
@@ -104,6 +107,35 @@ def test_a_scan_does_not_depend_on_the_episodes_the_env_ran_before(subject):
     other = used(5)  # render_seed rebuilds a renderer of another seed; None keeps it
     assert all(np.array_equal(a, b) for a, b in zip(scan(other, render_seed=7), fresh))
     assert other.renderer.seed == 7 and not np.array_equal(scan(used(5))[0], fresh[0])
+
+
+def test_a_subject_let_go_gives_the_same_scan_when_chosen_again(subject):
+    """A day on dozens of subjects keeps only a few anatomies in memory: one let go is
+    voxelised again when its subject comes back, and must scan exactly as it did."""
+    before = ANATOMY_CACHE.configure(AnatomyCacheConfig(max_subjects=1))
+    try:
+        env, other = ScanEnv(), Subject.sample(20250, subject_id="let-go")  # a subject no other test holds
+
+        def scan() -> list[tuple[dict, dict]]:
+            out = [env.reset(other, "poor", seed=3)]
+            out += [env.step(act) for act in ("right", "yaw+", "forward")]
+            return out
+
+        first = scan()
+        grid = hashlib.sha1(env.anatomy.grid.labels.tobytes()).hexdigest()
+        built = weakref.ref(env.anatomy)
+        env.reset(subject, "good", seed=0)  # another subject: the first one's anatomy is let go
+        assert built() is None and other.fingerprint() not in ANATOMY_CACHE.alive()
+        again = scan()
+        assert hashlib.sha1(env.anatomy.grid.labels.tobytes()).hexdigest() == grid
+        for (oa, ia), (ob, ib) in zip(first, again):
+            assert np.array_equal(oa["image"], ob["image"])
+            for key in ("force_torque", "pose"):
+                assert np.array_equal(oa[key], ob[key]), key
+            assert np.array_equal(ia["T_patient_probe"], ib["T_patient_probe"])
+            assert ia["scores"] == ib["scores"] and ia["contact_force_n"] == ib["contact_force_n"]
+    finally:
+        ANATOMY_CACHE.configure(before)
 
 
 def test_patient_motion_moves_the_neck_under_the_probe(env, subject):

@@ -62,6 +62,10 @@ def test_the_state_policy_needs_the_anatomy_and_the_info(state_run):
     pol.reset({"anatomy": Subject.standard().anatomy()})
     with pytest.raises(ValueError, match="needs the simulator's info"):
         pol.act({"image": np.zeros((256, 256), np.uint8)}, None)
+    pol.reset()  # idle between scans (the console's pool): it holds no subject's anatomy
+    assert pol.reader is None
+    with pytest.raises(ValueError, match="call reset\\(context\\) with the anatomy"):
+        pol.act({"image": np.zeros((256, 256), np.uint8)}, {})
 
 
 def test_neither_policy_runs_the_other_kind_of_run(state_run, sim_run):

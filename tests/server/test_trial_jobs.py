@@ -2,9 +2,13 @@
 their own simulator (the live robot does not move)."""
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 from console_helpers import Api, fresh_state, live_console, wait_until
+
+from ultrahit.env import ScanEnv
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +39,11 @@ def test_batch_runs_in_background_and_reports(api):
     after = fresh_state(api)
     np.testing.assert_allclose(after["robot"]["commanded"], before["robot"]["commanded"], atol=1e-9)
     assert after["episode"]["steps"] == before["episode"]["steps"]
+    # The batch's own world (physics, renderer, its subject's anatomy) goes when the batch ends:
+    # an idle console holds the robot's subject only.
+    svc = api.srv.service
+    wait_until(lambda: not [o for o in gc.get_objects() if type(o) is ScanEnv and o.config is svc.env_config
+                            and o is not svc.backend.env], 30, 0.5, "the batch's environment to be let go")
 
 
 def test_batch_can_be_cancelled(api):

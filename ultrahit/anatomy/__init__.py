@@ -1,5 +1,6 @@
 """Parametric anatomy of the right side of the neck and the population of simulated subjects."""
 from .anatomy import Anatomy
+from .cache import ANATOMY_CACHE, AnatomyCache, AnatomyCacheConfig
 from .geometry import CarotidTree, NeckShape, Vessel
 from .params import PARAM_SPECS, SubjectParams
 from .sampling import sample_params, standard_params
@@ -10,7 +11,8 @@ from .views import longitudinal_view, pose_from_axes, standard_views, transverse
 from .volume import LabelGrid
 
 __all__ = [
-    "Anatomy", "CarotidTree", "NeckShape", "Vessel", "PARAM_SPECS", "SubjectParams",
+    "Anatomy", "ANATOMY_CACHE", "AnatomyCache", "AnatomyCacheConfig", "CarotidTree", "NeckShape", "Vessel",
+    "PARAM_SPECS", "SubjectParams",
     "sample_params", "standard_params", "SPLITS", "Population", "Subject", "ARTERY_LUMENS",
     "LUMENS", "TISSUE_PROPS", "Tissue", "TissueProps", "label_palette", "longitudinal_view",
     "pose_from_axes", "standard_views", "transverse_view", "LabelGrid", "Collision", "check_anatomy",

@@ -4,7 +4,6 @@ from __future__ import annotations
 import hashlib
 import json
 import numbers
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from .anatomy import Anatomy
+from .cache import ANATOMY_CACHE
 from .params import SubjectParams
 from .sampling import SamplingStats, sample_params_counted, standard_params
 from .validity import check_anatomy
@@ -19,9 +19,6 @@ from .validity import check_anatomy
 SCHEMA = "ultrahit.subject/1"
 SPLITS = ("train", "val", "test")
 DEFAULT_POPULATION_SEED = 2025
-
-_ANATOMY_CACHE: "OrderedDict[str, Anatomy]" = OrderedDict()
-_ANATOMY_CACHE_SIZE = 4  # a label grid is ~40 MB; a handful covers a scan session
 
 
 @dataclass(frozen=True)
@@ -101,16 +98,9 @@ class Subject:
 
     # --- geometry ------------------------------------------------------------------------
     def anatomy(self) -> Anatomy:
-        """The subject's ``Anatomy`` (voxelised once, kept in a small in-process cache)."""
-        key = self.fingerprint()
-        if key in _ANATOMY_CACHE:
-            _ANATOMY_CACHE.move_to_end(key)
-            return _ANATOMY_CACHE[key]
-        anat = Anatomy(self.params)
-        _ANATOMY_CACHE[key] = anat
-        while len(_ANATOMY_CACHE) > _ANATOMY_CACHE_SIZE:
-            _ANATOMY_CACHE.popitem(last=False)
-        return anat
+        """The subject's ``Anatomy``: voxelised once and shared while it is in use or among the
+        few kept after it (:data:`~ultrahit.anatomy.cache.ANATOMY_CACHE`, by fingerprint)."""
+        return ANATOMY_CACHE.get(self.fingerprint(), lambda: Anatomy(self.params))
 
 
 MAX_POPULATION = 10_000

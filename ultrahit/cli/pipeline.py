@@ -149,6 +149,9 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
                    help="where each autonomous scan's end-of-scan report is saved (default: beside the dataset, "
                         "DATASET-reports)")
     p.add_argument("--subject", default="standard", help="subject loaded at start (see `ultrahit subject --help`)")
+    p.add_argument("--subjects-kept", type=int, default=2, metavar="N",
+                   help="subjects whose anatomy (~50 MB each) stays in memory for a quick return; older ones "
+                        "are let go and built again when chosen again")
     p.add_argument("--policy", default=None,
                    help="default autonomous policy (default: ultrahit when its model folder loads, else expert)")
     p.add_argument("--run", default=None, help="run folder of the learned policies (default: models/ultrahit-cpu/ "
@@ -171,6 +174,7 @@ def _run_serve(args: argparse.Namespace) -> int:
                         reports_root=None if args.reports is None else Path(args.reports),
                         population_seed=args.population_seed,
                         population_size=args.population_size, default_subject=args.subject,
+                        subjects_kept=args.subjects_kept,
                         display_fps=args.display_fps, log_level=args.log_level,
                         allowed_origins=tuple(args.allow_origin), policy=args.policy,
                         run=None if args.run is None else Path(args.run))

@@ -117,6 +117,9 @@ class ScanEnv:
             raise ValueError(f"subject must be an ultrahit.anatomy.Subject, got {type(subject).__name__}")
         rng = np.random.default_rng(seed)
         if self._subject is None or subject.fingerprint() != self._subject.fingerprint():
+            # The old world goes before the new one is built: beside it, the peak would hold two
+            # (~130 MB more). Until the build succeeds the environment has no subject.
+            self._subject, self.anatomy, self.robot, self.renderer = None, None, None, None
             self.anatomy = subject.anatomy()
             self.robot = SimRobot(self.anatomy.skin_capsules(), config=self.config.sim_config())
             self.renderer = UltrasoundRenderer(self.anatomy, self.config.probe,
@@ -125,6 +128,7 @@ class ScanEnv:
             self._targets = {1: standard_views(self.anatomy)["bifurcation_transverse"],
                              2: ica_target_view(self.anatomy, self.config.scoring)}
         elif render_seed is not None and render_seed != self.renderer.seed:
+            self._subject, self.renderer = None, None  # (likewise: one renderer's buffers at a time)
             self.renderer = UltrasoundRenderer(self.anatomy, self.config.probe, seed=render_seed)
         self._subject = subject
         # A kept renderer restarts its noise cycle, so an episode's images are a function of

@@ -65,12 +65,14 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
         super().__init__(config, **kwargs)
 
     def reset(self, context: dict[str, Any] | None = None) -> None:
-        """As the image policy's, plus the subject's state reader (``context['anatomy']``); built
-        without a context (at construction) it must be reset with one before acting."""
+        """As the image policy's, plus the subject's state reader (``context['anatomy']``); reset
+        without a context (at construction, or idle between scans) it holds no subject and must
+        be reset with one before acting."""
         super().reset(context)
         self._stage_steps = 0
         self._info: Mapping[str, Any] | None = None
         if context is None:
+            self.reader = None
             return
         if "anatomy" not in context:
             raise ValueError("ultrahit-state is privileged: reset(context) needs context['anatomy']")

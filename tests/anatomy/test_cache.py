@@ -1,0 +1,109 @@
+"""The anatomy cache: the few most recently used subjects kept, the rest let go; a subject still in
+use is never freed nor built twice; a subject let go and asked for again is built again.
+
+Cheap stand-ins for anatomies keep these tests to milliseconds; the real anatomy's rebuild gives
+the same scan (tests/env/test_scan_env.py)."""
+from __future__ import annotations
+
+import threading
+import weakref
+
+import pytest
+
+from ultrahit.anatomy import ANATOMY_CACHE, AnatomyCache, AnatomyCacheConfig, Subject
+
+
+class _Built:
+    """A stand-in anatomy (weak-referenceable, like ``Anatomy``)."""
+
+    def __init__(self, key: str):
+        self.key = key
+
+
+class _Builder:
+    def __init__(self):
+        self.calls: list[str] = []
+
+    def __call__(self, key: str):
+        def build() -> _Built:
+            self.calls.append(key)
+            return _Built(key)
+        return build
+
+
+def test_keeps_the_most_recent_subjects_and_lets_the_others_go():
+    cache, build = AnatomyCache(AnatomyCacheConfig(max_subjects=2)), _Builder()
+    refs = {}
+    for key in ("A", "B", "C", "D", "E"):
+        refs[key] = weakref.ref(cache.get(key, build(key)))
+        assert len(cache.kept()) <= 2
+        assert cache.kept()[-1] == key
+    assert cache.kept() == ("D", "E")
+    assert set(cache.alive()) == {"D", "E"}
+    assert [k for k, r in refs.items() if r() is not None] == ["D", "E"]  # freed, not merely forgotten
+    cache.get("D", build("D"))  # a hit: most recent again, not built again
+    assert cache.kept() == ("E", "D") and build.calls == ["A", "B", "C", "D", "E"]
+
+
+def test_a_subject_in_use_is_never_freed_nor_built_twice():
+    cache, build = AnatomyCache(AnatomyCacheConfig(max_subjects=1)), _Builder()
+    live = cache.get("A", build("A"))  # held, as the environment scanning it holds it
+    for key in ("B", "C", "D"):
+        cache.get(key, build(key))
+    assert cache.kept() == ("D",)
+    assert set(cache.alive()) == {"A", "D"}
+    assert cache.get("A", build("A")) is live  # found among the live ones
+    assert build.calls == ["A", "B", "C", "D"]
+    assert cache.kept() == ("A",)
+
+
+def test_a_subject_let_go_is_built_again_when_asked_for():
+    cache, build = AnatomyCache(AnatomyCacheConfig(max_subjects=1)), _Builder()
+    first = weakref.ref(cache.get("A", build("A")))
+    cache.get("B", build("B"))
+    assert first() is None and "A" not in cache.alive()
+    again = cache.get("A", build("A"))
+    assert again.key == "A" and build.calls == ["A", "B", "A"]
+
+
+def test_configure_trims_at_once_and_returns_the_previous_setting():
+    cache, build = AnatomyCache(), _Builder()
+    for key in "ABCD":
+        cache.get(key, build(key))
+    assert cache.kept() == tuple("ABCD")  # the default keeps four
+    before = cache.configure(AnatomyCacheConfig(max_subjects=2))
+    assert before == AnatomyCacheConfig() and cache.config.max_subjects == 2
+    assert cache.kept() == ("C", "D") and set(cache.alive()) == {"C", "D"}
+    cache.clear()
+    assert cache.kept() == () and cache.alive() == ()
+
+
+def test_threads_asking_for_one_subject_share_one_copy():
+    cache = AnatomyCache(AnatomyCacheConfig(max_subjects=2))
+    gate = threading.Barrier(4)
+
+    def build() -> _Built:
+        gate.wait(timeout=5)  # every thread builds at the same time
+        return _Built("A")
+
+    got: list[_Built] = []
+    threads = [threading.Thread(target=lambda: got.append(cache.get("A", build))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=10)
+    assert len(got) == 4 and all(g is got[0] for g in got)
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2", None])
+def test_the_setting_is_checked(bad):
+    with pytest.raises(ValueError, match="max_subjects"):
+        AnatomyCacheConfig(max_subjects=bad)
+    with pytest.raises(ValueError, match="AnatomyCacheConfig"):
+        AnatomyCache().configure({"max_subjects": 2})
+
+
+def test_subjects_build_their_anatomy_through_the_process_cache(anat):
+    # (conftest's ``anat`` is the standard subject's, built through the cache.)
+    assert Subject.standard().anatomy() is anat
+    assert Subject.standard().fingerprint() in ANATOMY_CACHE.alive()
