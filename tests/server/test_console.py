@@ -3,7 +3,7 @@ robot's current one go, and a subject it let go gives the same observation when 
 
 Counted from the library's anatomy cache (every anatomy the console builds goes through it) and
 from the environments alive in the process, for the subjects this module loads only (other test
-modules may hold subjects of their own)."""
+modules may hold subjects of their own, so the module picks subjects nobody holds)."""
 from __future__ import annotations
 
 import gc
@@ -28,9 +28,23 @@ def srv(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def subjects(srv) -> dict[str, str]:
-    """Three validation subjects (more than KEPT), id -> fingerprint."""
+    """Three subjects (more than KEPT) that nothing else in this process holds, id -> fingerprint.
+
+    Other test modules in the same process may still hold environments or anatomies of their own
+    subjects (the cache finds an anatomy again while anyone uses it), so the module counts only
+    subjects nobody had loaded when it started: the training split's last ones, checked free."""
     pop = Population(srv.config.population_seed, srv.config.population_size)
-    return {sid: pop.subject(sid).fingerprint() for sid in pop.split("val")[:3]}
+    gc.collect()
+    held = set(ANATOMY_CACHE.alive()) | {o._subject.fingerprint() for o in gc.get_objects()
+                                         if type(o) is ScanEnv and o._subject is not None}
+    free = {}
+    for sid in reversed(pop.split("train")):
+        fp = pop.subject(sid).fingerprint()
+        if fp not in held:
+            free[sid] = fp
+        if len(free) == 3:
+            return free
+    raise AssertionError("no three subjects free of other tests' environments")
 
 
 def _ours_alive(subjects: dict[str, str]) -> set[str]:
