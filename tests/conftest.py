@@ -69,3 +69,21 @@ def sim_run(sim_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny256"
     assert main(["train", "--data", str(sim_data), "--preset", "tiny", "--out", str(out), "--epochs-scale", "0.5"]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def state_pretrain(state_data, tmp_path_factory):
+    """A tiny `ultrahit pretrain` (resnet_cifar + head estimating the privileged targets)."""
+    from ultrahit.training.pretrain import get_pretrain_preset, pretrain
+    out = tmp_path_factory.mktemp("pretrain") / "enc"
+    pretrain([state_data], get_pretrain_preset("tiny"), out, log=lambda s: None)
+    return out
+
+
+@pytest.fixture(scope="session")
+def composed_run(state_run, state_pretrain, tmp_path_factory):
+    """`ultrahit compose`: the state run's heads fed the tiny pre-training's estimates."""
+    from ultrahit.cli.main import main
+    out = tmp_path_factory.mktemp("runs") / "composed"
+    assert main(["compose", "--heads", str(state_run), "--perception", str(state_pretrain), "--out", str(out)]) == 0
+    return out

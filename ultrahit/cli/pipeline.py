@@ -204,6 +204,18 @@ def _run_pretrain(args: argparse.Namespace) -> int:
     return run_pretrain_cli(args)
 
 
+def _build_compose(p: argparse.ArgumentParser) -> None:
+    from .train import build_compose
+    build_compose(p)
+
+
+@command("compose", "one image-policy run from heads trained on the expert's state (--preset state) and an "
+                    "encoder pre-trained to estimate that state from the image (`ultrahit pretrain`)")(_build_compose)
+def _run_compose(args: argparse.Namespace) -> int:
+    from .train import run_compose
+    return run_compose(args)
+
+
 def _build_evaluate_offline(p: argparse.ArgumentParser) -> None:
     from .train import build_evaluate
     build_evaluate(p)

@@ -168,6 +168,22 @@ def run_pretrain_cli(args: argparse.Namespace) -> int:
     return 0
 
 
+def build_compose(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--heads", required=True, help="run folder trained with `ultrahit train --preset state`")
+    p.add_argument("--perception", required=True, help="`ultrahit pretrain` folder whose head estimates the state")
+    p.add_argument("--out", required=True, help="new run folder (refused if it exists and is not empty)")
+
+
+def run_compose(args: argparse.Namespace) -> int:
+    from ..training.compose import compose_run
+    cmd = " ".join(["ultrahit compose", *(f"--{k} {shlex.quote(str(getattr(args, k)))}"
+                                          for k in ("heads", "perception", "out"))])
+    out = compose_run(Path(args.heads), Path(args.perception), Path(args.out), command=cmd)
+    print(f"wrote {out}: run it with `ultrahit scan --policy ultrahit --run {out}` "
+          f"or `scripts/val_closed_loop.py {out}`")
+    return 0
+
+
 def build_dagger(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="behaviour-cloned run folder to start from (`ultrahit train --out`)")
     p.add_argument("--out", default=None, help="DAgger folder (default: RUN-dagger); continued when it exists")

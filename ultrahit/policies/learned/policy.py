@@ -73,8 +73,11 @@ class _LearnedBase:
         return self.config.seq_len
 
     def _check_inputs(self) -> None:
-        """Refuse a run whose models see the simulator's state (the ``state`` preset): only the
-        privileged ``ultrahit-state`` runs those."""
+        """Refuse a run whose models see the simulator's state (the ``state`` preset) unless the
+        run estimates that state from the image (``perception/``): only the privileged
+        ``ultrahit-state`` runs those."""
+        if self.models.perception is not None:
+            return
         if any(getattr(m, "privileged", False) for m, _ in self.models.encoders.values()):
             raise RunFolderError(f"run {self.models.root} was trained on the expert's privileged state (preset "
                                  f"state): only the privileged ultrahit-state policy runs it, {self.name} needs a "
@@ -97,6 +100,7 @@ class _LearnedBase:
         self._settle = Settle(n, self.config.settle_margin) if n is not None else None
         self._t_start: float | None = None  # scan clock at the first observation of this scan
         self._obs: dict[str, Any] = {}
+        self._stage_steps = 0  # decisions in the current stage, the current one included
 
     def _push(self, obs: dict[str, Any]) -> None:
         img = obs.get("image") if isinstance(obs, dict) else None
@@ -107,7 +111,15 @@ class _LearnedBase:
         if want is not None and shape != tuple(want):
             raise RunFolderError(f"the run {self.models.root} was trained on {want[0]}x{want[1]} images, "
                                  f"this observation is {shape[0]}x{shape[1]}")
-        self.history.push(img)
+        self._stage_steps += 1
+        perception = self.models.perception
+        if perception is None:
+            self.history.push(img)
+        else:  # heads trained on the expert's state, fed its estimate from this frame
+            ft = obs.get("force_torque")
+            force = None if ft is None else -float(np.asarray(ft, dtype=float)[2])
+            f = torch.from_numpy(perception.features(img, force, self.stage, self._stage_steps))
+            self.history.push_features({k: f.to(self.models.device, self.models.dtype) for k in self.models.encoders})
         self._obs = obs
         t = obs.get("time")
         if t is not None and self._t_start is None:
@@ -121,6 +133,7 @@ class _LearnedBase:
             self.finished = True
         self.history.reset()
         self._stop_run = 0
+        self._stage_steps = 0
         if self._revisit is not None:
             self._revisit.reset()
         if self._settle is not None:
@@ -135,7 +148,8 @@ class _LearnedBase:
     def _apply(self, action: str) -> None:
         """Record ``action`` as taken after the newest frame (a stop also ends the stage), keeping
         what :meth:`override_last` needs to take it back."""
-        self._last = (action, self.stage, self.finished, self.history.snapshot(), self._motions, self._escape)
+        self._last = (action, self.stage, self.finished, self.history.snapshot(), self._motions, self._escape,
+                      self._stage_steps)
         if action == STOP:
             self.history.set_action(None)
             self._stage_done()
@@ -155,7 +169,7 @@ class _LearnedBase:
             get_action(action)  # a clear error on an unknown name
         if action == last[0]:
             return
-        _, self.stage, self.finished, snap, self._motions, self._escape = last
+        _, self.stage, self.finished, snap, self._motions, self._escape, self._stage_steps = last
         self.history.restore(snap)
         self._apply(action)
 

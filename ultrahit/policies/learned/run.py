@@ -7,6 +7,8 @@ A run folder is what ``ultrahit train`` writes (``ultrahit/training/run.py``)::
     runs/NAME/gate_s{1,2}_T{T}/pretrained_model/        Corrective Gate per stage
     runs/NAME/corrector_s{1,2}_T{T}/pretrained_model/   Adaptive Corrector per stage
     runs/NAME/e2e/pretrained_model/            E2E single-frame baseline
+    runs/NAME/perception/pretrained_model/     optional: the state estimated from the image, for
+                                               heads trained on the expert's state (``perception.py``)
 
 Only the ``pretrained_model`` folders (and, if present, ``run.json``) are read, so a shipped
 model may leave out the training state. Every way a folder can be wrong (missing, incomplete,
@@ -32,6 +34,7 @@ from torch import nn
 
 from ...models import CausalTransformerPolicy, CheckpointError, E2EModel, StopModel, load_pretrained
 from ...models.families import family_of_folder, runtime_folders
+from .perception import PERCEPTION_DIR, StatePerception, load_perception
 
 __all__ = ["DEFAULT_RUN_ENV", "PRECISIONS", "LoadedRun", "RunFolderError", "default_run_dir", "hierarchy_policy_for",
            "load_run", "pick_device", "resolve_run"]
@@ -103,6 +106,8 @@ class LoadedRun:
         runtime: the run's own runtime recommendations (``run.json`` ``runtime``, written by
             ``ultrahit stop-refit``): ``stop_consecutive_s2``, used where the policy's config
             leaves it ``None``.
+        perception: for heads trained on the expert's state, its estimate from the image
+            (``perception/``, written by ``ultrahit compose``); ``None`` otherwise.
     """
 
     root: Path
@@ -118,6 +123,7 @@ class LoadedRun:
     encoder_keys: dict[str, str] = field(default_factory=dict)
     encoders: dict[str, tuple[nn.Module, int]] = field(default_factory=dict)
     runtime: dict[str, Any] = field(default_factory=dict)
+    perception: StatePerception | None = None
 
     @property
     def n_parameters(self) -> int:
@@ -159,10 +165,13 @@ def _runtime(root: Path, meta: dict[str, Any]) -> dict[str, Any]:
 
 def hierarchy_policy_for(run: str | os.PathLike[str] | None) -> str:
     """The hierarchy policy that runs a run folder: ``ultrahit-state`` for a run trained on the
-    expert's state (``--preset state``, privileged), else ``ultrahit``."""
+    expert's state (``--preset state``, privileged) that has no perception of its own, else
+    ``ultrahit`` (an image run, or state heads fed the state estimated from the image)."""
     root = resolve_run(run)
     stop = (_run_json(root).get("preset") or {}).get("stop") or {}
-    return "ultrahit-state" if isinstance(stop, dict) and stop.get("encoder") == "expert_state" else "ultrahit"
+    state = isinstance(stop, dict) and stop.get("encoder") == "expert_state"
+    perceived = (root / PERCEPTION_DIR / PRETRAINED / "config.json").is_file()
+    return "ultrahit-state" if state and not perceived else "ultrahit"
 
 
 def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:
@@ -278,6 +287,14 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
         return _finish(out, models)
     out.stop = models["stop"]  # type: ignore[assignment]
     out.stop_s2 = models.get("stop_s2")  # type: ignore[assignment]
+    try:
+        out.perception = load_perception(root, dev, PRECISIONS[precision])
+    except ValueError as e:
+        raise RunFolderError(str(e)) from None
+    if out.perception is not None and not all(getattr(m.encoder, "privileged", False)
+                                              for n, m in models.items()):
+        raise RunFolderError(f"run folder {root} has a {PERCEPTION_DIR}/ folder but its models were trained on "
+                             f"images: perception feeds only heads trained on the expert's state (--preset state)")
     for s in (1, 2):
         for task, table in (("gate", out.gates), ("corrector", out.correctors)):
             name = f"{task}_s{s}_T{T}"

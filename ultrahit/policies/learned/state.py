@@ -69,7 +69,6 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
         without a context (at construction, or idle between scans) it holds no subject and must
         be reset with one before acting."""
         super().reset(context)
-        self._stage_steps = 0
         self._info: Mapping[str, Any] | None = None
         if context is None:
             self.reader = None
@@ -87,10 +86,6 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
             raise ValueError("ultrahit-state is privileged: call reset(context) with the anatomy before act()")
         self._info = info
         return super().act(obs, info)
-
-    def _stage_done(self) -> None:
-        super()._stage_done()
-        self._stage_steps = 0
 
     def _push(self, obs: dict[str, Any]) -> None:
         self._stage_steps += 1

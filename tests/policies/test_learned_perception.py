@@ -1,0 +1,69 @@
+"""A composed run (state heads + perception): the image policy decides on the state features it
+estimates from the frame, with the force from the F/T sensor and the stage and step count from
+its own decisions, and it scans without ever reading the simulator's state."""
+import numpy as np
+import pytest
+import torch
+
+from ultrahit.anatomy import Subject
+from ultrahit.data.schema import EXPERT_STATE_FEATURES
+from ultrahit.env import EnvConfig, ScanEnv
+from ultrahit.models import load_pretrained
+from ultrahit.models.encoders import BINARY_ESTIMATES
+from ultrahit.policies import make_policy
+from ultrahit.policies.learned.perception import StatePerception
+from ultrahit.policies.learned.policy import UltraHiTPolicy
+from ultrahit.policies.learned.run import RunFolderError
+from ultrahit.rollout.scan import run_scan
+
+IDX = {f: i for i, f in enumerate(EXPERT_STATE_FEATURES)}
+
+
+def _frame(seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (256, 256), dtype=np.uint8)
+
+
+def test_features_are_the_estimates_with_force_stage_and_steps_measured(state_pretrain):
+    model = load_pretrained(state_pretrain / "pretrained_model")
+    p = StatePerception(model, torch.device("cpu"))
+    img = _frame(0)
+    raw = p.estimates(img)
+    names = list(model.config.target_names)
+    f1 = p.features(img, force_n=4.25, stage=1, stage_steps=30)
+    for feat in ("s1_lateral", "s2_dx", "s2_yaw"):
+        assert f1[IDX[feat]] == pytest.approx(raw[names.index(f"state:{feat}")], abs=1e-5)
+    for feat in ("s1_reached", "s2_stop_ready"):  # 0/1 targets: probabilities
+        assert f"state:{feat}" in BINARY_ESTIMATES
+        assert f1[IDX[feat]] == pytest.approx(1 / (1 + np.exp(-raw[names.index(f"state:{feat}")])), abs=1e-5)
+    assert f1[IDX["force"]] == pytest.approx(0.0)  # the force band's middle (2.0 .. 6.5 N)
+    assert f1[IDX["stage_steps"]] == pytest.approx(30 / 150) and f1[IDX["s2_focus_known"]] == 0.0
+    f2 = p.features(img, force_n=6.5, stage=2, stage_steps=1)
+    assert f2[IDX["force"]] == pytest.approx(1.0) and f2[IDX["s2_focus_known"]] == 1.0
+    assert p.features(img, None, 1, 1)[IDX["force"]] == 0.0  # no sensor: the band's middle
+
+
+def test_the_image_policy_scans_a_composed_run_without_the_simulators_state(composed_run):
+    pol = make_policy("ultrahit", run=str(composed_run))
+    assert not pol.privileged and pol.models.perception is not None
+    env = ScanEnv(EnvConfig(max_scan_time_s=8.0))
+    seen: list = []
+    res = run_scan(env, pol, Subject.standard(), seed=2,
+                   on_step=lambda o, i, d: seen.append((d.extras["stage"], pol._stage_steps)))
+    assert res.steps > 0 and res.policy == "ultrahit"
+    assert [s for _, s in seen[:3]] == [1, 2, 3]  # its own step count, one per decision
+    # The same frames and forces give the same decisions: nothing else (no info) is read.
+    pol.reset()
+    d1 = [pol.act({"image": _frame(s), "force_torque": [0, 0, -4.0, 0, 0, 0]}, None).action for s in range(4)]
+    pol.reset()
+    d2 = [pol.act({"image": _frame(s), "force_torque": [0, 0, -4.0, 0, 0, 0]}, {"anatomy": "ignored"}).action
+          for s in range(4)]
+    assert d1 == d2
+
+
+def test_a_perception_folder_beside_image_heads_is_refused(sim_run, state_pretrain, tmp_path):
+    import shutil
+    run = tmp_path / "mixed"
+    shutil.copytree(sim_run, run)
+    shutil.copytree(state_pretrain / "pretrained_model", run / "perception" / "pretrained_model")
+    with pytest.raises(RunFolderError, match="perception feeds only heads trained on the expert's state"):
+        UltraHiTPolicy(run=str(run))

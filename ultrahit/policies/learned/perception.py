@@ -1,0 +1,111 @@
+"""Perception for a run whose heads were trained on the expert's state: the state estimated from
+the image, so the hierarchy the decision-ceiling recipe trains can scan without the simulator.
+
+A run folder may hold, beside heads trained with ``--preset state``, a ``perception/`` folder:
+an image encoder pre-trained by ``ultrahit pretrain`` with its multi-task head (a
+:class:`~ultrahit.models.pretrain.MultiTaskEncoder`), which estimates the expert's state features
+(``state:*`` targets) from one frame. At every decision :class:`StatePerception` builds the
+feature vector those heads were trained on (:data:`~ultrahit.data.schema.EXPERT_STATE_FEATURES`)
+from what a real robot has:
+
+* ``force``: the wrist F/T sensor's axial force (measured, not estimated), scaled as the rule
+  scales it;
+* ``stage_steps``: the policy's own count of decisions in the current stage;
+* ``s2_focus_known``: whether the policy is in stage 2 (the expert's focus gains exist there only);
+* every other feature: the encoder's estimate from the image (0/1 targets as probabilities).
+
+The policy that runs it is the ordinary image policy (``ultrahit``): it reads the image, the
+force and its own clock, never the simulator's state. ``ultrahit compose`` writes such a folder.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ...data.schema import EXPERT_STATE_FEATURES
+from ...models import CheckpointError, load_pretrained
+from ...models.encoders import BINARY_ESTIMATES
+from ...models.pretrain import MultiTaskEncoder
+from ..expert_rule import RuleConfig
+from .history import preprocess
+
+__all__ = ["MEASURED_FEATURES", "PERCEPTION_DIR", "StatePerception", "load_perception"]
+
+PERCEPTION_DIR = "perception"  #: the sub-folder of a run folder that holds the state estimator
+#: Features taken from the robot itself rather than estimated from the image.
+MEASURED_FEATURES = ("force", "stage_steps", "s2_focus_known")
+
+
+class StatePerception:
+    """One frame (+ force, stage, step count) -> the ``EXPERT_STATE_FEATURES`` vector ``[22]``.
+
+    Args:
+        model: a pre-trained multi-task encoder whose targets include ``state:NAME`` for every
+            estimated feature (all but :data:`MEASURED_FEATURES`).
+        device / dtype: where it runs.
+        rule: the rule whose scaling the features use (force band, stage-2 step budget).
+    """
+
+    def __init__(self, model: MultiTaskEncoder, device: torch.device, dtype: torch.dtype = torch.float32,
+                 rule: RuleConfig = RuleConfig()) -> None:
+        names = tuple(model.config.target_names)
+        missing = [f for f in EXPERT_STATE_FEATURES if f not in MEASURED_FEATURES and f"state:{f}" not in names]
+        if missing:
+            raise ValueError(f"a perception encoder must estimate every state feature; this one lacks "
+                             f"{', '.join('state:' + m for m in missing)}")
+        self.model = model.to(device=device, dtype=dtype).eval().requires_grad_(False)
+        self.device, self.dtype = device, dtype
+        self.img_size = model.config.encoder.img_size
+        self.rule = rule
+        # Column of each feature in the encoder's output (-1: measured), and which are logits.
+        self._cols = np.array([-1 if f in MEASURED_FEATURES else names.index(f"state:{f}")
+                               for f in EXPERT_STATE_FEATURES])
+        self._binary = np.array([f"state:{f}" in BINARY_ESTIMATES for f in EXPERT_STATE_FEATURES])
+        self._idx = {f: i for i, f in enumerate(EXPERT_STATE_FEATURES)}
+
+    @torch.inference_mode()
+    def estimates(self, image: np.ndarray) -> np.ndarray:
+        """The encoder's raw outputs for one frame ``[n_targets]`` (logits for 0/1 targets)."""
+        x = preprocess(image, self.img_size).to(self.device, self.dtype)  # [1, 1, S, S]
+        return self.model(x)[0].float().cpu().numpy()
+
+    def features(self, image: np.ndarray, force_n: float | None, stage: int, stage_steps: int) -> np.ndarray:
+        """The state features of this frame (float32, ``EXPERT_STATE_FEATURES`` order).
+
+        Args:
+            image: the B-mode frame (``uint8`` ``H x W``).
+            force_n: the axial contact force from the F/T sensor (``None``: the band's middle).
+            stage: the policy's current stage (1 or 2).
+            stage_steps: decisions taken in this stage, this one included.
+        """
+        raw = self.estimates(image)
+        out = np.zeros(len(EXPERT_STATE_FEATURES), dtype=np.float64)
+        est = self._cols >= 0
+        vals = raw[self._cols[est]].astype(np.float64)
+        bin_ = self._binary[est]
+        vals[bin_] = 1.0 / (1.0 + np.exp(-vals[bin_]))
+        out[est] = vals
+        lo, hi = self.rule.force_band_n
+        f = (lo + hi) / 2 if force_n is None else float(force_n)
+        out[self._idx["force"]] = (f - (lo + hi) / 2) / ((hi - lo) / 2)
+        out[self._idx["stage_steps"]] = stage_steps / self.rule.max_stage2_steps
+        out[self._idx["s2_focus_known"]] = float(stage == 2)
+        return out.astype(np.float32)
+
+
+def load_perception(root: Path, device: torch.device, dtype: torch.dtype) -> StatePerception | None:
+    """The run folder's ``perception/pretrained_model`` as a :class:`StatePerception`, or ``None``
+    when the run has none; a clear ``ValueError`` when it is not a usable state estimator."""
+    folder = Path(root) / PERCEPTION_DIR / "pretrained_model"
+    if not (folder / "config.json").is_file():
+        return None
+    try:
+        model = load_pretrained(folder, expected_type=MultiTaskEncoder.model_type)
+    except CheckpointError as e:
+        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
+    try:
+        return StatePerception(model, device, dtype)
+    except ValueError as e:
+        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
