@@ -1,7 +1,7 @@
 """``ultrahit pretrain``: the tiny preset end to end, resume after a kill, targets masked by stage,
 and a Stop Model started from (and frozen at) the pre-trained encoder."""
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -198,3 +198,26 @@ def test_command_line_pretrains_and_resumes_with_the_recorded_settings(state_dat
     assert "lr (saved 0.001, now 0.5)" in err and err.count("\n") == 1
     assert main(["pretrain", "--out", str(tmp_path / "x"), "--preset", "nope", "--data", str(state_data)]) == 2
     assert "choose one of cpu, tiny" in capsys.readouterr().err
+
+
+def test_a_pretraining_can_start_from_an_earlier_one_and_refuses_another_kind(pre, state_data, tmp_path):
+    src = load_pretrained(pre / "pretrained_model")
+    cfg = get_pretrain_preset("tiny")
+    first_step = {}
+
+    def record(step: int, total: int) -> None:
+        first_step.setdefault("seen", step)
+
+    out = pretrain([state_data], replace(cfg, epochs=1, init=str(pre), lr=1e-12, min_lr=1e-12), tmp_path / "more",
+                   on_step=record, **QUIET)
+    assert out["config"]["init"] == str(pre) and first_step
+    cont = load_pretrained(tmp_path / "more" / "pretrained_model")
+    # A vanishing learning rate: the continued weights are the earlier ones, not fresh weights
+    # (batch-norm statistics still follow the data).
+    mine = dict(cont.named_parameters())
+    for k, v in src.named_parameters():
+        assert torch.allclose(mine[k], v, atol=1e-6), k
+    with pytest.raises(ValueError, match="init: .* holds no pre-trained model"):
+        pretrain([state_data], replace(cfg, init=str(tmp_path)), tmp_path / "bad", **QUIET)
+    with pytest.raises(ValueError, match="init: .*another configuration .*img_size"):
+        pretrain([state_data], replace(cfg, init=str(pre), img_size=48), tmp_path / "bad2", **QUIET)

@@ -39,7 +39,7 @@ from ..core.atomic import atomic_write_json
 from ..core.paths import recorded_path
 from ..core.settings import override, setting_changes
 from ..data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_KEY
-from ..models import EncoderConfig, MultiTaskConfig, MultiTaskEncoder, load_pretrained
+from ..models import CheckpointError, EncoderConfig, MultiTaskConfig, MultiTaskEncoder, load_pretrained
 from ..models.encoders import BINARY_ESTIMATES, ESTIMATE_NAMES, STATE_TARGET_NAMES
 from ..policies.expert_rule import state_features
 from .data import FrameTable, TrainingDataError
@@ -76,6 +76,9 @@ class PretrainConfig:
             multiplicative noise of std uniform in [0, ``speckle_db``]; shifts up to ``shift`` of
             the side; ``display_range_db``: the renderer's displayed dynamic range (dB to grey).
         device / threads: ``auto`` (CUDA when present), ``cpu`` or ``cuda``; torch CPU threads.
+        init: an earlier pre-training (its folder or ``pretrained_model``) of the same encoder and
+            head whose weights this one starts from, so the compute spent on it is kept when the
+            data grows (``None``: fresh weights from ``seed``).
     """
 
     name: str = "cpu"
@@ -101,6 +104,7 @@ class PretrainConfig:
     display_range_db: float = 55.0
     device: str = "auto"
     threads: int = 1
+    init: str | None = None
 
     def __post_init__(self) -> None:
         for k in ("epochs", "batch_size", "threads"):
@@ -292,6 +296,20 @@ def evaluate(pred: np.ndarray, d: PretrainData, idx: np.ndarray) -> dict[str, fl
     return {k: (v if np.isfinite(v) else None) for k, v in out.items()}
 
 
+def _start_from(model: MultiTaskEncoder, folder: Path, cfg: PretrainConfig) -> None:
+    """Copy the weights of the earlier pre-training ``folder`` into ``model`` (same configuration)."""
+    if (folder / "pretrained_model" / "config.json").is_file():
+        folder = folder / "pretrained_model"
+    if not (folder / "config.json").is_file():
+        raise ValueError(f"init: {folder} holds no pre-trained model (pretrained_model/config.json); give a folder "
+                         f"written by `ultrahit pretrain --out`")
+    try:
+        src = load_pretrained(folder, expected_type=MultiTaskEncoder.model_type, expected_config=cfg.model_config())
+    except CheckpointError as e:
+        raise ValueError(f"init: {e} (it must match encoder, img_size, hidden, dropout and the targets)") from None
+    model.load_state_dict(src.state_dict())
+
+
 def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, resume: bool = False,
              command: str | None = None, log: Callable[[str], None] = print,
              on_step: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -309,6 +327,9 @@ def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, r
     device, t0 = pick_device(cfg.device), time.time()
     torch.manual_seed(cfg.seed)
     model = MultiTaskEncoder(cfg.model_config())
+    if cfg.init:
+        _start_from(model, Path(cfg.init), cfg)
+        log(f"pretrain: weights start from {cfg.init}")
     d = load_data(paths, cfg.img_size)
     fps = [r["fingerprint"] for r in d.datasets]
     if prev and [r["fingerprint"] for r in prev["datasets"]] != fps:
