@@ -6,6 +6,7 @@ the same scan (tests/env/test_scan_env.py)."""
 from __future__ import annotations
 
 import threading
+import time
 import weakref
 
 import pytest
@@ -78,21 +79,51 @@ def test_configure_trims_at_once_and_returns_the_previous_setting():
     assert cache.kept() == () and cache.alive() == ()
 
 
-def test_threads_asking_for_one_subject_share_one_copy():
+def test_threads_asking_for_one_subject_share_one_copy_built_once():
     cache = AnatomyCache(AnatomyCacheConfig(max_subjects=2))
-    gate = threading.Barrier(4)
+    calls: list[int] = []
+    started = threading.Event()
 
     def build() -> _Built:
-        gate.wait(timeout=5)  # every thread builds at the same time
+        calls.append(1)
+        started.set()
+        time.sleep(0.2)  # the others ask while it builds
         return _Built("A")
 
     got: list[_Built] = []
     threads = [threading.Thread(target=lambda: got.append(cache.get("A", build))) for _ in range(4)]
-    for t in threads:
+    threads[0].start()
+    started.wait(timeout=5)
+    for t in threads[1:]:
         t.start()
     for t in threads:
         t.join(timeout=10)
     assert len(got) == 4 and all(g is got[0] for g in got)
+    assert len(calls) == 1
+
+
+def test_builds_of_different_subjects_never_overlap():
+    cache = AnatomyCache(AnatomyCacheConfig(max_subjects=4))
+    running, most = [0], [0]
+    lock = threading.Lock()
+
+    def builder(key: str):
+        def build() -> _Built:
+            with lock:
+                running[0] += 1
+                most[0] = max(most[0], running[0])
+            time.sleep(0.05)
+            with lock:
+                running[0] -= 1
+            return _Built(key)
+        return build
+
+    threads = [threading.Thread(target=cache.get, args=(k, builder(k))) for k in "ABCD"]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=10)
+    assert most[0] == 1 and set(cache.kept()) == set("ABCD")
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2", None])

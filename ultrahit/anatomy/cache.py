@@ -43,13 +43,18 @@ class AnatomyCacheConfig:
 
 class AnatomyCache:
     """Built objects by key (a subject's fingerprint): the ``max_subjects`` most recently asked
-    for, plus any still alive elsewhere. Thread-safe; building runs outside the lock."""
+    for, plus any still alive elsewhere. Thread-safe. Builds run one at a time: a build's
+    temporaries (the voxeliser's distance fields) are about as large again as what it keeps, and
+    two at once (the console's subject switch beside a trial batch's) would hold both sets on top
+    of the subjects kept, the peak a console's memory budget must allow; lookups never wait
+    for a build."""
 
     def __init__(self, config: AnatomyCacheConfig | None = None):
         self._config = config or AnatomyCacheConfig()
         self._kept: OrderedDict[str, Any] = OrderedDict()  # oldest first
         self._alive: weakref.WeakValueDictionary[str, Any] = weakref.WeakValueDictionary()
         self._lock = threading.Lock()
+        self._build_lock = threading.Lock()  # one build at a time, held outside ``_lock``
 
     @property
     def config(self) -> AnatomyCacheConfig:
@@ -71,16 +76,16 @@ class AnatomyCache:
             found = self._lookup(key)
         if found is not None:
             return found
-        obj = build()
-        with self._lock:
-            # Two threads may build the same subject at once: the first one in wins, so that
-            # every user shares one copy.
-            found = self._lookup(key)
+        with self._build_lock:
+            with self._lock:  # built by another thread while this one waited for its turn
+                found = self._lookup(key)
             if found is not None:
                 return found
-            self._kept[key] = obj
-            self._alive[key] = obj
-            self._trim()
+            obj = build()
+            with self._lock:
+                self._kept[key] = obj
+                self._alive[key] = obj
+                self._trim()
         return obj
 
     def kept(self) -> tuple[str, ...]:
