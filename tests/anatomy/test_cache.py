@@ -138,3 +138,26 @@ def test_subjects_build_their_anatomy_through_the_process_cache(anat):
     # (conftest's ``anat`` is the standard subject's, built through the cache.)
     assert Subject.standard().anatomy() is anat
     assert Subject.standard().fingerprint() in ANATOMY_CACHE.alive()
+
+
+def test_a_process_forked_during_a_build_can_build_its_own():
+    import multiprocessing as mp
+    cache = AnatomyCache(AnatomyCacheConfig(max_subjects=2))
+    started, release = threading.Event(), threading.Event()
+
+    def slow() -> _Built:
+        started.set()
+        release.wait(timeout=10)
+        return _Built("A")
+
+    t = threading.Thread(target=cache.get, args=("A", slow))
+    t.start()
+    started.wait(timeout=5)
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=lambda: q.put(cache.get("B", lambda: _Built("B")).key))
+    p.start()
+    p.join(timeout=20)
+    release.set()
+    t.join(timeout=10)
+    assert p.exitcode == 0 and q.get(timeout=5) == "B"

@@ -14,6 +14,7 @@ the same anatomy bit for bit (it is a function of its parameters).
 from __future__ import annotations
 
 import numbers
+import os
 import threading
 import weakref
 from collections import OrderedDict
@@ -55,6 +56,14 @@ class AnatomyCache:
         self._alive: weakref.WeakValueDictionary[str, Any] = weakref.WeakValueDictionary()
         self._lock = threading.Lock()
         self._build_lock = threading.Lock()  # one build at a time, held outside ``_lock``
+        # A process forked while another thread builds (a worker pool started beside the
+        # console's simulation) would inherit a lock nobody in it will ever release.
+        ref = weakref.ref(self)
+        os.register_at_fork(after_in_child=lambda: (c := ref()) is not None and c._new_locks())
+
+    def _new_locks(self) -> None:
+        self._lock = threading.Lock()
+        self._build_lock = threading.Lock()
 
     @property
     def config(self) -> AnatomyCacheConfig:
