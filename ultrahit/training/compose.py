@@ -38,7 +38,7 @@ PRETRAINED = "pretrained_model"
 _HEAD_PATTERNS = ("stop", "stop_s2", "gate_s*_T*", "corrector_s*_T*")
 
 
-def _fingerprint(folder: Path) -> str:
+def weights_fingerprint(folder: Path) -> str:
     """Short digest of a model folder's weights (which exact model was composed)."""
     h = hashlib.sha256()
     with open(folder / WEIGHTS_NAME, "rb") as f:
@@ -141,8 +141,8 @@ def compose_run(heads: Path, perception: Path, out: Path, command: str | None = 
         shutil.copytree(heads / n / PRETRAINED, tmp / n / PRETRAINED)
     shutil.copytree(src, tmp / PERCEPTION_DIR / PRETRAINED)
     composed = {"heads": recorded_path(heads), "perception": recorded_path(src),
-                "heads_fingerprints": {n: _fingerprint(heads / n / PRETRAINED) for n in names},
-                "perception_fingerprint": _fingerprint(src), "commit": git_commit(), "command": command}
+                "heads_fingerprints": {n: weights_fingerprint(heads / n / PRETRAINED) for n in names},
+                "perception_fingerprint": weights_fingerprint(src), "commit": git_commit(), "command": command}
     keep = {k: meta[k] for k in ("preset", "dataset", "dataset_fingerprint", "source_size", "subjects", "runtime")
             if k in meta}
     atomic_write_json(tmp / "run.json", {**keep, "composed": composed})

@@ -15,6 +15,8 @@ compound. In simulation the privileged expert can label any state, so each round
 3. **retrain**: the frozen shared encoder of the base run encodes the new frames once; the
    Stop Model's final layer is refit and the gates and correctors of the run's ``T`` are
    fine-tuned from the previous round on the whole aggregate, selected on the val demonstrations;
+   a composed run's heads train on the expert's state, and its perception is carried over or
+   fine-tuned on the aggregate's state labels (:mod:`.perception`);
 4. **measure** the round's policy closed loop on val subjects (every condition).
 
 Output folder::
@@ -48,6 +50,7 @@ from ...data.schema import EXPERT_STATE_KEY, with_expert_state
 from ...models import StopModel, load_pretrained, save_pretrained
 from ...models.stop import select_stage
 from ...policies.learned.config import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
+from ...policies.learned.run import hierarchy_policy_for
 from ...rollout.executors import Executor, LocalPool
 from ...rollout.jobs import JOB_TAG, jobs_in
 from ...rollout.scan import check_counts
@@ -57,6 +60,7 @@ from ...training.metrics import binary_metrics
 from ...training.presets import TrainPreset
 from ...training.recipes import _fit_linear, dense_stop_target, encode_all, stop_thresholds, train_policy
 from ...training.run import git_commit, recorded_preset
+from .perception import composed_entry, heads_record, is_composed, perception_round, require_image_policy
 from .report import write_learning_curve, write_round_card
 from .rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
 
@@ -100,6 +104,12 @@ class DaggerConfig:
         refit_stop: refit the Stop Model's final layer on the aggregate each round (kept only
             when its val F1 does not drop); ``False`` keeps the Stop Model as it is, so that a
             round changes only the heads it trains.
+        perception_epochs: a composed run's perception rounds (:mod:`.perception`): epochs of
+            fine-tuning the previous round's perception on the aggregate's privileged state
+            labels each round; 0: off (the perception is carried over unchanged).
+        perception_lr: that fine-tuning's learning rate (``None``: its pre-training's).
+        perception_data: further datasets with ``label.expert_state`` (e.g. the perception's
+            own view datasets) that the perception rounds also train on.
     """
 
     name: str = "cpu"
@@ -122,6 +132,9 @@ class DaggerConfig:
     stop_threshold_s2: float | None = added_later(STOP_THRESHOLD_S2, before=None)
     stages: tuple[int, ...] = (1, 2)
     refit_stop: bool = True
+    perception_epochs: int = 0
+    perception_lr: float | None = None
+    perception_data: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         stages = tuple(self.stages)
@@ -129,8 +142,8 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.stages must be a non-empty subset of (1, 2), got {self.stages!r}")
         object.__setattr__(self, "stages", tuple(sorted(stages)))
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
-                  "workers", "threads"):
-            v, lo = getattr(self, k), (0 if k in ("rounds", "val_subjects") else 1)
+                  "workers", "threads", "perception_epochs"):
+            v, lo = getattr(self, k), (0 if k in ("rounds", "val_subjects", "perception_epochs") else 1)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"DaggerConfig.{k} must be an integer of at least {lo}, got {v!r}")
         check_counts(workers=self.workers)  # the same [1, 64] as every other trial runner
@@ -139,8 +152,13 @@ class DaggerConfig:
         if not 0.0 <= self.history_dropout < 1.0:
             raise ValueError(f"DaggerConfig.history_dropout must be in [0, 1), got {self.history_dropout!r}")
         LearnedPolicyConfig(**self.policy_kwargs())  # the policy's own checks of its runtime options
-        if not 0.0 < self.lr < 1.0:
-            raise ValueError(f"DaggerConfig.lr must be in (0, 1), got {self.lr!r}")
+        for k in ("lr", "perception_lr"):
+            v = getattr(self, k)
+            if (v is not None or k == "lr") and not 0.0 < v < 1.0:
+                raise ValueError(f"DaggerConfig.{k} must be in (0, 1), got {v!r}")
+        object.__setattr__(self, "perception_data", tuple(str(d) for d in self.perception_data))
+        if self.perception_data and not self.perception_epochs:
+            raise ValueError("DaggerConfig.perception_data is read only by perception rounds (perception_epochs > 0)")
 
     def beta(self, round_: int) -> float:
         """Probability that the expert's action is executed in round ``round_`` (>= 1)."""
@@ -230,9 +248,11 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     jobs = rollout_jobs(round_, ids, cfg.rollouts_per_subject, cfg.beta(round_), cfg.seed)
     finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
-    stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": []}
+    policy = hierarchy_policy_for(policy_run)  # decided once here, so the record names what every worker ran
+    stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": [],
+             "policy": policy}
     args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs(),
-                        expert_state=EXPERT_STATE_KEY in writer.schema.features)
+                        expert_state=EXPERT_STATE_KEY in writer.schema.features, policy=policy)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo),
                desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})", unit="scan", disable=not progress)
     results = (executor or LocalPool(cfg.workers, "fork", maxtasksperchild=40)).map_unordered(_worker_rollout, args)
@@ -315,7 +335,7 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
     # so that a round folder is a complete run (the shipped model carries it).
     _copy_models(prev_dir, round_dir, ["stop"] + (["e2e"] if (prev_dir / "e2e" / "pretrained_model").is_dir() else [])
                  + kept)
-    base_json = json.loads((base_run / "run.json").read_text())
+    base_json = heads_record(base_run, json.loads((base_run / "run.json").read_text()))
     method = (base_json.get("models", {}).get("stop", {}).get("imbalance", {}) or {}).get("chosen", "dense")
     if cfg.refit_stop:
         stop_res, feats = refit_stop(table, round_dir, device, "dense" if method == "trained_head" else method, log)
@@ -440,6 +460,7 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
         raise ValueError(f"DAgger fine-tunes on the frozen shared encoder's cached features; the run {base_run} "
                          f"(preset {preset.name}) trains its encoders end to end")
     seq_len = preset.seq_len
+    composed = is_composed(base_json, base_run, cfg)
     data = Path(data) if data else resolve_recorded(base_json["dataset"])  # recorded relative to the repository
     if not (data / "meta" / "info.json").is_file():
         raise ValueError(f"the expert dataset {data} is missing (pass --data DIR, the dataset the run trained on)")
@@ -469,6 +490,8 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
             prev = base_run if k == 1 else out / f"round-{k - 1:02d}"
             rd = out / f"round-{k:02d}"
             rd.mkdir(exist_ok=True)
+            if composed:
+                require_image_policy(prev)
             stats = collect_rollouts(writer, k, cfg, prev, pop, progress, executor)
             t_roll = time.time() - t0
             log(f"round {k}: {stats['new']} new rollouts, {stats['frames']} frames, expert executed "
@@ -476,9 +499,11 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
             table = FrameTable.load(out / "data", preset.img_size, expected_source_size=tuple(base_json["source_size"]),
                                     inputs=preset.inputs)
             t1 = time.time()
+            perception = perception_round(prev, rd, out / "data", cfg, log) if composed else None
             models = train_round(table, base_run, prev, rd, preset, seq_len, cfg, device, log)
             t_train = time.time() - t1
-            _round_run_json(base_run, rd, table, models, {"dagger_round": k, "beta": cfg.beta(k)})
+            _round_run_json(base_run, rd, table, models, {"dagger_round": k, "beta": cfg.beta(k),
+                                                          **composed_entry(prev, rd, perception)})
             t2 = time.time()
             ev = evaluate_round(rd, cfg, pop, rd / "closed_loop_val.json", progress, executor)
             n_roll = sum(1 for r in table.reader.all_episode_rows if r.get("operator") == ROLLOUT_OPERATOR)
@@ -487,7 +512,8 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
                    "models": models, "closed_loop": ev, "phase": "evaluated",
                    "wall_s": {"rollouts": round(t_roll, 1), "train": round(t_train, 1),
                               "eval": round(time.time() - t2, 1)},
-                   "peak_rss_mb": round(peak_rss_mb(), 1), "commit": git_commit()}
+                   "peak_rss_mb": round(peak_rss_mb(), 1), "commit": git_commit(),
+                   **({"perception": perception} if perception is not None else {})}
             state["rounds"][key] = rec
             save()
             write_round_card(rd, state, k)

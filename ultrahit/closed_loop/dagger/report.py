@@ -58,6 +58,13 @@ def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
         stop_line = "Stop Model\n  kept as it was (no refit)"
     carried = [n for n, m in r["models"].items() if m == "carried over"]
     heads = f"{', '.join(tuned)} fine-tuned" + (f" ({', '.join(carried)} carried over unchanged)" if carried else "")
+    pr = r.get("perception")
+    perception = "" if pr is None else (
+        f"- **Perception** (composed run: the heads read its estimate of the expert's state): round {k - 1}'s "
+        + ("carried over unchanged" if pr.get("perception") != "fine-tuned" else
+           f"fine-tuned for {pr['epochs']} epochs on the aggregate's state labels"
+           + (f" and {', '.join(d['path'] for d in pr.get('datasets', [])[1:])}" if len(pr.get("datasets", [])) > 1
+              else "") + f" (`{pr['source']}`), val mean state R² {pr.get('val_state_r2')}") + ".\n")
     text = f"""# DAgger round {k}
 
 Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'unknown')}`), preset
@@ -73,7 +80,7 @@ Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'u
 - **Training:** frozen shared encoder of the base run (features cached once per frame); {stop_line};
   {heads} from round {k - 1}
   for {cfg['epochs']} epochs (batch {cfg['batch_size']}, lr {cfg['lr']}, cosine), selected on val F1.
-- **Wall time:** rollouts {r['wall_s']['rollouts']:.0f} s, training {r['wall_s']['train']:.0f} s,
+{perception}- **Wall time:** rollouts {r['wall_s']['rollouts']:.0f} s, training {r['wall_s']['train']:.0f} s,
   closed-loop evaluation {r['wall_s']['eval']:.0f} s; peak RSS {r['peak_rss_mb']:.0f} MiB.
 
 ## Offline (val demonstrations)

@@ -16,7 +16,9 @@ rollout schema (:func:`~ultrahit.data.rollout_schema`), and the expert's state v
 
 A run trained on the expert's state (the privileged decision ceiling) rolls out through
 ``ultrahit-state``, which is handed the simulator's state as it needs; every other run through
-the image policy ``ultrahit``, which never is.
+the image policy ``ultrahit``, which never is: a composed run too (state heads fed the image's
+estimate of the state, :mod:`.perception`), whose rollouts are the states its perception must
+learn to read.
 """
 from __future__ import annotations
 
@@ -130,16 +132,17 @@ _POLICIES: dict[str, Any] = batch_cache({})  # per worker process and batch (a c
 def _worker_rollout(args: tuple) -> dict[str, Any]:
     """One rollout in a worker process (env and policy built once per worker and run folder)."""
     global _ENV
-    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs, expert_state = args
+    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs, expert_state, policy = args
     from ...env import EnvConfig
     from ...policies import make_policy
     from ...policies.learned.run import hierarchy_policy_for
     try:
         if _ENV is None or _ENV.config.max_scan_time_s != (max_time or EnvConfig().max_scan_time_s):
             _ENV = ScanEnv(EnvConfig(max_scan_time_s=max_time) if max_time else None)
-        key = repr((run_dir, sorted(policy_kwargs.items())))
+        key = repr((run_dir, policy, sorted(policy_kwargs.items())))
         if key not in _POLICIES:
-            _POLICIES[key] = make_policy(hierarchy_policy_for(run_dir), run=run_dir, device="cpu", **policy_kwargs)
+            _POLICIES[key] = make_policy(policy or hierarchy_policy_for(run_dir), run=run_dir, device="cpu",
+                                         **policy_kwargs)
         return run_rollout(_ENV, _POLICIES[key], job, Population(seed=pop_seed, size=pop_size),
                            expert_state=expert_state)
     except (ValueError, RuntimeError) as e:
@@ -149,10 +152,12 @@ def _worker_rollout(args: tuple) -> dict[str, Any]:
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
                  max_scan_time_s: float | None = None, policy_kwargs: dict[str, Any] | None = None,
-                 expert_state: bool = False) -> list[tuple]:
+                 expert_state: bool = False, policy: str | None = None) -> list[tuple]:
     """Picklable worker arguments of :func:`_worker_rollout`; ``policy_kwargs`` are the learned
     policy's runtime options (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`: the
     force guard band, the loop escape), the policy's defaults where absent; ``expert_state``:
-    record the expert's state variables with every frame."""
+    record the expert's state variables with every frame; ``policy``: the registered policy that
+    rolls out (``None``: :func:`~ultrahit.policies.learned.run.hierarchy_policy_for` the run)."""
     kw = dict(policy_kwargs or {})
-    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state) for j in jobs]
+    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state, policy)
+            for j in jobs]
