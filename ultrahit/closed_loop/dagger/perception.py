@@ -21,7 +21,7 @@ import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable, Protocol
 
 from ...core.paths import recorded_path, resolve_recorded
 from ...core.settings import from_saved
@@ -32,8 +32,15 @@ from ...policies.learned.run import hierarchy_policy_for
 from ...training.compose import weights_fingerprint
 from ...training.pretrain import PRESETS, RECORD, PretrainConfig, pretrain
 
-if TYPE_CHECKING:
-    from .loop import DaggerConfig
+
+class PerceptionSettings(Protocol):
+    """What this module reads of a :class:`~.loop.DaggerConfig` (named here, not imported: the
+    loop imports this module)."""
+
+    perception_epochs: int
+    perception_lr: float | None
+    perception_data: tuple[str, ...]
+    threads: int
 
 __all__ = ["PERCEPTION_TRAIN", "composed_entry", "heads_record", "is_composed", "perception_recipe",
            "perception_round", "require_image_policy"]
@@ -42,7 +49,7 @@ PRETRAINED = "pretrained_model"
 PERCEPTION_TRAIN = "perception-train"  #: a round's fine-tuning of the perception (a pretrain folder)
 
 
-def is_composed(run_json: dict[str, Any], run: Path | None = None, cfg: DaggerConfig | None = None) -> bool:
+def is_composed(run_json: dict[str, Any], run: Path | None = None, cfg: PerceptionSettings | None = None) -> bool:
     """Whether a ``run.json`` is a composed run's (heads on the state, ``perception/`` beside them);
     a ``ValueError`` when ``cfg`` asks for perception rounds on the run ``run`` that is not."""
     composed = isinstance(run_json.get("composed"), dict)
@@ -87,7 +94,7 @@ def _perception_source(run_dir: Path) -> str | None:
     return comp.get("perception")
 
 
-def perception_recipe(run_dir: Path, cfg: DaggerConfig) -> PretrainConfig:
+def perception_recipe(run_dir: Path, cfg: PerceptionSettings) -> PretrainConfig:
     """The pre-training recipe of a round's perception fine-tuning: the recipe the perception of
     ``run_dir`` was trained with (its pretrain folder's ``pretrain.json``), else the ``cpu`` preset
     with that model's encoder, size and head; started from that perception's weights, for
@@ -119,7 +126,7 @@ def _copy_tree(src: Path, dst: Path) -> None:
     tmp.rename(dst)
 
 
-def perception_round(prev_dir: Path, round_dir: Path, aggregate: Path, cfg: DaggerConfig,
+def perception_round(prev_dir: Path, round_dir: Path, aggregate: Path, cfg: PerceptionSettings,
                      log: Callable[[str], None] = print) -> dict[str, Any]:
     """Give the round folder its ``perception/pretrained_model``: fine-tuned from ``prev_dir``'s
     on the ``aggregate`` and ``cfg.perception_data`` when ``cfg.perception_epochs > 0``,
