@@ -73,6 +73,16 @@ def load_run_encoder(run: str | Path) -> FeatureEncoder:
     import torch
     torch.set_num_threads(1)  # one per worker process: the workers already use every core
     model = load_pretrained(folder, map_location="cpu")
+    if getattr(getattr(model, "encoder", None), "privileged", False):
+        # Heads trained on the expert's state have no image encoder of their own; a composed run's
+        # perception is the network that reads its images.
+        perception = run / "perception" / "pretrained_model"
+        if not (perception / "config.json").is_file():
+            raise ValueError(f"the Stop Model of {run} reads the simulator's state (preset state), not images; "
+                             f"give as the feature encoder a run trained on images, or none")
+        model, folder = load_pretrained(perception, map_location="cpu"), perception
+        size = model.config.encoder.img_size
+        return StopModelEncoder(model, size, name=f"perception:{folder.resolve()}")
     if not hasattr(model, "encode"):
         raise ValueError(f"{folder} holds a {type(model).__name__} without an encode() method")
     size = getattr(getattr(getattr(model, "config", None), "encoder", None), "img_size", None)
