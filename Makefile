@@ -25,7 +25,7 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	bash scripts/install_test_deps.sh
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q --durations=25
 
 # Long tests (calibration sweeps, long scans); not part of CI's default suite.
 test-slow: $(STAMP)
