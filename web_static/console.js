@@ -16,6 +16,8 @@ let lastState = null;
 let subjectsBySplit = {standard: ["standard", "standard-F", "standard-M"]};
 let keyToAction = {};
 let selectedTrial = null;
+// The Replay tab (replay.js); should it not have loaded, the rest of the page works without it.
+const replay = window.uhReplay || {list() {}, listFailed() {}, open() {}, shown() {}, isShown: () => false, key() {}};
 
 function toast(text, isError) {
   const t = $("toast");
@@ -139,10 +141,13 @@ async function teleop(action, quietBusy) {
 }
 $("stop-stage").addEventListener("click", () => teleop("stop"));
 document.addEventListener("keydown", (ev) => {
-  const typing = ["INPUT", "TEXTAREA", "SELECT"].includes(document.activeElement.tagName);
+  // (The replay's frame slider takes no text: Space there is the e-stop too.)
+  const a = document.activeElement;
+  const typing = ["INPUT", "TEXTAREA", "SELECT"].includes(a.tagName) && !(a.tagName === "INPUT" && a.type === "range");
   if (ev.key === "Escape") { ev.preventDefault(); estop("operator page (Esc)"); return; }
   if (typing || ev.ctrlKey || ev.metaKey || ev.altKey) return;
   if (ev.key === " ") { ev.preventDefault(); estop("operator page (Space)"); return; }
+  if (replay.isShown()) { replay.key(ev); return; }  // teleop keys are off while a replay is shown
   const k = ev.key.toLowerCase();
   if (k === "x") { ev.preventDefault(); teleop("stop", ev.repeat); return; }
   if (keyToAction[k]) { ev.preventDefault(); teleop(keyToAction[k], ev.repeat); }
@@ -167,12 +172,17 @@ async function refreshRecordings() {
   try {
     const d = await api("GET", "/api/recordings", undefined, {quiet: true});
     $("dataset").textContent = d.dataset;
-    $("recordings").querySelector("tbody").innerHTML = d.episodes.slice().reverse().map((e) =>
-      `<tr><td>${e.episode_index}${e.recovered ? ' <span class="badge" title="saved after a crash from the journal">recovered</span>' : ""}</td><td>${esc(e.subject_id === "standard-X" ? "standard" : e.subject_id)}</td><td>${esc(e.start_condition)}</td><td>${e.length}</td>` +
+    replay.list(d);  // the Replay tab's list (replay.js)
+    const html = d.episodes.slice().reverse().map((e) =>
+      `<tr><td><button class="secondary small" data-replay="${e.episode_index}" title="replay episode ${e.episode_index} (Replay tab)">▶</button> ${e.episode_index}${e.recovered ? ' <span class="badge" title="saved after a crash from the journal">recovered</span>' : ""}</td><td>${esc(e.subject_id === "standard-X" ? "standard" : e.subject_id)}</td><td>${esc(e.start_condition)}</td><td>${e.length}</td>` +
       `<td class="${e.success ? "yes" : "no"}">${e.success ? "yes" : "no"}${e.recovered ? " (recovered)" : ""}</td>` +
       `<td>${esc(e.operator)}</td><td>${esc(e.notes)}</td><td>${esc((e.recorded_at || "").slice(5, 16).replace("T", " "))}</td></tr>`).join("")
       || `<tr><td colspan="8" class="hint">no recordings yet</td></tr>`;
-  } catch (e) {}
+    const body = $("recordings").querySelector("tbody");
+    if (body.dataset.html === html) return;  // unchanged: its replay buttons stay under the pointer
+    body.innerHTML = html; body.dataset.html = html;
+    for (const b of body.querySelectorAll("[data-replay]")) b.onclick = () => { showTab("replay"); replay.open(parseInt(b.dataset.replay, 10)); };
+  } catch (e) { replay.listFailed(e.message); }
 }
 async function refreshTrials() {
   try {
@@ -343,12 +353,16 @@ function drawForce() {
 }
 setInterval(drawForce, 100);
 
-// --- tabs: the scripted trials are a researcher's tool, on their own tab ---------------------
-for (const b of document.querySelectorAll(".tabs .tab")) b.addEventListener("click", () => {
-  for (const o of document.querySelectorAll(".tabs .tab")) o.classList.toggle("on", o === b);
-  $("operate").classList.toggle("hidden", b.dataset.tab !== "operate");
-  $("research").classList.toggle("hidden", b.dataset.tab !== "research");
-});
+// --- tabs: the replay of saved episodes and the scripted trials (a researcher's tool) have their own ---
+// (The header with the EMERGENCY STOP and the live banner stay on every tab; the lease heartbeat
+// goes on whichever is shown.)
+function showTab(name) {
+  for (const o of document.querySelectorAll(".tabs .tab")) o.classList.toggle("on", o.dataset.tab === name);
+  for (const m of ["operate", "replay", "research"]) $(m).classList.toggle("hidden", m !== name);
+  replay.shown(name === "replay");
+  if (name === "replay") refreshRecordings();
+}
+for (const b of document.querySelectorAll(".tabs .tab")) b.addEventListener("click", () => showTab(b.dataset.tab));
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";

@@ -1,7 +1,7 @@
 """End to end in a real headless Chromium, driven by Playwright: the operator page and the viser
 tab as a sonographer uses them: e-stop, one click, disabled controls that say why, the live force
 plot, the viser tab's own lease heartbeat and its e-stop shortcut, its 3-D view of the probe on
-the neck (follow, reset) and its replay of a recorded episode.
+the neck (follow, reset), and the replay of a recorded episode in both.
 
 Playwright (the ``dev`` extra) drives the system's Chromium (``executable_path``, installed by
 ``scripts/install_test_deps.sh``): no browser of Playwright's own is downloaded
@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 from console_helpers import TOKEN, Api, fresh_state, live_console, wait_until
@@ -558,3 +559,176 @@ def test_learned_scan_shows_its_timeline_and_links_its_report(tmp_path, browser)
         page.context.close()
     finally:
         srv.stop()
+
+
+#: Upper bound of each wait of the operator-page replay test (they end when the condition holds;
+#: generous for a loaded machine: the console and Chromium run at a low priority there).
+REPLAY_WAIT_S = 240.0
+
+
+def _replay_shows(page: Any, index: int, timeout: float = REPLAY_WAIT_S) -> None:
+    """Wait until the operator page's replay shows frame ``index`` of episode 0 (loaded, drawn)."""
+    wait_js(page, f"(() => {{ const s = uhReplay.state(); return s.episode === 0 && s.frame === {index} && "
+            f"s.want === {index} && !s.loading && "
+            f"document.getElementById('rp-image').dataset.frame === '0/{index}'; }})()", timeout=timeout)
+
+
+def _replay_image(page: Any) -> tuple[bytes, np.ndarray]:
+    """The replay's image as the page shows it: the PNG bytes of its ``data:`` URL (what the page
+    got from GET .../frames/{i}) and the pixels Chromium decoded from them (grey: R = G = B)."""
+    import base64
+    got = page.evaluate("""async () => {
+        const im = document.getElementById('rp-image');
+        await im.decode();
+        const c = document.createElement('canvas');
+        c.width = im.naturalWidth; c.height = im.naturalHeight;
+        const g = c.getContext('2d');
+        g.drawImage(im, 0, 0);
+        const d = g.getImageData(0, 0, c.width, c.height).data;
+        const grey = new Array(c.width * c.height);
+        let ok = true;
+        for (let i = 0; i < grey.length; i++) {
+            grey[i] = d[4 * i];
+            if (d[4 * i + 1] !== d[4 * i] || d[4 * i + 2] !== d[4 * i] || d[4 * i + 3] !== 255) ok = false;
+        }
+        return {src: im.src, w: c.width, h: c.height, grey, ok};
+    }""")
+    head = "data:image/png;base64,"
+    assert got["src"].startswith(head) and got["ok"]
+    return base64.b64decode(got["src"][len(head):]), np.asarray(got["grey"], np.uint8).reshape(got["h"], got["w"])
+
+
+def _text(page: Any, element_id: str) -> str:
+    return page.evaluate(f"document.getElementById({element_id!r}).textContent")
+
+
+def test_operator_page_replays_a_recorded_episode(tmp_path, browser):
+    """The operator page's Replay tab: the empty list says so; an episode recorded meanwhile
+    (teleop, 5 steps) opens by itself; step / slider / play show the frame the dataset reader
+    returns for that index (the PNG bytes the page shows, and their decoded pixels) with its step,
+    action and labels; a failed load shows the server's error; the end of the episode is said.
+    The replay only sends GETs (no lease taken, nothing moves), the teleop keys are off while it
+    is shown, and the e-stop stays visible and works from it (button, and Space on its slider)."""
+    with live_console(tmp_path) as srv:
+        page = browser.new_context(viewport={"width": 1300, "height": 1000}).new_page()
+        page.set_default_timeout(REPLAY_WAIT_S * 1000)
+        page.goto(srv.api_url + "/", wait_until="commit", timeout=REPLAY_WAIT_S * 1000)
+        wait_js(page, "document.getElementById('conn').textContent === 'live'", timeout=REPLAY_WAIT_S)
+
+        def click(selector: str) -> None:  # a real click (Playwright: visible, enabled, not covered)
+            page.click(selector, timeout=REPLAY_WAIT_S * 1000)
+
+        click("#tab-replay")
+        wait_js(page, "document.getElementById('rp-msg').textContent.includes('No saved episodes yet')",
+                timeout=REPLAY_WAIT_S)
+        assert page.evaluate("document.getElementById('rp-play').disabled && "
+                             "document.getElementById('rp-episode').disabled")
+
+        api = Api(srv, "replay-test")
+        api.http.timeout = httpx.Timeout(REPLAY_WAIT_S)
+        api.acquire()
+        api.ok(api.post("/api/recordings/start", {"subject": "standard", "start": "good", "operator": "Dr Ada"}))
+        for a in ("forward", "l", "stop", "yaw+", "x"):
+            api.ok(api.post("/api/teleop/action", {"action": a, "wait": True}))
+        wait_until(lambda: api.state()["recording"]["frames"] == 5, REPLAY_WAIT_S, what="5 frames")
+        api.ok(api.post("/api/recordings/save", {"notes": "replay on the page"}))
+        api.ok(api.post("/api/control/release"))
+        before = api.state()
+        requests: list[tuple[str, str]] = []
+        page.on("request", lambda r: requests.append((r.method, r.url)))
+
+        _replay_shows(page, 0)  # listed at the next poll, the newest opened by itself
+        assert "#0" in page.evaluate("document.getElementById('rp-episode').selectedOptions[0].textContent")
+        reader = DatasetReader(srv.config.dataset_root)
+        positions = reader.episode_positions(0)
+
+        def check(i: int, step: str, action: str) -> None:
+            _replay_shows(page, i)
+            p = positions[i]
+            png, pixels = _replay_image(page)
+            assert png == reader.image_bytes(ULTRASOUND_IMAGE_KEY, reader.global_index(p)), i  # byte for byte
+            want = reader.frame(p)
+            assert np.array_equal(pixels, want[ULTRASOUND_IMAGE_KEY][:, :, 0]), i
+            assert _text(page, "rp-step").startswith(f"{step} / 5 · frame {i} ·"), _text(page, "rp-step")
+            assert _text(page, "rp-action") == action
+            assert _text(page, "rp-stage").startswith(str(int(want["label.stage"])))
+            assert _text(page, "rp-gate").startswith(str(int(want["label.gate"])))
+            assert _text(page, "rp-stop").startswith(str(int(want["label.stop"])))
+            state = want["observation.state"]
+            assert _text(page, "rp-pose").startswith(f"x {1000 * state[0]:.1f} · y {1000 * state[1]:.1f} · "
+                                                     f"z {1000 * state[2]:.1f} mm")
+            assert _text(page, "rp-force").startswith(f"|f| {np.linalg.norm(state[7:10].astype(np.float64)):.2f} N")
+            assert "not recorded in this dataset" in _text(page, "rp-expert")  # a teleop demonstration
+
+        check(0, "1", "forward — routine")
+        click("#rp-fwd")
+        click("#rp-fwd")
+        check(2, "3", "stop — ends the stage")
+        click("#rp-back")
+        check(1, "2", "right — corrective")
+        page.fill("#rp-slider", "3")  # the slider (an input event, as a drag gives)
+        check(3, "4", "yaw+ — routine")
+        click("#rp-fwd")
+        check(4, "5", "stop — ends the stage")
+        click("#rp-fwd")  # past the last step
+        assert "End of episode 0" in _text(page, "rp-msg")
+        page.select_option("#rp-speed", "4")
+        drawn = page.evaluate("uhReplay.state().framesShown")
+        click("#rp-play")  # from the end: again from the start, to the end (6 steps/s)
+        wait_js(page, "!uhReplay.state().playing && document.getElementById('rp-msg').textContent"
+                ".includes('End of episode 0')", timeout=REPLAY_WAIT_S)
+        assert page.evaluate("uhReplay.state().framesShown") - drawn == 5  # every step, in turn
+        check(4, "5", "stop — ends the stage")
+
+        # A failed load says what the server said, and shows no stale frame.
+        page.evaluate("uhReplay.open(7)")
+        msg = wait_js(page, "document.getElementById('rp-msg').textContent.includes('could not be loaded') && "
+                      "document.getElementById('rp-msg').textContent", timeout=REPLAY_WAIT_S)
+        assert "no episode 7" in msg and "saved episodes: 0..0" in msg, msg
+        assert page.evaluate("!document.getElementById('rp-image').hasAttribute('src')")
+        assert _text(page, "rp-step") == "—"
+        page.select_option("#rp-episode", "0")
+        check(0, "1", "forward — routine")
+
+        # Replay only reads: GETs, none that takes control or moves; nothing moved, nobody holds control.
+        assert requests and all(m == "GET" for m, _ in requests), requests
+        assert not [u for _, u in requests if any(k in u for k in ("/control", "/teleop", "/mode", "/episode"))]
+        after = api.state()
+        assert after["action"] == before["action"] and after["episode"]["steps"] == before["episode"]["steps"]
+        assert api.ok(api.get("/api/control"))["lease"] is None
+
+        # With this tab holding control, the teleop keys do nothing while the replay is shown; ← / → step.
+        click("#tab-operate")
+        _type(page, "#token", TOKEN)
+        click("#take")
+        wait_until(lambda: (api.ok(api.get("/api/control"))["lease"] or {}).get("holder", "").endswith(
+            "(operator page)"), REPLAY_WAIT_S, what="the page holds control")
+        click("#tab-replay")
+        requests.clear()
+        for key in ("i", "l", "x", "ArrowRight"):
+            page.keyboard.press(key)
+        check(1, "2", "right — corrective")
+        time.sleep(0.5)
+        assert not [u for _, u in requests if "/teleop" in u], requests
+        s = api.state()
+        assert s["action"]["current"] is None and s["episode"]["steps"] == before["episode"]["steps"]
+        assert (api.ok(api.get("/api/control"))["lease"] or {}).get("holder", "").endswith("(operator page)")
+
+        # The emergency stop, from the replay: Space on its slider, then the button (visible, not covered).
+        page.focus("#rp-slider")
+        page.keyboard.press("Space")
+        wait_until(lambda: api.state()["estop"]["latched"], REPLAY_WAIT_S, what="e-stop latched by Space")
+        assert api.state()["estop"]["source"] == "operator page (Space)"
+        api.ok(api.post("/api/estop/reset", {"confirm": True}))
+        wait_until(lambda: not api.state()["estop"]["latched"], REPLAY_WAIT_S, what="e-stop reset")
+        assert page.is_visible("#estop")
+        click("#estop")
+        wait_until(lambda: api.state()["estop"]["latched"], REPLAY_WAIT_S, what="e-stop latched by its button")
+        assert api.state()["estop"]["source"] == "operator page"
+        wait_js(page, "document.getElementById('banner').textContent.includes('EMERGENCY STOP LATCHED')",
+                timeout=REPLAY_WAIT_S)
+        click("#rp-fwd")  # the replay goes on under a latched stop (it only reads)
+        check(2, "3", "stop — ends the stage")
+        _shot(page, tmp_path, "operator_replay.png")
+        api.close()
+        page.context.close()
