@@ -25,11 +25,10 @@ from typing import Any
 
 from ..core.atomic import atomic_write_json
 from ..core.paths import recorded_path, resolve_recorded
-from ..data.schema import EXPERT_STATE_FEATURES
 from ..models.encoders import STATE_KIND
 from ..models.io import CONFIG_NAME, WEIGHTS_NAME, read_config
 from ..models.pretrain import MultiTaskConfig
-from ..policies.learned.perception import MEASURED_FEATURES, PERCEPTION_DIR
+from ..policies.learned.perception import MEASURED_FEATURES, PERCEPTION_DIR, missing_state_targets
 from .run import git_commit
 
 __all__ = ["compose_run"]
@@ -79,8 +78,7 @@ def _perception(folder: Path) -> Path:
     kind, cfg = read_config(folder)
     if not isinstance(cfg, MultiTaskConfig):
         raise ValueError(f"--perception {folder}: holds a {kind}, not an encoder pre-trained by `ultrahit pretrain`")
-    missing = [f"state:{f}" for f in EXPERT_STATE_FEATURES
-               if f not in MEASURED_FEATURES and f"state:{f}" not in cfg.target_names]
+    missing = missing_state_targets(cfg.target_names)
     if missing:
         raise ValueError(f"--perception {folder}: it does not estimate {', '.join(missing)} (pre-train on a "
                          f"dataset with label.expert_state)")

@@ -31,11 +31,17 @@ from ...models.pretrain import MultiTaskEncoder
 from ..expert_rule import RuleConfig
 from .history import preprocess
 
-__all__ = ["MEASURED_FEATURES", "PERCEPTION_DIR", "StatePerception", "load_perception"]
+__all__ = ["MEASURED_FEATURES", "PERCEPTION_DIR", "StatePerception", "load_perception", "missing_state_targets"]
 
 PERCEPTION_DIR = "perception"  #: the sub-folder of a run folder that holds the state estimator
 #: Features taken from the robot itself rather than estimated from the image.
 MEASURED_FEATURES = ("force", "stage_steps", "s2_focus_known")
+
+
+def missing_state_targets(target_names: tuple[str, ...] | list[str]) -> list[str]:
+    """The ``state:*`` targets a perception encoder must estimate and ``target_names`` lacks."""
+    return [f"state:{f}" for f in EXPERT_STATE_FEATURES
+            if f not in MEASURED_FEATURES and f"state:{f}" not in target_names]
 
 
 class StatePerception:
@@ -51,10 +57,10 @@ class StatePerception:
     def __init__(self, model: MultiTaskEncoder, device: torch.device, dtype: torch.dtype = torch.float32,
                  rule: RuleConfig = RuleConfig()) -> None:
         names = tuple(model.config.target_names)
-        missing = [f for f in EXPERT_STATE_FEATURES if f not in MEASURED_FEATURES and f"state:{f}" not in names]
+        missing = missing_state_targets(names)
         if missing:
             raise ValueError(f"a perception encoder must estimate every state feature; this one lacks "
-                             f"{', '.join('state:' + m for m in missing)}")
+                             f"{', '.join(missing)}")
         self.model = model.to(device=device, dtype=dtype).eval().requires_grad_(False)
         self.device, self.dtype = device, dtype
         self.img_size = model.config.encoder.img_size
