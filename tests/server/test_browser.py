@@ -405,17 +405,25 @@ def test_viser_view_frames_the_probe_on_the_neck(tmp_path, browser):
         assert np.min(np.linalg.norm(tris.reshape(-1, 3) - cam["position"], axis=1)) > 0.05
 
         # The screenshot shows the probe's image plane (texture, outline, axes) where the
-        # projection puts it: hidden, then shown again, the pixels that change lie in its box.
+        # projection puts it: shown, hidden, shown again, the pixels that change with it lie in
+        # its box. A pixel counts only where the hidden shot differs from both shown ones and
+        # those two agree (software WebGL on a loaded machine can still be finishing the scene's
+        # textures and lighting, which changes pixels once, not with the probe), and only inside
+        # a solid patch: software rasterisation draws the floor grid's one-pixel lines a little
+        # differently from frame to frame, which an opening of the mask removes.
         x0, y0 = np.floor(pts[:, :2].min(axis=0)).astype(int) - 15
         x1, y1 = np.ceil(pts[:, :2].max(axis=0)).astype(int) + 15
         box = (int(x0), int(y0), int(x1), int(y1))
-        shown = settled_shot(page, tmp_path, "viser_view.png", free_right, box)
+        before = settled_shot(page, tmp_path, "viser_view_before.png", free_right, box)
         scene.probe.visible = False
         try:
             hidden = settled_shot(page, tmp_path, "viser_view_plane_hidden.png", free_right, box)
         finally:
             scene.probe.visible = True
-        changed = changed_pixels(hidden, shown, free_right)
+        shown = settled_shot(page, tmp_path, "viser_view.png", free_right, box)
+        changed = (changed_pixels(hidden, shown, free_right) & changed_pixels(hidden, before, free_right)
+                   & ~changed_pixels(before, shown, free_right))
+        changed = cv2.morphologyEx(changed.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
         inside = int(changed[max(0, y0):y1, max(0, x0):x1].sum())
         assert inside >= 500, f"the image plane is not seen where the probe projects ({inside} px in {box})"
         assert inside >= 0.9 * changed.sum(), f"{changed.sum() - inside} changed pixels lie outside the probe's box"
