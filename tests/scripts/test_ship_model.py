@@ -133,3 +133,106 @@ def test_a_shipped_folder_records_no_absolute_path(sim_run, sim_data, tmp_path):
     for f in [out / "run.json", *out.glob("*/pretrained_model/train_config.json")]:
         d = json.loads(f.read_text())
         assert d["dataset"] == recorded_path(sim_data), f
+
+
+def _image_e2e_folder(sim_run: Path, tmp_path: Path) -> Path:
+    """A shipped image folder whose E2E baseline is a classifier on its own Stop Model's encoder
+    (``encoder_ref``), as ``models/ultrahit-cpu/`` holds it. The classifier is freshly initialised:
+    what is checked is that it travels with the very encoder it reads, not how well it scans."""
+    from ultrahit.models import E2EModel, StopModel, load_pretrained, save_pretrained
+    from ultrahit.models.e2e import E2EConfig
+    folder = tmp_path / "image-shipped"
+    ship_model.ship(sim_run, folder, [5], fp16=True, e2e=False)
+    stop = load_pretrained(folder / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+    torch.manual_seed(0)
+    e2e = E2EModel(E2EConfig(encoder=stop.config.encoder, encoder_ref="../../stop/pretrained_model"))
+    e2e.encoder.load_state_dict(stop.encoder.state_dict())
+    save_pretrained(e2e, folder / "e2e" / "pretrained_model", {"source_size": [256, 256]})
+    meta = json.loads((folder / "SHIPPED.json").read_text())
+    meta["replaced"] = [{"model": "e2e", "source_run": "e2e-run", "reason": "val 17 % vs 0 %", "dtype": "fp32"}]
+    (folder / "SHIPPED.json").write_text(json.dumps(meta))
+    return folder
+
+
+def _decisions(policy, frames: list[np.ndarray]) -> list[tuple[str, float | None, float | None]]:
+    policy.reset()
+    out = []
+    for f in frames:
+        d = policy.act({"image": f, "force_torque": [0, 0, -4.0, 0, 0, 0]}, None)
+        out.append((d.action, d.extras.get("stop_prob"), d.extras.get("gate_prob")))
+    return out
+
+
+def test_a_composed_run_ships_with_its_perception_and_an_e2e_baseline_carried_with_its_encoder(
+        composed_run, sim_run, tmp_path):
+    """A composed run ships whole (perception fp16, the T = 1 heads int8, the E2E baseline of a
+    shipped image folder nested with the encoder it reads), and the shipped copy decides like its
+    sources on the same frames: the hierarchy like the fp32 composed run, e2e-single like the
+    folder its baseline came from."""
+    from ultrahit.policies.learned.policy import E2ESinglePolicy
+    from ultrahit.policies.learned.run import hierarchy_policy_for
+    image = _image_e2e_folder(sim_run, tmp_path)
+    out = tmp_path / "shipped"
+    assert ship_model.main([str(composed_run), "--out", str(out), "--lengths", "1,5", "--fp16", "--int8-lengths", "1",
+                            "--e2e-from", str(image)]) == 0
+    meta = json.loads((out / "SHIPPED.json").read_text())
+    run_meta = json.loads((composed_run / "run.json").read_text())["composed"]
+    assert meta["composed"]["perception"] == run_meta["perception"]
+    assert meta["composed"]["perception_fingerprint"] == run_meta["perception_fingerprint"]
+    assert {"perception", "e2e", "gate_s1_T1", "corrector_s2_T5"} <= set(meta["models"])
+    assert meta["int8"] == ["gate_s1_T1", "corrector_s1_T1", "gate_s2_T1", "corrector_s2_T1"]
+    assert meta["e2e_from"] == {"folder": recorded_path(image), "encoder": "e2e/encoder",
+                                "provenance": {"model": "e2e", "source_run": "e2e-run", "reason": "val 17 % vs 0 %",
+                                               "dtype": "fp32"}}
+
+    def dtypes(name: str) -> set[torch.dtype]:
+        return {v.dtype for v in load_file(str(out / name / "pretrained_model" / "model.safetensors")).values()}
+    assert dtypes("perception") - {torch.int64} == {torch.float16}  # int64: batch-norm counters
+    assert torch.int8 in dtypes("gate_s1_T1") and torch.int8 not in dtypes("gate_s1_T5")
+    cfg = json.loads((out / "e2e" / "pretrained_model" / "config.json").read_text())
+    assert cfg["encoder_ref"] == "../encoder/pretrained_model"
+    carried, own = (load_file(str(f / "model.safetensors")) for f in (out / "e2e" / "encoder" / "pretrained_model",
+                                                                        image / "stop" / "pretrained_model"))
+    assert carried.keys() == own.keys() and all(torch.equal(carried[k], own[k]) for k in own)
+    assert not any(p.parent.parent.name == "encoder" for p in out.glob("*/pretrained_model/config.json"))
+    assert hierarchy_policy_for(out) == "ultrahit"
+
+    frames = [np.random.default_rng(s).integers(0, 255, (256, 256), dtype=np.uint8) for s in range(6)]
+    for cls in (UltraHiTPolicy, UltraHiTSinglePolicy):
+        shipped, source = (_decisions(cls(run=r, device="cpu"), frames) for r in (out, composed_run))
+        assert [d[0] for d in shipped] == [d[0] for d in source], cls.name
+        for a, b in zip(shipped, source):  # only the fp16 / int8 rounding differs
+            assert all(x is None and y is None or abs(x - y) < 0.02 for x, y in zip(a[1:], b[1:])), (cls.name, a, b)
+    e2e = E2ESinglePolicy(run=out, device="cpu")
+    assert _decisions(e2e, frames) == _decisions(E2ESinglePolicy(run=image, device="cpu"), frames)
+    for k, v in e2e.models.e2e.encoder.state_dict().items():  # it reads the carried image encoder
+        assert torch.equal(v.float(), own[f"encoder.{k}"].float()), k
+
+
+def test_a_bad_composed_ship_is_a_clear_error_and_leaves_nothing(composed_run, sim_run, tmp_path):
+    image = _image_e2e_folder(sim_run, tmp_path)
+    out = tmp_path / "shipped"
+
+    def refused(*args: str, match: str) -> None:
+        with pytest.raises(SystemExit, match=match):
+            ship_model.main([*args, "--out", str(out)])
+        assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+
+    comp = str(composed_run)
+    refused(comp, "--lengths", "1,5", "--int8-lengths", "3", "--no-e2e",
+            match=r"--int8-lengths 3 names a window length that is not shipped \(--lengths 1,5\)")
+    refused(comp, "--lengths", "5", match="composed run: it has no image E2E baseline.*--e2e-from.*--no-e2e")
+    refused(comp, "--e2e-from", str(tmp_path), match="holds no E2E baseline")
+    refused(comp, "--e2e-from", str(image), "--no-e2e", match="contradict")
+    refused(str(sim_run), "--e2e-from", str(image), match="has an E2E baseline of its own")
+    refused(comp, "--lengths", "1,5", "--fp16", "--no-e2e", "--max-mb", "0.01", match="over the 0.01 MB budget")
+    refused(comp, "--int8-lengths", "5", "--add", match="for a new shipped folder")
+    other = tmp_path / "other-size"
+    shutil.copytree(image, other)
+    tc = other / "e2e" / "pretrained_model" / "train_config.json"
+    tc.write_text(json.dumps({**json.loads(tc.read_text()), "source_size": [128, 128]}))
+    refused(comp, "--e2e-from", str(other), match="trained on 128x128 images")
+    mixed = tmp_path / "mixed"  # a perception beside image heads: the shipped copy would not load
+    shutil.copytree(sim_run, mixed)
+    shutil.copytree(composed_run / "perception", mixed / "perception")
+    refused(str(mixed), "--lengths", "5", "--no-e2e", match="does not load .*perception feeds only heads")

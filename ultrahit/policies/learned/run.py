@@ -7,6 +7,9 @@ A run folder is what ``ultrahit train`` writes (``ultrahit/training/run.py``)::
     runs/NAME/gate_s{1,2}_T{T}/pretrained_model/        Corrective Gate per stage
     runs/NAME/corrector_s{1,2}_T{T}/pretrained_model/   Adaptive Corrector per stage
     runs/NAME/e2e/pretrained_model/            E2E single-frame baseline
+    runs/NAME/e2e/encoder/pretrained_model/    optional: the image model whose encoder it reads
+                                               (``encoder_ref``) where the run's own Stop Model has
+                                               none (a shipped composed run, ``scripts/ship_model.py``)
     runs/NAME/perception/pretrained_model/     optional: the state estimated from the image, for
                                                heads trained on the expert's state (``perception.py``)
 
