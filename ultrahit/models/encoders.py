@@ -6,10 +6,11 @@ All encoders are built from scratch (``pretrained=False``): nothing is downloade
   one input channel, ``img_size`` from the config.
 * ``resnet18``: torchvision ResNet-18 (512-d pooled feature), first convolution on one channel.
 * ``resnet10t``: timm's ResNet-10-T (512-d), the cheapest ImageNet-style ResNet in timm.
-* ``resnet_small``: a timm ResNet with one BasicBlock per stage and widths 16/32/64/128
-  (128-d, 0.32 M parameters): the ``cpu`` preset's choice. On the shared 2-core machine a
-  ResNet-10-T trains at about 13 frames/s at 96 px, this one at about 100 frames/s at 64 px,
-  and the ``cpu`` data (a few thousand frames) cannot feed a bigger net anyway.
+* ``resnet_small``: a ResNet with one basic block per stage and widths 16/32/64/128 (128-d,
+  0.32 M parameters; timm's module, written out in :mod:`.resnets`): the ``cpu`` preset's
+  choice. On the shared 2-core machine a ResNet-10-T trains at about 13 frames/s at 96 px, this
+  one at about 100 frames/s at 64 px, and the ``cpu`` data (a few thousand frames) cannot feed
+  a bigger net anyway.
 * ``resnet_cifar``: ``resnet_small``'s stages and widths (128-d) behind a CIFAR-style stem, one
   3x3 stride-1 convolution to 16 channels and no max-pool, so the network downsamples 8x, not
   32x: a 48 px frame ends in a 6x6 map (64 px: 8x8) where the ImageNet stem leaves 2x2, too
@@ -36,6 +37,7 @@ import torch
 from torch import nn
 
 from ..data.schema import EXPERT_STATE_FEATURES
+from .resnets import SmallResNet
 
 STATE_KIND = "expert_state"  #: the privileged pass-through "encoder" of the decision-ceiling runs
 ESTIMATE_KIND = "estimated_state"  #: a pre-trained encoder read through its privileged-target head
@@ -96,13 +98,11 @@ class ImageEncoder(nn.Module):
             self.net = timm.create_model("deit_tiny_patch16_224", pretrained=False, in_chans=1,
                                          img_size=config.img_size, num_classes=0)
         elif config.kind == "resnet_small":
-            from timm.models.resnet import BasicBlock, ResNet
-            self.net = ResNet(BasicBlock, [1, 1, 1, 1], channels=(16, 32, 64, 128), in_chans=1,
-                              num_classes=0, stem_width=32)
+            self.net = SmallResNet("imagenet")
         elif config.kind == "resnet_cifar":
-            self.net = _cifar_resnet()
+            self.net = SmallResNet("cifar")
         elif config.kind == ESTIMATE_KIND:
-            self.net = _cifar_resnet()
+            self.net = SmallResNet("cifar")
             self.head = nn.Linear(FEATURE_DIMS["resnet_cifar"], len(ESTIMATE_NAMES))
             binary = torch.tensor([n in BINARY_ESTIMATES for n in ESTIMATE_NAMES])
             self.register_buffer("binary", binary, persistent=False)
@@ -137,15 +137,3 @@ class ImageEncoder(nn.Module):
         y = self.head(f)
         return torch.where(self.binary, torch.sigmoid(y), y)
 
-
-def _cifar_resnet() -> nn.Module:
-    """``resnet_small`` with a CIFAR stem: 3x3 stride-1 convolution to 16 channels, no max-pool."""
-    from timm.models.resnet import BasicBlock, ResNet
-    net = ResNet(BasicBlock, [1, 1, 1, 1], channels=(16, 32, 64, 128), in_chans=1, num_classes=0)
-    net.conv1 = nn.Conv2d(1, 16, kernel_size=3, stride=1, padding=1, bias=False)
-    net.bn1 = nn.BatchNorm2d(16)
-    net.maxpool = nn.Identity()
-    # timm sizes the first block for its 64-channel stem; with 16 stem channels it needs no projection.
-    net.layer1[0] = BasicBlock(16, 16)
-    net.init_weights(zero_init_last=True)  # timm's init for the replaced modules too
-    return net
