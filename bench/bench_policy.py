@@ -11,7 +11,8 @@ logit difference between them. Target: <= 15 ms per decision on one core.
 ``--run DIR`` times a trained run folder; ``--preset NAME`` builds the preset's architecture
 with untrained weights in a temporary folder (timing only: the cost of a forward pass does not
 depend on the weights). Default: the shipped model if present, and the ``cpu`` and ``paper``
-presets.
+presets. A composed run (state heads on a perception's estimates) has no re-encoding path: its
+row times the decision alone (the perception once per frame, the heads on the cached estimates).
 
     .venv/bin/python bench/bench_policy.py [--run runs/cpu] [--preset cpu --preset paper] [--decisions 30]
 """
@@ -91,10 +92,36 @@ def cached_outputs(pol: UltraHiTPolicy) -> torch.Tensor:
         return torch.cat([torch.tensor([pol.stop_prob()]), pol.head_logits("gate")[0], pol.head_logits("corrector")[0]])
 
 
+def bench_composed(label: str, pol: UltraHiTPolicy, frames: np.ndarray) -> dict:
+    """A composed run's decision: the perception estimates the state from the new frame once,
+    the state heads read the cached window of estimates. There is no re-encoding path to compare
+    with (its heads read no image), so only the decision itself is timed."""
+    t_dec, c_dec = [], []
+    ft = np.array([0.0, 0.0, -4.0, 0.0, 0.0, 0.0])  # 4 N of contact (the sensor z points out of the patient)
+    for k, img in enumerate(frames):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        d = pol.act({"image": img, "force_torque": ft, "time": 0.7 * k})
+        t_dec.append(time.perf_counter() - t0)
+        c_dec.append(time.thread_time() - c0)
+        assert d.note != "force guard", "the force guard answered: the heads were not timed"
+    warm = slice(2, None)
+    m = pol.models
+    n_params = m.n_parameters + sum(p.numel() for p in m.perception.model.parameters())
+    return {"label": label + " (composed)", "T": m.seq_len, "encoders": 1, "params_M": n_params / 1e6,
+            "cached_ms": 1e3 * statistics.median(t_dec[warm]),
+            "cached_p95": 1e3 * float(np.percentile(t_dec[warm], 95)),
+            "cached_cpu": 1e3 * statistics.median(c_dec[warm]), "reencode_ms": float("nan"),
+            "reencode_cpu": float("nan"), "ratio": float("nan"), "max_diff": float("nan"),
+            "encoded": {"perception": len(frames)}, "decisions": len(frames)}
+
+
 def bench_one(label: str, run: Path, decisions: int, seed: int = 0) -> dict:
     """Median / p95 ms per decision, cached and re-encoded, on the same frames."""
     frames = np.random.default_rng(seed).integers(0, 255, (decisions, 256, 256), dtype=np.uint8)
     cached = UltraHiTPolicy(run=run, threads=1, device="cpu", evaluate_all=True, stop_threshold=1.0)
+    if cached.models.perception is not None:
+        cached.reset()
+        return bench_composed(label, cached, frames)
     ref = UltraHiTPolicy(run=run, threads=1, device="cpu", evaluate_all=True, stop_threshold=1.0)
     cached.reset(), ref.reset()
     t_cache, t_ref, c_cache, c_ref, diff = [], [], [], [], 0.0
