@@ -75,6 +75,15 @@ E2E_ENCODER = "encoder"
 MAX_MB = 50.0  #: the shipped folder's size budget (it is committed)
 
 
+def _portable_command(command: str) -> str:
+    """A recorded command line with its absolute paths (``--out /abs/run``, ``--set init=/abs``)
+    written relative to the repository, so that the committed copy names no machine's folder."""
+    def word(w: str) -> str:
+        key, eq, value = w.partition("=") if "=" in w else ("", "", w)
+        return key + eq + recorded_path(value) if value.startswith("/") else w
+    return " ".join(word(w) for w in command.split(" "))
+
+
 def _copy_json(src: Path, dst: Path) -> None:
     """Copy a run's JSON file with its folder paths relative to the repository (runs made before
     recorded them absolute); a file with nothing to change is copied byte for byte."""
@@ -83,6 +92,7 @@ def _copy_json(src: Path, dst: Path) -> None:
     def portable(obj):
         if isinstance(obj, dict):
             return {k: recorded_path(v) if k in PATH_KEYS and isinstance(v, str) and Path(v).is_absolute()
+                    else _portable_command(v) if k == "command" and isinstance(v, str)
                     else portable(v) for k, v in obj.items()}
         return [portable(v) for v in obj] if isinstance(obj, list) else obj
 

@@ -158,7 +158,23 @@ def test_stop_refit_flags_and_set_meet_in_one_config(tmp_path, monkeypatch, caps
     assert "--set weight_decay: expected a number, got 'heavy'" in err and err.count("\n") == 1
 
 
-@needs_shipped
+def _shipped_stop_reads_the_image() -> bool:
+    if not (SHIPPED / "stop" / "pretrained_model" / "config.json").is_file():
+        return False
+    cfg = json.loads((SHIPPED / "stop" / "pretrained_model" / "config.json").read_text())
+    return cfg["encoder"]["kind"] != "expert_state"
+
+
+def test_stop_refit_fine_tuning_refuses_a_stop_model_that_reads_the_state(composed_run, tmp_path):
+    cfg = StopRefitConfig(train_subjects=1, val_subjects=0, workers=1, fine_tune_epochs=1, closed_loop=False)
+    with pytest.raises(ValueError, match="reads the expert's state"):
+        run_stop_refit(composed_run, tmp_path / "ft", cfg, progress=False, log=lambda s: None)
+    assert not (tmp_path / "ft").exists() and not (tmp_path / "ft.traces").exists()  # refused before any rollout
+
+
+# A fine-tuned stage-2 Stop Model starts from the run's image Stop Model: it needs a trained image
+# run that reaches the ICA view (a tiny test run does not), and the shipped model is composed.
+@pytest.mark.skipif(not _shipped_stop_reads_the_image(), reason="the shipped Stop Model reads the state, not the image")
 def test_stop_refit_can_add_a_fine_tuned_stage2_stop_model_that_the_policy_asks_in_stage2(tmp_path):
     # At its own input size (64 px against the shared encoder's 48): the policy encodes each frame
     # once more, at that size, for the stage-2 stop only.

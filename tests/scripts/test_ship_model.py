@@ -127,12 +127,19 @@ def test_a_shipped_folder_records_no_absolute_path(sim_run, sim_data, tmp_path):
         d = json.loads(f.read_text())
         assert not Path(d["dataset"]).is_absolute() and resolve_recorded(d["dataset"]).resolve() == sim_data.resolve()
         f.write_text(json.dumps({**d, "dataset": str(sim_data.resolve())}))  # as runs recorded it before
+    # A recorded command line names its folders as they were typed: absolute ones too.
+    command = f"ultrahit train --data {sim_data.resolve()} --out {old} --set init={old}/x --set threads=2"
+    d = json.loads((old / "run.json").read_text())
+    (old / "run.json").write_text(json.dumps({**d, "command": command}))
     out = tmp_path / "shipped"
     ship_model.ship(old, out, [5], fp16=True)
     assert json.loads((out / "SHIPPED.json").read_text())["source_run"] == recorded_path(old)
     for f in [out / "run.json", *out.glob("*/pretrained_model/train_config.json")]:
         d = json.loads(f.read_text())
         assert d["dataset"] == recorded_path(sim_data), f
+    assert json.loads((out / "run.json").read_text())["command"] == (
+        f"ultrahit train --data {recorded_path(sim_data)} --out {recorded_path(old)} "
+        f"--set init={recorded_path(old / 'x')} --set threads=2")
 
 
 def _image_e2e_folder(sim_run: Path, tmp_path: Path) -> Path:

@@ -299,6 +299,10 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
     train_ids = pop.split("train")[: cfg.train_subjects]
     val_ids = pop.split("val")[: cfg.val_subjects]
     source = load_pretrained(src / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+    if cfg.fine_tune_epochs and source.encoder.privileged:
+        raise ValueError(f"{src}'s Stop Model reads the expert's state (a state or composed run), not the image: "
+                         "a stage-2 Stop Model cannot be fine-tuned from its encoder; refit its stage-2 head "
+                         "(fine_tune_epochs=0) or give a run whose Stop Model reads the image")
     image_size = (cfg.fine_tune_img_size or source.config.encoder.img_size) if cfg.fine_tune_epochs else None
     kw = {"population": pop, "workers": cfg.workers, "progress": progress, "max_scan_time_s": cfg.max_scan_time_s,
           "image_size": image_size, "executor": executor}
