@@ -19,14 +19,17 @@ Figures are printed; nothing is asserted (the tests check behaviour, not speed).
     .venv/bin/python bench/bench_console.py --fuzz ../venv-fuzz/bin/schemathesis \
         [--fuzz-examples 150] [--fuzz-seconds 420]
 
-    .venv/bin/python bench/bench_console.py --learned-run RUN_DIR [--scans 2] [--policy-nice 10]
+    .venv/bin/python bench/bench_console.py --learned-run RUN_DIR [--scans 2] [--policy-nice 10] [--live]
 
 instead measures the simulation's timing during autonomous scans of a learned policy against
 the rule-based one and an idle console, in one console process: real-time factor (sampled every
 0.2 s), control ticks that ran late (> ``late_tick_s`` after they fell due), the largest tick
 lag, dropped ticks, and the policy's inference time and answer time per decision; then the
 resident memory of a separate ``ultrahit serve --policy ultrahit --run RUN_DIR`` process (VmRSS
-after start and after a scan, VmHWM peak).
+after start and after a scan, VmHWM peak). ``--live`` runs it as a user watches: viser on, and
+the operator page (live image, force plot, decision timeline) and the viser tab (the 3-D scene
+with the ultrasound image plane textured with the live frame, the timeline chart) open in
+headless Chromium throughout, so every display's server-side work runs beside the simulation.
 
     .venv/bin/python bench/bench_console.py --fuzz of the OpenAPI (schemathesis, installed in a side
 venv, never in the project's) against a console on 127.0.0.1 and counts the responses by
@@ -102,6 +105,8 @@ def main() -> int:
                     help="measure loop timing and memory with a learned policy from this run folder instead")
     ap.add_argument("--scans", type=int, default=2, help="--learned-run: scans per policy")
     ap.add_argument("--learned-policy", default="ultrahit", help="--learned-run: the learned policy")
+    ap.add_argument("--live", action="store_true",
+                    help="--learned-run: viser on and both pages open in headless Chromium during the scans")
     ap.add_argument("--policy-nice", type=int, default=None,
                     help="--learned-run: nice steps of the policy thread (default: the console's)")
     ap.add_argument("--fuzz", metavar="SCHEMATHESIS", default=None,
@@ -286,13 +291,24 @@ def learned(args: argparse.Namespace) -> int:
         import server.scan_run as scan_run
         scan_run.POLICY_NICE = args.policy_nice
     tmp = Path(tempfile.mkdtemp(prefix="ultrahit-bench-"))
-    cfg = ConsoleConfig(api_port=free_port(), viser=False, token=TOKEN, dataset_root=tmp / "ds",
-                        log_level="warning", policy=args.learned_policy, run=Path(args.learned_run))
+    live = {"viser_port": free_port(), "viser_detail": args.viser_detail} if args.live else {"viser": False}
+    cfg = ConsoleConfig(api_port=free_port(), token=TOKEN, dataset_root=tmp / "ds", log_level="warning",
+                        policy=args.learned_policy, run=Path(args.learned_run), **live)
     srv = ConsoleServer(cfg).start()
     rows: list[tuple[str, str]] = []
+    browser = None
     try:
         b = Bench(srv)
         b.http.put("/api/mode", json={"mode": "autonomous"}, headers=b.h).raise_for_status()
+        if args.live:
+            from server.headless import HeadlessChromium, find_chromium
+            if find_chromium() is None:
+                raise SystemExit("bench_console --live: no Chromium found (the browser tests' setup installs it)")
+            browser = HeadlessChromium(width=1000, height=700).start()
+            for url in (srv.api_url + "/", srv.viser_url + "/"):
+                page = browser.open(url)
+                page.wait_for("document.querySelectorAll('img[src^=\"blob:\"]').length > 0", timeout=120)
+            time.sleep(12.0)  # software WebGL finishes loading the scene
         time.sleep(2.0)
         for label, pol in (("idle console", None), ("rule-based scans", "rule-based"),
                            (f"{args.learned_policy} scans", args.learned_policy)):
@@ -310,13 +326,17 @@ def learned(args: argparse.Namespace) -> int:
                 rows.append((f"  {pol} answer time", f"median {statistics.median(r['wait']):.1f} ms, "
                              f"max {max(r['wait']):.1f} (act() wall time on its thread)"))
     finally:
+        if browser is not None:
+            browser.stop()
         srv.stop()
     rows.append((f"ultrahit serve --policy {args.learned_policy} memory",
                  _rss_of_serve(args.learned_run, args.learned_policy)))
     rows.append(("ultrahit serve --policy expert memory", _rss_of_serve(None, "expert")))
     width = max(len(k) for k, _ in rows)
     print(f"\nUltraHiT console, learned policy timing (policy thread nice +"
-          f"{args.policy_nice if args.policy_nice is not None else 'default'})")
+          f"{args.policy_nice if args.policy_nice is not None else 'default'}"
+          + (f"; live: viser ({cfg.viser_detail} detail) and the operator page open in headless Chromium)"
+             if args.live else "; no display open)"))
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
     return 0
