@@ -27,6 +27,7 @@ from ultrahit.data.meta import read_episode_rows
 from ultrahit.env.recording import EpisodeRecorder
 
 from .errors import Conflict, ConsoleError, InvalidRequest
+from .heap import return_freed_memory
 from .subjects import public_subject_id
 
 log = logging.getLogger(__name__)
@@ -265,6 +266,7 @@ class RecorderService:
         ep = self._rec.save(success=bool(success), notes=text)
         with self._lock:
             self._state = RecordingState(last_saved=ep)
+        return_freed_memory()  # the save rewrote the data file: pyarrow holds what it used
         return ep
 
     def _discard(self) -> None:

@@ -41,6 +41,7 @@ from typing import Any
 from ultrahit.env.backend import SimBackend
 
 from .errors import Conflict
+from .heap import return_freed_memory
 from .report_figures import VesselTree
 from .scan_run import POLICY_NICE, ScanRun, lower_thread_priority
 from .subjects import public_subject_id
@@ -200,6 +201,7 @@ class ScanReports:
             # Else the finished job (its trace and vessel tree) would stay referenced while the
             # thread waits for the next scan.
             del job
+            return_freed_memory()  # the frames and their pickled copy, freed now, not at the next scan
 
     def _folder(self, run: ScanRun) -> Path:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(run.started_wall))
