@@ -18,6 +18,12 @@ split); ``--max-scan-s S`` aborts a scan after S seconds, so that a short soak s
 many of them. The memory curve (RSS every ``--sample-s`` seconds, each subject switch marked)
 is written to ``memory.json`` and ``memory.png`` in ``--out`` (default: a new temporary
 folder), beside the session's dataset (``ds/``) and its scan reports (``ds-reports/``).
+
+``--tracemalloc`` finds what grows: Python's allocation tracer runs from the start (it slows
+the console's Python code, so the timing figures of such a run do not count), a snapshot is
+taken after the first ``--subjects-kept`` + 2 cycles and another at the end, and the source
+lines whose live allocations grew most in between are printed and written to
+``tracemalloc.txt`` (numpy arrays are traced; torch's and other native allocations are not).
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ import sys
 import tempfile
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 
 import httpx
@@ -138,6 +145,24 @@ class MemoryCurve(threading.Thread):
         return js, png
 
 
+def _growth_report(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, path: Path, top: int = 25) -> str:
+    """The source lines whose live Python allocations grew most between two snapshots (with the
+    call stack of the largest), written to ``path``; returns the text."""
+    keep = [tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib*")]
+    a, b = before.filter_traces(keep), after.filter_traces(keep)
+    lines = [f"live Python allocations: {sum(s.size for s in a.statistics('filename')) / 2**20:.1f} MB -> "
+             f"{sum(s.size for s in b.statistics('filename')) / 2**20:.1f} MB", "", "grew most (by line):"]
+    for d in b.compare_to(a, "lineno")[:top]:
+        lines.append(f"  {d.size_diff / 2**20:+8.2f} MB  {d.count_diff:+7d} blocks  {d.traceback[0]}")
+    lines += ["", "grew most (by call stack):"]
+    for d in b.compare_to(a, "traceback")[:5]:
+        lines.append(f"  {d.size_diff / 2**20:+8.2f} MB  {d.count_diff:+7d} blocks")
+        lines += [f"      {frame}" for frame in d.traceback.format()[-12:]]
+    text = "\n".join(lines)
+    path.write_text(text + "\n")
+    return text
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=30.0, help="session length (default 30)")
@@ -153,6 +178,8 @@ def main() -> int:
     ap.add_argument("--subjects-kept", type=int, default=None, metavar="N",
                     help="the console's subjects_kept (default: its own default)")
     ap.add_argument("--sample-s", type=float, default=2.0, help="seconds between points of the memory curve (2)")
+    ap.add_argument("--tracemalloc", action="store_true",
+                    help="trace Python allocations and write the lines that grew most (tracemalloc.txt)")
     ap.add_argument("--out", type=Path, default=None, metavar="DIR",
                     help="folder of the session's dataset, reports and memory curve (default: a new temporary one)")
     args = ap.parse_args()
@@ -171,6 +198,9 @@ def main() -> int:
                             log_level="warning", lease_timeout_s=60.0, **extra)
     except ValueError as e:
         ap.error(str(e))
+    if args.tracemalloc:
+        tracemalloc.start(8)
+    baseline: tracemalloc.Snapshot | None = None
     srv = ConsoleServer(cfg).start()
     http = httpx.Client(base_url=srv.api_url, timeout=60)
     h = {"Authorization": f"Bearer {TOKEN}"}
@@ -228,10 +258,12 @@ def main() -> int:
                 break
             if sid and not aborted and args.max_scan_s is not None and time.monotonic() - t_scan > args.max_scan_s:
                 aborted = True
+                acquire()  # the status polls renew no lease: it lapsed during a long scan
                 try:
                     post("/api/scans/abort")
-                except RuntimeError:  # it ended meanwhile
-                    pass
+                except RuntimeError as e:  # it ended meanwhile (409), or the abort was refused
+                    if "409" not in str(e):
+                        raise
             time.sleep(0.5)
         if aborted and ended and http.get("/api/recordings").json()["current"].get("active"):
             post("/api/recordings/save", {"notes": f"soak: aborted after {args.max_scan_s:g} s"})
@@ -242,6 +274,8 @@ def main() -> int:
         for k in itertools.count():
             if time.monotonic() >= end:
                 break
+            if args.tracemalloc and k == cfg.subjects_kept + 2:
+                baseline = tracemalloc.take_snapshot()
             try:
                 acquire()
                 if k % 4 == 3:  # a short teleop recording
@@ -288,6 +322,8 @@ def main() -> int:
     peak = max(m for _, m in samples)
     print(f"soak done: {counts}; RSS first {samples[0][1]:.1f} MB, last {samples[-1][1]:.1f} MB, max {peak:.1f} MB "
           f"-> {'within' if peak < BUDGET_MB else 'OVER'} the {BUDGET_MB:.0f} MB budget")
+    if baseline is not None:
+        print(_growth_report(baseline, tracemalloc.take_snapshot(), tmp / "tracemalloc.txt"))
     slope = curve.mb_per_switch(skip=cfg.subjects_kept + 1)
     curve_peak = max((m for _, m in curve.samples), default=peak)  # (it sees the peaks of building a subject)
     js, png = curve.write(tmp, {"policy": args.policy or "rotation", "subjects": len(subjects),
