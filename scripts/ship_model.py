@@ -270,7 +270,9 @@ def _carry_e2e(src: Path, dst: Path, fp16: bool) -> dict:
     if meta_path.is_file():  # the baseline's own provenance there: its source run and, if replaced, why
         meta = json.loads(meta_path.read_text())
         replaced = [r for r in meta.get("replaced", []) if r.get("model") == "e2e"]
-        entry["provenance"] = replaced[-1] if replaced else {"source_run": meta.get("source_run")}
+        carried = (meta.get("e2e_from") or {}).get("provenance")
+        # a baseline carried once already keeps where it was trained, not the folder it passed through
+        entry["provenance"] = replaced[-1] if replaced else carried or {"source_run": meta.get("source_run")}
     return entry
 
 

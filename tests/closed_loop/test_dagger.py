@@ -198,6 +198,9 @@ def test_dagger_on_stage_2_only_keeps_stage_1_the_stop_model_and_the_runs_runtim
 
     assert same("stop") and same("gate_s1_T5") and same("corrector_s1_T5")
     assert not same("gate_s2_T5") and not same("corrector_s2_T5")
+    # the single-frame heads DAgger does not train travel unchanged: the round runs ultrahit-single
+    assert all(same(f"{t}_s{s}_T1") for t in ("gate", "corrector") for s in (1, 2))
+    assert make_policy("ultrahit-single", run=rd) is not None
     assert json.loads((rd / "run.json").read_text())["runtime"] == {"stop_consecutive_s2": 3}
     card = (rd / "README.md").read_text()
     assert "kept as it was (no refit)" in card and "gate_s1_T5" in card and "carried over unchanged" in card

@@ -215,6 +215,16 @@ def test_a_composed_run_ships_with_its_perception_and_an_e2e_baseline_carried_wi
     for k, v in e2e.models.e2e.encoder.state_dict().items():  # it reads the carried image encoder
         assert torch.equal(v.float(), own[f"encoder.{k}"].float()), k
 
+    # the next composed model carries the baseline on from this shipped folder: the same
+    # weights and encoder, and the provenance of where it was trained, not of the folder between
+    again = tmp_path / "shipped-again"
+    assert ship_model.main([str(composed_run), "--out", str(again), "--lengths", "1,5", "--fp16",
+                            "--int8-lengths", "1", "--e2e-from", str(out)]) == 0
+    meta2 = json.loads((again / "SHIPPED.json").read_text())
+    assert meta2["e2e_from"]["provenance"] == meta["e2e_from"]["provenance"]
+    assert meta2["e2e_from"]["folder"] == recorded_path(out)
+    assert _decisions(E2ESinglePolicy(run=again, device="cpu"), frames) == _decisions(e2e, frames)
+
 
 def test_a_bad_composed_ship_is_a_clear_error_and_leaves_nothing(composed_run, sim_run, tmp_path):
     image = _image_e2e_folder(sim_run, tmp_path)

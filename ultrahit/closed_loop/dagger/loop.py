@@ -331,6 +331,11 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
     """The round's run folder: Stop Model head refit, gates and correctors fine-tuned."""
     heads = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in cfg.stages]
     kept = [f"{t}_s{s}_T{seq_len}" for t in ("gate", "corrector") for s in (1, 2) if s not in cfg.stages]
+    # Gates and correctors of other window lengths (the single-frame T = 1 ablation that
+    # `ultrahit-single` runs) are not trained by DAgger; they travel unchanged, so a round folder
+    # runs every policy its base run runs (in a composed run they read the round's perception).
+    kept += sorted({p.parent.parent.name for pat in ("gate_s[12]_T*", "corrector_s[12]_T*")
+                    for p in prev_dir.glob(f"{pat}/pretrained_model/config.json")} - set(heads) - set(kept))
     # The E2E baseline is not part of the hierarchy DAgger trains; it travels along unchanged
     # so that a round folder is a complete run (the shipped model carries it).
     _copy_models(prev_dir, round_dir, ["stop"] + (["e2e"] if (prev_dir / "e2e" / "pretrained_model").is_dir() else [])
