@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 from ultrahit.anatomy import Subject
 from ultrahit.core.decisions import Decision
-from ultrahit.data import DEFAULT_SCHEMA, DatasetLockedError, DatasetWriter
+from ultrahit.data import DEFAULT_SCHEMA, DatasetLockedError, DatasetWriter, WriterConfig
 from ultrahit.data.layout import INFO_PATH
 from ultrahit.data.meta import read_episode_rows
 from ultrahit.env.recording import EpisodeRecorder
@@ -31,6 +31,13 @@ from .heap import return_freed_memory
 from .subjects import public_subject_id
 
 log = logging.getLogger(__name__)
+
+#: Size (MB) beyond which the console starts a new data file. Saving an episode rewrites the
+#: current data file, so over a day of recordings LeRobot's 100 MB files would make each save
+#: read and hold up to 100 MB more (resident-memory peaks of a few hundred MB in the console);
+#: ~16 MB is three or four scans of 256 px frames. Readers follow the episodes table, so files
+#: of either size read alike; a dataset recorded before keeps its existing files.
+DATA_FILE_MB = 16.0
 
 #: Episode columns the console lists (the dataset has more: stats, file indices).
 LIST_COLUMNS = ("episode_index", "length", "success", "subject_id", "start_condition", "operator", "notes",
@@ -199,10 +206,11 @@ class RecorderService:
             return self._writer
         try:
             if (self.root / INFO_PATH).exists():
-                self._writer = DatasetWriter.open(self.root)
+                self._writer = DatasetWriter.open(self.root, data_files_size_in_mb=DATA_FILE_MB)
             else:
                 self.root.mkdir(parents=True, exist_ok=True)
-                self._writer = DatasetWriter(self.root, DEFAULT_SCHEMA, fps=self.fps)
+                self._writer = DatasetWriter(self.root, DEFAULT_SCHEMA, fps=self.fps,
+                                             config=WriterConfig(data_files_size_in_mb=DATA_FILE_MB))
         except DatasetLockedError as e:
             raise Conflict(str(e)) from None
         except FileExistsError as e:

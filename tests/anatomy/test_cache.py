@@ -46,6 +46,19 @@ def test_keeps_the_most_recent_subjects_and_lets_the_others_go():
     assert cache.kept() == ("E", "D") and build.calls == ["A", "B", "C", "D", "E"]
 
 
+def test_the_oldest_subject_is_let_go_before_a_new_one_is_built():
+    """A build's peak memory holds the subjects kept minus one, not all of them plus the new one."""
+    cache = AnatomyCache(AnatomyCacheConfig(max_subjects=2))
+    refs = {k: weakref.ref(cache.get(k, lambda k=k: _Built(k))) for k in ("A", "B")}
+    seen = {}
+
+    def build_c() -> _Built:
+        seen["alive"] = [k for k, r in refs.items() if r() is not None]
+        return _Built("C")
+    cache.get("C", build_c)
+    assert seen["alive"] == ["B"] and cache.kept() == ("B", "C")
+
+
 def test_a_subject_in_use_is_never_freed_nor_built_twice():
     cache, build = AnatomyCache(AnatomyCacheConfig(max_subjects=1)), _Builder()
     live = cache.get("A", build("A"))  # held, as the environment scanning it holds it

@@ -147,6 +147,36 @@ def test_append_with_open_keeps_earlier_episodes(tmp_path):
     assert r.episodes[1]["dataset_from_index"] == 4
 
 
+def test_open_with_a_smaller_file_size_rolls_new_files_and_keeps_the_old_ones(tmp_path):
+    """A dataset made with LeRobot's 100 MB files, reopened with a small limit (as the console
+    does, so that a save never rewrites a large file): earlier files are untouched, the next
+    episodes go to new files, info.json records the new limit, and every frame reads back."""
+    root = tmp_path / "ds"
+    first = record(root, [3, 3])
+    old = (root / "data/chunk-000/file-000.parquet").read_bytes()
+    rng = np.random.default_rng(9)
+    later = []
+    with DatasetWriter.open(root, data_files_size_in_mb=0.001) as w:
+        for n in (3, 3):
+            w.start_episode(EpisodeMeta())
+            frames = [make_frame(rng, i, 1) for i in range(n)]
+            for f in frames:
+                w.add_frame(f)
+            w.save_episode(success=True)
+            later.append(frames)
+    assert (root / "data/chunk-000/file-000.parquet").read_bytes() == old
+    assert sorted(p.name for p in (root / "data/chunk-000").glob("*.parquet")) == \
+        ["file-000.parquet", "file-001.parquet", "file-002.parquet"]
+    assert json.loads((root / "meta/info.json").read_text())["data_files_size_in_mb"] == 0.001
+    r = DatasetReader(root)
+    flat = [f for ep in first + later for f in ep]
+    assert r.num_frames == len(flat) == 12
+    for pos, expect in enumerate(flat):
+        assert np.array_equal(r.frame(pos)["observation.images.ultrasound"], expect["observation.images.ultrasound"])
+    with pytest.raises(ValueError, match="data_files_size_in_mb must be a positive number"):
+        DatasetWriter.open(root, data_files_size_in_mb=0)
+
+
 def test_split_filtering(tmp_path):
     root = tmp_path / "ds"
     record(root, [2, 3], split="train")

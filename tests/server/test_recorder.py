@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from console_helpers import Api, fresh_state, live_console, wait_until
 
+from server.recorder import DATA_FILE_MB
 from ultrahit.core.actions import get_action
 from ultrahit.data import NO_ACTION, DatasetReader
 
@@ -46,6 +47,8 @@ def test_teleop_recording_round_trip(api):
 
     ds = DatasetReader(api.srv.config.dataset_root)
     assert ds.num_episodes == 1 and ds.num_frames == 5
+    # small data files, so that a save late in a lab day rewrites a few MB, not 100
+    assert ds.info["data_files_size_in_mb"] == DATA_FILE_MB <= 32
     ep = ds.episode(0)
     assert ep["subject_id"] == "S0001" and ep["start_condition"] == "good" and ep["operator"] == "Dr Ada"
     assert ep["success"] is bool(saved["success"])

@@ -3,7 +3,8 @@
 Voxelising a neck takes 1-3 s and its label grid is ~50 MB. A subject scanned again soon
 should not be built again, and a process that scans dozens of subjects (the console over a lab
 day, a trial batch, a generation worker) must not keep them all: the cache keeps the
-``max_subjects`` anatomies asked for last and lets the older ones go.
+``max_subjects`` anatomies asked for last and lets the older ones go, the oldest one before a
+new one is built.
 
 Letting one go only drops the cache's own reference. An anatomy still held elsewhere (the
 environment scanning it, a policy reading it) stays alive and is found again among the live
@@ -90,6 +91,10 @@ class AnatomyCache:
                 found = self._lookup(key)
             if found is not None:
                 return found
+            with self._lock:
+                # Room first: the oldest kept one goes before the build, not after, so that
+                # a build's peak holds one anatomy fewer (one still in use stays alive anyway).
+                self._trim(room=1)
             obj = build()
             with self._lock:
                 self._kept[key] = obj
@@ -123,8 +128,8 @@ class AnatomyCache:
             self._trim()
         return obj
 
-    def _trim(self) -> None:
-        while len(self._kept) > self._config.max_subjects:
+    def _trim(self, room: int = 0) -> None:
+        while self._kept and len(self._kept) > self._config.max_subjects - room:
             self._kept.popitem(last=False)
 
 

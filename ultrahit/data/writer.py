@@ -96,7 +96,7 @@ class WriterConfig:
             speckle, smallest; see ``images.encode_png``); False uses zlib ``png_compression``.
         png_compression: zlib level 0..9 used when ``png_fast`` is False (all lossless).
         data_files_size_in_mb: start a new data file beyond this size (100, LeRobot's default;
-            only used when creating a dataset).
+            only used when creating a dataset: ``DatasetWriter.open`` takes its own).
         chunks_size: files per ``chunk-XXX`` folder (1000; only used when creating).
         episodes_per_meta_file: episode rows per episodes-metadata file (1000).
         row_group_size: parquet row group of data files, frames (64; small groups make
@@ -172,7 +172,8 @@ class DatasetWriter:
     @classmethod
     def open(cls, root: str | os.PathLike[str], schema: DatasetSchema | None = None,
              fps: float | None = None, *, config: WriterConfig | None = None,
-             on_incomplete: OnIncomplete = "save") -> DatasetWriter:
+             on_incomplete: OnIncomplete = "save",
+             data_files_size_in_mb: float | None = None) -> DatasetWriter:
         """Open an existing dataset to append episodes, finishing or recovering a crashed save.
 
         Args:
@@ -180,8 +181,16 @@ class DatasetWriter:
                 ``ValueError``, and nothing is changed).
             on_incomplete: what to do with an episode that was being recorded when the last
                 writer died (see module docstring).
+            data_files_size_in_mb: start new data files beyond this size from now on (the
+                dataset's own ``info.json`` value when ``None``). A save rewrites the current
+                data file, so its size bounds what each save reads and holds in memory; files
+                already written stay as they are.
         """
         root = Path(root)
+        if data_files_size_in_mb is not None and not (isinstance(data_files_size_in_mb, (int, float))
+                                                      and np.isfinite(data_files_size_in_mb)
+                                                      and data_files_size_in_mb > 0):
+            raise ValueError(f"data_files_size_in_mb must be a positive number of MB, got {data_files_size_in_mb!r}")
         if on_incomplete not in ("save", "discard", "resume", "raise"):
             raise ValueError(f"on_incomplete must be save, discard, resume or raise; got {on_incomplete!r}")
         info = read_info(root)
@@ -194,7 +203,8 @@ class DatasetWriter:
         self = cls.__new__(cls)
         self._setup(root, disk_schema, float(info["fps"]), info.get("robot_type"), config or WriterConfig())
         self.chunks_size = int(info.get("chunks_size", DEFAULT_CHUNKS_SIZE))
-        self.data_files_size_in_mb = float(info.get("data_files_size_in_mb", DEFAULT_DATA_FILE_SIZE_MB))
+        self.data_files_size_in_mb = float(data_files_size_in_mb if data_files_size_in_mb is not None
+                                           else info.get("data_files_size_in_mb", DEFAULT_DATA_FILE_SIZE_MB))
         try:
             self.rows = read_episode_rows(root)
             self.tasks = read_tasks(root)
