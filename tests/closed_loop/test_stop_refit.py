@@ -100,8 +100,10 @@ def test_replaying_a_threshold_over_a_trace_gives_the_closed_loop_scan_outcome()
 
 @needs_shipped
 def test_stop_refit_writes_a_run_whose_only_change_is_the_stage2_stop_logits(tmp_path, capsys):
+    # 90 s: the shipped model's scans take 80-90 s on average; cut shorter, three scans may end
+    # before stage 2 passes once, and the refit rightly refuses traces of one class
     cfg = StopRefitConfig(train_subjects=3, scans_per_subject=1, val_subjects=1, workers=1, epochs=20,
-                          max_scan_time_s=60.0)
+                          max_scan_time_s=90.0)
     out = tmp_path / "refit"
     state = run_stop_refit(SHIPPED, out, cfg, progress=False, log=lambda s: None)
     src = load_pretrained(SHIPPED / "stop" / "pretrained_model", expected_type=StopModel.model_type)
