@@ -202,7 +202,9 @@ def main() -> int:
         tracemalloc.start(8)
     baseline: tracemalloc.Snapshot | None = None
     srv = ConsoleServer(cfg).start()
-    http = httpx.Client(base_url=srv.api_url, timeout=60)
+    # Traced, the console answers a scan request in minutes, not seconds (every allocation
+    # records its stack): the client waits that long instead of failing the soak.
+    http = httpx.Client(base_url=srv.api_url, timeout=600 if args.tracemalloc else 60)
     h = {"Authorization": f"Bearer {TOKEN}"}
 
     def acquire() -> None:
