@@ -130,6 +130,23 @@ def test_rollout_jobs_cover_every_condition_and_are_deterministic():
 
 # ----------------------------------------------------------------------------- end to end
 
+def test_a_resumed_round_reports_every_rollout_saved_for_it(run, sim_data, tmp_path):
+    """Rollouts saved before a kill count in the round's record when it resumes: the same frames,
+    expert share and agreement as the call that saved them."""
+    from ultrahit.closed_loop.dagger.loop import collect_rollouts, open_aggregate
+    cfg = get_dagger_preset("tiny", train_subjects=2)
+    w = open_aggregate(tmp_path / "agg", sim_data, progress=False)
+    try:
+        first = collect_rollouts(w, 1, cfg, run, Population(), progress=False)
+        again = collect_rollouts(w, 1, cfg, run, Population(), progress=False)
+    finally:
+        w.close()
+    assert first["new"] == first["saved"] == 2 and first["frames"] > 0
+    assert again["new"] == 0 and again["saved"] == 2
+    for key in ("frames", "expert_executed"):
+        assert again[key] == first[key], key
+    assert abs(again["agreement"] - first["agreement"]) < 1e-5
+
 def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     out = tmp_path / "dagger"
     assert main(["dagger", "--run", str(run), "--preset", "tiny", "--out", str(out)]) == 0

@@ -62,7 +62,7 @@ from ...training.recipes import _fit_linear, dense_stop_target, encode_all, stop
 from ...training.run import git_commit, recorded_preset
 from .perception import composed_entry, heads_record, is_composed, perception_round, require_image_policy
 from .report import write_learning_curve, write_round_card
-from .rollout import CONDITIONS, _worker_rollout, rollout_args, rollout_jobs
+from .rollout import CONDITIONS, _worker_rollout, noted_stats, rollout_args, rollout_jobs
 
 STATE = "dagger.json"
 ROLLOUT_OPERATOR = "policy-rollout"
@@ -268,7 +268,9 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
                 subject_id=job.subject_id, subject_json=out["subject_json"], start_condition=job.start,
                 motion_json=out["motion_json"], operator=ROLLOUT_OPERATOR, split="train",
                 notes=f"{JOB_TAG}{job.job_id} dagger-round:{round_} beta:{job.beta:.4f} "
-                      f"policy-failure:{out['result']['failure']}"))
+                      f"policy-failure:{out['result']['failure']} "
+                      f"expert-executed:{int(out['stats']['expert_executed'])} "
+                      f"agreement:{float(out['stats']['agreement']):.6f}"))
             s2 = None
             for i, fr in enumerate(out["frames"]):
                 if s2 is None and int(fr["label.stage"][0]) == 2:
@@ -283,7 +285,20 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
         bar.close()
         results.close()
     stats["agreement"] = float(np.mean(stats["agreement"])) if stats["agreement"] else None
+    # The round's totals count every rollout saved for it, also those of an earlier call that
+    # was killed afterwards (a resumed round would otherwise report only what it added).
+    ids = {j.job_id for j in jobs}
+    saved = [r for r in writer.rows if jobs_in([r]) & ids]
+    stats["saved"] = len(saved)
+    stats["frames"] = int(sum(r["length"] for r in saved))
+    per = [noted_stats(r.get("notes", "")) for r in saved]
+    if saved and all(p is not None for p in per):
+        stats["expert_executed"] = int(sum(p[0] for p in per))
+        stats["agreement"] = float(np.mean([p[1] for p in per]))
+    elif len(todo) < len(jobs):  # saved before these figures were noted: unknown, not zero
+        stats["expert_executed"], stats["agreement"] = None, None
     return stats
+
 
 
 # ----------------------------------------------------------------------------- training

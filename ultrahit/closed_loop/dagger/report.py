@@ -14,6 +14,11 @@ from ...core.paths import recorded_path
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
+
+def _fmt(x: float | None) -> str:
+    """A rate for the card, or "not recorded" (rollouts saved before it was noted)."""
+    return "not recorded" if x is None else f"{x:.2f}"
+
 CONDITION_KEYS = ("good/still", "good/moderate", "poor/still", "poor/moderate")
 
 
@@ -73,8 +78,8 @@ Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'u
 
 - **Rollouts:** {ro['jobs']} scans of the round-{k - 1} policy on the first {cfg['train_subjects']} train subjects
   (every start x motion condition, cycled), beta = {r['beta']:.3f} (expert action executed with that
-  probability per decision, Ross et al. 2011); {ro['frames']} new frames labelled by the privileged
-  expert in its deterministic labelling mode; policy/expert agreement {ro['agreement']}.
+  probability per decision, Ross et al. 2011); {ro['frames']} frames labelled by the privileged
+  expert in its deterministic labelling mode; policy/expert agreement {_fmt(ro['agreement'])}.
 - **Aggregate:** {r['aggregate']['frames']} frames ({r['aggregate']['rollout_episodes']} rollout episodes
   + the expert demonstrations), dataset `{Path(state['base_data']).name}` copied into the DAgger run's `data/`.
 - **Training:** frozen shared encoder of the base run (features cached once per frame); {stop_line};

@@ -161,3 +161,12 @@ def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
     kw = dict(policy_kwargs or {})
     return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state, policy)
             for j in jobs]
+
+
+def noted_stats(notes: str) -> tuple[int, float] | None:
+    """``(expert_executed, agreement)`` noted on a rollout episode, or None if not noted."""
+    found = dict(t.split(":", 1) for t in str(notes).split() if t.startswith(("expert-executed:", "agreement:")))
+    try:
+        return int(found["expert-executed"]), float(found["agreement"])
+    except (KeyError, ValueError):
+        return None
