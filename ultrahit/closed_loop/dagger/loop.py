@@ -249,8 +249,8 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
     policy = hierarchy_policy_for(policy_run)  # decided once here, so the record names what every worker ran
-    stats = {"jobs": len(jobs), "new": len(todo), "frames": 0, "errors": [], "expert_executed": 0, "agreement": [],
-             "policy": policy}
+    stats: dict[str, Any] = {"jobs": len(jobs), "new": len(todo), "errors": [], "policy": policy}
+    frames = 0
     args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs(),
                         expert_state=EXPERT_STATE_KEY in writer.schema.features, policy=policy)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo),
@@ -277,14 +277,11 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
                     s2 = i
                 writer.add_frame(fr)
             writer.save_episode(success=bool(out["result"]["final_ica"]), stage2_start_frame=s2)
-            stats["frames"] += len(out["frames"])
-            stats["expert_executed"] += out["stats"]["expert_executed"]
-            stats["agreement"].append(out["stats"]["agreement"])
-            bar.set_postfix(frames=stats["frames"])
+            frames += len(out["frames"])
+            bar.set_postfix(frames=frames)
     finally:
         bar.close()
         results.close()
-    stats["agreement"] = float(np.mean(stats["agreement"])) if stats["agreement"] else None
     # The round's totals count every rollout saved for it, also those of an earlier call that
     # was killed afterwards (a resumed round would otherwise report only what it added).
     ids = {j.job_id for j in jobs}
@@ -292,10 +289,10 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     stats["saved"] = len(saved)
     stats["frames"] = int(sum(r["length"] for r in saved))
     per = [noted_stats(r.get("notes", "")) for r in saved]
-    if saved and all(p is not None for p in per):
+    if all(p is not None for p in per):
         stats["expert_executed"] = int(sum(p[0] for p in per))
-        stats["agreement"] = float(np.mean([p[1] for p in per]))
-    elif len(todo) < len(jobs):  # saved before these figures were noted: unknown, not zero
+        stats["agreement"] = float(np.mean([p[1] for p in per])) if per else None
+    else:  # saved before these figures were noted: unknown, not zero
         stats["expert_executed"], stats["agreement"] = None, None
     return stats
 
