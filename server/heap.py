@@ -1,7 +1,7 @@
 """The console process's C heap (glibc malloc): fewer arenas, and freed memory handed back.
 
-Every episode builds a world (physics model, renderer buffers: ~130 MB in arrays of every size)
-and frees the previous one. glibc keeps much of what is freed in its heap for reuse, and over
+Every episode builds a world (physics model, anatomy, renderer buffers: ~110 MB in arrays of
+every size) and frees the previous one. glibc keeps much of what is freed in its heap for reuse, and over
 dozens of episodes that free memory fragments: resident memory crept up ~4 MB an episode with
 nothing alive to show for it. :func:`return_freed_memory` after each episode change keeps it
 flat. Both are no-ops where glibc's functions are unavailable.

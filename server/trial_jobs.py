@@ -187,7 +187,7 @@ class TrialManager:
             if job.cancel.is_set():
                 continue
             # One environment per batch, let go when it ends: kept, it would hold its last
-            # subject's world (physics, renderer, anatomy: ~180 MB) while no batch runs. A new
+            # subject's world (physics, renderer, anatomy: ~110 MB) while no batch runs. A new
             # one costs the batch a robot build; its scans rebuild their renderers anyway.
             self._run_job(job, ScanEnv(self.env_config))
             return_freed_memory()  # (its scans rebuilt a renderer each)

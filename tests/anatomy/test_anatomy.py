@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from ultrahit.anatomy import PARAM_SPECS, Population, Subject, SubjectParams, Tissue, standard_views
+from ultrahit.anatomy import PARAM_SPECS, LabelGrid, Population, Subject, SubjectParams, Tissue, standard_views
 from ultrahit.anatomy.params import TORTUOSITY_PREVALENCE
 
 
@@ -147,3 +147,25 @@ def test_standard_views_touch_the_skin_and_look_at_their_targets(std):
     p = std.vessels["ICA"].point_at(0.012)
     local = T[:3, :3].T @ (p - T[:3, 3])
     assert abs(local[0]) < 1e-3 and abs(local[1]) < 2e-3 and 0.005 < local[2] < 0.04
+
+
+def test_label_grid_lookup_reads_tissue_ids_and_ignores_a_readers_flag():
+    """The grid keeps its labels padded so the renderer can read them in place; the bit it
+    leaves to that reader never shows in a lookup, and bad labels are refused."""
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 20, (7, 5, 6), dtype=np.uint8)
+    g = LabelGrid.from_labels(np.array([0.1, -0.2, 0.3]), 0.01, labels)
+    assert g.padded.shape == (9, 7, 8) and g.shape == (7, 5, 6) and np.array_equal(g.labels, labels)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in labels.shape], indexing="ij"), -1).reshape(-1, 3)
+    pts = g.origin + idx * g.spacing + rng.uniform(-0.004, 0.004, idx.shape)  # nearest voxel
+    off = g.origin + np.array([[-0.02, 0, 0], [0.0, 0.06, 0.0], [0.0, 0.0, 0.09]])
+    assert np.array_equal(g.lookup(pts), labels.reshape(-1))
+    assert np.array_equal(g.lookup(off, fill=9), [9, 9, 9])
+    g.padded |= np.uint8(LabelGrid.flag_bit)  # what a renderer may set, border included
+    assert np.array_equal(g.lookup(pts), labels.reshape(-1))
+    with pytest.raises(ValueError, match="< 128"):
+        LabelGrid.from_labels(g.origin, 0.01, labels | np.uint8(0x80))
+    with pytest.raises(ValueError, match="3-D uint8"):
+        LabelGrid.from_labels(g.origin, 0.01, labels.astype(np.int16))
+    with pytest.raises(ValueError, match="one voxel of border"):
+        LabelGrid(g.origin, 0.01, np.zeros((2, 4, 4), dtype=np.uint8))

@@ -365,6 +365,41 @@ def test_rendering_is_deterministic_for_a_seed(anat, views):
     assert a.image.shape == ProbeSpec.fast().image_size
 
 
+class _PrivateGrid:
+    """The same anatomy with its labels in a plain, unpadded grid: the renderer must copy them."""
+
+    def __init__(self, anat):
+        from types import SimpleNamespace
+        g = anat.grid
+        self._anat = anat
+        self.grid = SimpleNamespace(origin=g.origin, spacing=g.spacing, labels=g.labels & np.uint8(0x7F))
+
+    def __getattr__(self, name):
+        return getattr(self._anat, name)
+
+
+def test_renderers_share_the_anatomys_grid_and_render_as_with_a_copy(anat, views):
+    """Every renderer of a subject (the console's, a trial batch's, one per render seed) reads
+    the anatomy's one label grid in place instead of a ~50 MB copy each, leaves the anatomy's
+    own labels as they were, and renders exactly what a renderer on a private copy renders."""
+    rng = np.random.default_rng(1)
+    g = anat.grid
+    pts = g.origin + rng.uniform(-5, np.array(g.labels.shape) + 5, (20000, 3)) * g.spacing
+    before = anat.labels_at(pts, ijv_compression=0.4)
+    a, b = UltrasoundRenderer(anat, ProbeSpec.fast(), seed=5), UltrasoundRenderer(anat, ProbeSpec.fast(), seed=6)
+    assert a.volume.shares_grid and np.shares_memory(a.volume.padded, g.padded)
+    assert np.shares_memory(b.volume.padded, g.padded)
+    private = UltrasoundRenderer(_PrivateGrid(anat), ProbeSpec.fast(), seed=5)
+    assert not private.volume.shares_grid and not np.shares_memory(private.volume.padded, g.padded)
+    assert np.array_equal(private.volume.padded, a.volume.padded)  # the same border and flags
+    for name in ("ijv_transverse", "bifurcation_transverse", "ica_longitudinal"):
+        for force in (1.0, 6.0):  # the flagged jugular voxels answer for the vein's compression
+            fa, fp = a.render(views[name], force_n=force), private.render(views[name], force_n=force)
+            assert np.array_equal(fa.image, fp.image) and np.array_equal(fa.labels, fp.labels), (name, force)
+    assert np.array_equal(anat.labels_at(pts, ijv_compression=0.4), before)
+    assert g.labels.max() >= 0x80 and anat.grid.lookup(pts).max() < 0x80  # flags set, never read as tissue
+
+
 _FRAME_DIGEST = """
 import hashlib
 from ultrahit.anatomy import Subject, standard_views

@@ -7,8 +7,6 @@ is *not* in the grid: it deforms with probe force, so ``Anatomy`` adds it analyt
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -19,27 +17,66 @@ from .tissues import Tissue
 VESSEL_LABEL = {"CCA": Tissue.CCA, "ICA": Tissue.ICA, "ECA": Tissue.ECA}
 
 
-@dataclass
+#: Tissue ids stay below this bit. A reader of the grid may set it on voxels for its own
+#: bookkeeping (the renderer flags the voxels whose label the compressible jugular vein can
+#: change) without a copy of the grid; :meth:`LabelGrid.lookup` ignores it.
+FLAG_BIT = 0x80
+
+
 class LabelGrid:
-    """Labels on a regular grid: voxel ``(i, j, k)`` is centred at ``origin + spacing*(i,j,k)``."""
+    """Labels on a regular grid: voxel ``(i, j, k)`` is centred at ``origin + spacing*(i,j,k)``.
 
-    origin: np.ndarray  # (3,) m
-    spacing: float  # m
-    labels: np.ndarray  # (nx, ny, nz) uint8
+    The labels are stored with one voxel of border on every side (``padded``; ``labels`` is
+    its interior) so that the renderer can index the same array, clipping onto that border,
+    instead of holding a second ~50 MB copy: the border and :data:`FLAG_BIT` belong to the
+    renderer, the interior's tissue ids to the anatomy.
+    """
 
-    def __post_init__(self) -> None:
-        self._flat = self.labels.reshape(-1)
-        nx, ny, nz = self.labels.shape
-        self._shape = np.array([nx, ny, nz])
-        self._strides = np.array([ny * nz, nz, 1], dtype=np.int64)
+    flag_bit = FLAG_BIT
+
+    def __init__(self, origin: np.ndarray, spacing: float, padded: np.ndarray) -> None:
+        padded = np.asarray(padded)
+        if padded.ndim != 3 or padded.dtype != np.uint8 or min(padded.shape) < 3 or not padded.flags.c_contiguous:
+            raise ValueError("LabelGrid.padded must be a C-contiguous 3-D uint8 array with one voxel of border "
+                             f"on every side, got {padded.dtype} {padded.shape}")
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.spacing = float(spacing)
+        self.padded = padded
+        self._flat = padded.reshape(-1)
+        self._shape = np.array(padded.shape) - 2
+        py, pz = padded.shape[1], padded.shape[2]
+        self._strides = np.array([py * pz, pz, 1], dtype=np.int64)
+        self._offset = int(self._strides.sum())  # the interior's first voxel
+
+    @classmethod
+    def from_labels(cls, origin: np.ndarray, spacing: float, labels: np.ndarray) -> LabelGrid:
+        """A grid holding a copy of ``labels`` (nx, ny, nz) uint8, tissue ids < ``FLAG_BIT``."""
+        labels = np.asarray(labels)
+        if labels.ndim != 3 or labels.dtype != np.uint8:
+            raise ValueError(f"labels must be a 3-D uint8 array, got {labels.dtype} {labels.shape}")
+        if labels.max(initial=0) >= FLAG_BIT:
+            raise ValueError(f"tissue ids must be < {FLAG_BIT}")
+        padded = np.zeros(tuple(np.array(labels.shape) + 2), dtype=np.uint8)
+        padded[1:-1, 1:-1, 1:-1] = labels
+        return cls(origin, spacing, padded)
+
+    @property
+    def labels(self) -> np.ndarray:
+        """The (nx, ny, nz) voxels (a view of ``padded``; a reader's flag bit may be set)."""
+        return self.padded[1:-1, 1:-1, 1:-1]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Voxels along x, y, z."""
+        return tuple(int(v) for v in self._shape)  # type: ignore[return-value]
 
     def lookup(self, pts: np.ndarray, fill: int = int(Tissue.SOFT)) -> np.ndarray:
         """Nearest-voxel labels at ``pts`` (N, 3); points off the grid get ``fill``."""
         idx = np.rint((pts - self.origin) * (1.0 / self.spacing)).astype(np.int64)
         inside = np.all((idx >= 0) & (idx < self._shape), axis=1)
-        flat = idx @ self._strides
+        flat = idx @ self._strides + self._offset
         out = np.full(len(pts), fill, dtype=np.uint8)
-        out[inside] = self._flat[flat[inside]]
+        out[inside] = self._flat[flat[inside]] & np.uint8(FLAG_BIT - 1)
         return out
 
 
@@ -60,7 +97,9 @@ def build_label_grid(tree: CarotidTree, spacing: float = 0.3 * MM) -> LabelGrid:
     n = np.ceil((hi - lo) / spacing).astype(int) + 1
     xs = lo[0] + spacing * np.arange(n[0], dtype=np.float32)
     ys = lo[1] + spacing * np.arange(n[1], dtype=np.float32)
-    labels = np.empty(tuple(n), dtype=np.uint8)
+    # Written in place into the interior of the padded array the grid keeps (see LabelGrid).
+    padded = np.zeros(tuple(n + 2), dtype=np.uint8)
+    labels = padded[1:-1, 1:-1, 1:-1]
     layout = NeckLayout(tree)
     # The bent neck is the straight neck shifted in z slice by slice, so the x-independent
     # layers are computed once on a taller template and each slice takes a window of it.
@@ -78,7 +117,7 @@ def build_label_grid(tree: CarotidTree, spacing: float = 0.3 * MM) -> LabelGrid:
         labels[i] = layout.slice_labels(float(x), Y[:, w], DZ[:, w], base[:, w], theta=theta[:, w],
                                         depth=depth[:, w], ring_r=ring_r[:, w])
     _stamp_arteries(tree, labels, lo, spacing)
-    return LabelGrid(lo.astype(np.float64), float(spacing), labels)
+    return LabelGrid(lo.astype(np.float64), float(spacing), padded)
 
 
 def _stamp_arteries(tree: CarotidTree, labels: np.ndarray, lo: np.ndarray, h: float) -> None:

@@ -118,7 +118,8 @@ class ScanEnv:
         rng = np.random.default_rng(seed)
         if self._subject is None or subject.fingerprint() != self._subject.fingerprint():
             # The old world goes before the new one is built: beside it, the peak would hold two
-            # (~130 MB more). Until the build succeeds the environment has no subject.
+            # (~110 MB more: an anatomy, its renderer and physics). Until the build succeeds the
+            # environment has no subject.
             self._subject, self.anatomy, self.robot, self.renderer = None, None, None, None
             self.anatomy = subject.anatomy()
             self.robot = SimRobot(self.anatomy.skin_capsules(), config=self.config.sim_config())

@@ -36,6 +36,18 @@ _OUTSIDE = 0
 _SOFT = 4
 
 
+def _shareable_padding(grid: Any, shape: tuple[int, ...]) -> np.ndarray | None:
+    """The grid's own padded labels when the renderer may index and flag them in place: one
+    voxel of border, C-contiguous uint8, and the grid leaving :data:`DYNAMIC_BIT` to its
+    reader (``grid.flag_bit``, as ``ultrahit.anatomy.LabelGrid`` declares); else None."""
+    pad = getattr(grid, "padded", None)
+    if getattr(grid, "flag_bit", None) != DYNAMIC_BIT or not isinstance(pad, np.ndarray):
+        return None
+    if pad.dtype != np.uint8 or not pad.flags.c_contiguous or pad.shape != tuple(int(v) + 2 for v in shape):
+        return None
+    return pad
+
+
 class LabelVolume:
     """Nearest-voxel tissue labels of an ``Anatomy`` at beam-sample points.
 
@@ -50,7 +62,8 @@ class LabelVolume:
         labels = np.asarray(grid.labels)
         if labels.ndim != 3 or labels.dtype != np.uint8:
             raise ValueError(f"anatomy.grid.labels must be a 3-D uint8 array, got {labels.dtype} {labels.shape}")
-        if labels.max(initial=0) >= DYNAMIC_BIT:
+        shared = _shareable_padding(grid, labels.shape)
+        if shared is None and labels.max(initial=0) >= DYNAMIC_BIT:
             raise ValueError("anatomy label ids must be < 128")
         self.spacing = float(grid.spacing)
         self.origin = np.asarray(grid.origin, dtype=float)
@@ -59,9 +72,18 @@ class LabelVolume:
         if (nx + 2) * (ny + 2) * (nz + 2) >= 2**31:
             raise ValueError(f"label grid {labels.shape} is too large for int32 voxel indexing (< 2**31 voxels)")
         # One voxel of padding on every side: indices are clipped onto it, so a point off the
-        # grid reads the label the anatomy gives off-grid points (by the skin alone).
-        pad = np.empty((nx + 2, ny + 2, nz + 2), dtype=np.uint8)
-        pad[1:-1, 1:-1, 1:-1] = labels
+        # grid reads the label the anatomy gives off-grid points (by the skin alone). An
+        # anatomy whose grid keeps its labels padded, with the flag bit left to its reader, is
+        # read in place: every renderer of the subject (the console's, a trial batch's, one per
+        # render seed) then shares its one grid instead of a ~50 MB copy each. Writing the
+        # border and the flags is idempotent (the same values every time), so renderers built
+        # on the same anatomy, even at once in two threads, agree and leave its tissue ids alone.
+        if shared is not None:
+            pad = shared
+        else:
+            pad = np.zeros((nx + 2, ny + 2, nz + 2), dtype=np.uint8)  # (the border keeps flags: start clear)
+            pad[1:-1, 1:-1, 1:-1] = labels
+        self.shares_grid = shared is not None
         self._fill_border(pad)
         self.padded = pad
         self.flat = pad.reshape(-1)
@@ -86,7 +108,10 @@ class LabelVolume:
             idx = np.stack(np.meshgrid(*[np.arange(pad.shape[d])[s[d]] for d in range(3)], indexing="ij"), -1)
             pts = self.origin + (idx.reshape(-1, 3) - 1) * self.spacing
             sd = self.anatomy.skin_signed_distance(pts)
-            pad[s] = np.where(sd > 0, _OUTSIDE, _SOFT).astype(np.uint8).reshape(idx.shape[:3])
+            lab = np.where(sd > 0, _OUTSIDE, _SOFT).astype(np.uint8).reshape(idx.shape[:3])
+            # Keep flags an earlier reader of a shared grid set: a renderer already scanning it
+            # never sees a flagged voxel lose its flag while this one is built.
+            pad[s] = lab | (pad[s] & np.uint8(DYNAMIC_BIT))
 
     def _mark_jugular(self, pad: np.ndarray) -> None:
         """Flag voxels whose label can change with the vein's compression (DYNAMIC_BIT).
@@ -133,7 +158,7 @@ class LabelVolume:
             iy = cy[i] + ga  # padded indices
             iz = cz[i] + gb
             pts = self.origin + (np.stack([np.full_like(iy, i + 1), iy, iz], -1).reshape(-1, 3) - 1) * h
-            static = pad[i + 1, iy, iz].reshape(-1)
+            static = pad[i + 1, iy, iz].reshape(-1) & np.uint8(DYNAMIC_BIT - 1)  # (flagged by an earlier reader)
             for c in (0.0, 0.2, 0.4, 0.6, 0.8, _MAX_COMPRESSION):
                 mask |= (self.anatomy.labels_at(pts, ijv_compression=c) != static).reshape(mask.shape)
         # One voxel of dilation covers the sub-voxel drift of the centre between slices.
