@@ -95,10 +95,22 @@ def test_table1_end_to_end_writes_every_scan_table_and_figures(report) -> None:
     assert "| Rule-based | paper | 10 | 20% (2/10)" in md and "0.6124" in md  # the paper's rows beside ours
     assert "block-mean-8x8" in md
     assert not [ln for ln in md.splitlines() if "| ours |" in ln and NO_ENCODER in ln]
-    for name in ("failures.png", "robustness.png", "examples/rule-based.png", "examples/rule-based-explore.png"):
+    for name in ("failures.png", "robustness.png", "variants.png", "examples/rule-based.png",
+                 "examples/rule-based-explore.png"):
         assert (out / name).stat().st_size > 10_000, name
     summary = json.loads((out / "summary.json").read_text())
     assert [m["method"] for m in summary["methods"]] == METHODS
+    # Success by the subjects' ICA variant (what the Corrective Gate is for): every scan counted once.
+    variant_of = {s.subject_id: s.params.ica_variant for s in cfg.subjects}
+    assert summary["variant_subjects"] == {v: list(variant_of.values()).count(v) for v in set(variant_of.values())}
+    for m in METHODS:
+        got = summary["variants"][m]
+        assert {v: g["scans"] for v, g in got.items()} == summary["variant_subjects"]
+        for v, g in got.items():
+            assert g["final_ica"]["k"] == sum(r["final_ica"] for r in records if r["method"] == m
+                                 and variant_of[r["subject_id"]] == v)
+    assert "## Final-ICA by the subject's ICA variant" in md
+    assert all(f"{v} ({n})" in md for v, n in summary["variant_subjects"].items())
     assert summary["methods"][0]["final_ica"]["wilson95"][0] <= summary["methods"][0]["final_ica"]["rate"]
 
 

@@ -18,6 +18,8 @@ from typing import Any
 SEXES = ("F", "M", "X")  # X: pooled statistics (used by the standard subject)
 TORTUOSITY_TYPES = ("none", "kink", "coil")
 TAKEOFF_VARIANTS = ("standard", "medial")
+#: A subject's ICA variation as the evaluation groups scans by it (``SubjectParams.ica_variant``).
+ICA_VARIANTS = ("none", "kink", "coil", "medial take-off")
 
 # Prevalences of ICA tortuosity: between the duplex (10 %) and CTA (25-39 %) figures above,
 # kinks about twice as common as coils.
@@ -193,6 +195,13 @@ class SubjectParams:
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @property
+    def ica_variant(self) -> str:
+        """The variation of the ICA a scan must cope with, one of ``ICA_VARIANTS``: a medial
+        take-off (whatever its course: it is what sends a policy to the wrong branch), else
+        the ICA's tortuosity (``none``, ``kink``, ``coil``)."""
+        return "medial take-off" if self.ica_takeoff_variant == "medial" else self.ica_tortuosity
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SubjectParams":

@@ -1,6 +1,6 @@
 """The Table-I report: ``table1.md`` (ours beside the paper's), ``summary.json``, the
-failure-class stacked bars, the robustness figure (start x motion) and one example scan per
-method, from the per-scan records of :mod:`.table1`.
+failure-class stacked bars, the robustness figure (start x motion), success by the subjects'
+ICA variant and one example scan per method, from the per-scan records of :mod:`.table1`.
 
 Scan time and corrections leave out manually aborted scans ("complete deviation"), as the
 paper's Table I does; success rates count every scan.
@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ...anatomy.params import ICA_VARIANTS  # noqa: E402
 from ...core.atomic import atomic_write_bytes, atomic_write_json  # noqa: E402
 from ...core.paths import recorded_path  # noqa: E402
 from ...rollout.scan import FAILURE_CLASSES  # noqa: E402
@@ -44,6 +45,7 @@ PAPER_TABLE1: dict[str, dict[str, Any]] = {
 PAPER_MOVED_FINAL = {"ultrahit": 0.60, "e2e-single": 0.10}
 CONDITION_COLORS = {("good", "still"): "tab:green", ("poor", "still"): "tab:olive",
                     ("good", "moderate"): "tab:blue", ("poor", "moderate"): "tab:purple"}
+VARIANT_COLORS = {"none": "tab:green", "kink": "tab:orange", "coil": "tab:red", "medial take-off": "tab:purple"}
 FAILURE_COLORS = {"success": "tab:green", "complete deviation": "tab:red", "mis-targeted vessel": "tab:orange",
                   "ICA not fully aligned": "gold", "timeout": "tab:gray", "motion loop": "tab:purple",
                   "other": "k"}
@@ -87,6 +89,14 @@ def by_condition(recs: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[d
     return out
 
 
+def by_variant(recs: Sequence[dict[str, Any]], variant_of: dict[str, str]) -> dict[str, list[dict[str, Any]]]:
+    """Scans grouped by their subject's ICA variant (``SubjectParams.ica_variant``)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in recs:
+        out.setdefault(variant_of[r["subject_id"]], []).append(r)
+    return {v: out[v] for v in ICA_VARIANTS if v in out}
+
+
 def _force_cells(s: dict[str, Any]) -> tuple[str, str, str]:
     f = s["force"]
     if f is None:
@@ -105,8 +115,11 @@ def encoder_text(name: str | None) -> str:
 
 
 def table1_markdown(summaries: list[dict[str, Any]], settings: dict[str, Any],
-                    conditions: dict[str, dict[tuple[str, str], dict[str, Any]]]) -> str:
-    """``table1.md``: our Table I with the paper's row under each method, then robustness."""
+                    conditions: dict[str, dict[tuple[str, str], dict[str, Any]]],
+                    variants: dict[str, dict[str, dict[str, Any]]] | None = None,
+                    variant_subjects: dict[str, int] | None = None) -> str:
+    """``table1.md``: our Table I with the paper's row under each method, then robustness and,
+    given ``variants`` (method -> ICA variant -> summary), success by the subjects' ICA variant."""
     n_subj = len(settings["subjects"])
     lines = ["# Table I: closed-loop results", "",
              f"{n_subj} {settings['cohort']} subjects x start {'/'.join(settings['starts'])} x patient "
@@ -144,8 +157,21 @@ def table1_markdown(summaries: list[dict[str, Any]], settings: dict[str, Any],
         paper = PAPER_MOVED_FINAL.get(s["method"].split("[")[0])
         lines.append(f"| {s['method']} | " + " | ".join(c[k]["final_ica"].format() if k in c else "-" for k in conds)
                      + f" | {f'{paper:.0%} (2 volunteers x 5)' if paper is not None else '-'} |")
+    if variants:
+        keys = [v for v in ICA_VARIANTS if any(v in g for g in variants.values())]
+        counts = variant_subjects or {}
+        lines += ["", "## Final-ICA by the subject's ICA variant", "",
+                  "A medial take-off counts as such whatever the ICA's course; subjects per variant in "
+                  "the header.", "",
+                  "| method | " + " | ".join(f"{v} ({counts.get(v, '?')})" for v in keys) + " |",
+                  "|---|" + "---|" * len(keys)]
+        for s in summaries:
+            g = variants[s["method"]]
+            lines.append(f"| {s['method']} | " + " | ".join(g[v]["final_ica"].format() if v in g else "-"
+                                                          for v in keys) + " |")
     lines += ["", "Figures: `failures.png` (failure classes), `robustness.png` (start x motion), "
-              "`examples/<method>.png` (one scan each); per-scan records in `scans/`.", ""]
+              + ("`variants.png` (ICA variant), " if variants else "")
+              + "`examples/<method>.png` (one scan each); per-scan records in `scans/`.", ""]
     return "\n".join(lines)
 
 
@@ -175,38 +201,57 @@ def failures_png(summaries: list[dict[str, Any]], out: Path) -> Path:
     return _save(fig, out)
 
 
-def robustness_png(conditions: dict[str, dict[tuple[str, str], dict[str, Any]]], out: Path) -> Path:
-    """Final-ICA (bars, Wilson 95 % error bars) and Pass-ICA (dots) by start x motion per method."""
-    methods = list(conditions)
-    conds = [k for k in CONDITION_COLORS if any(k in c for c in conditions.values())]
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(methods) + 3), 4.5), dpi=110)
-    w = 0.8 / max(len(conds), 1)
-    for j, k in enumerate(conds):
+def _grouped_bars(ax, groups: dict[str, dict[Any, dict[str, Any]]], keys: list[Any], colors: list[str],
+                  labels: list[str]) -> list[str]:
+    """Final-ICA bars (Wilson 95 % error bars) and Pass-ICA dots of each method (x) per key."""
+    methods = list(groups)
+    w = 0.8 / max(len(keys), 1)
+    for j, (k, color, label) in enumerate(zip(keys, colors, labels)):
         xs, ys, lo, hi, ps = [], [], [], [], []
         for i, m in enumerate(methods):
-            if k not in conditions[m]:
+            if k not in groups[m]:
                 continue
-            f, p = conditions[m][k]["final_ica"], conditions[m][k]["pass_ica"]
+            f, p = groups[m][k]["final_ica"], groups[m][k]["pass_ica"]
             xs.append(i - 0.4 + w * (j + 0.5))
             ys.append(f.rate * 100)
             lo.append((f.rate - f.lo) * 100)
             hi.append((f.hi - f.rate) * 100)
             ps.append(p.rate * 100)
-        ax.bar(xs, ys, w * 0.9, yerr=[lo, hi], capsize=2, color=CONDITION_COLORS[k], label=f"{k[0]} start, {k[1]}",
-               error_kw={"lw": 0.8})
+        ax.bar(xs, ys, w * 0.9, yerr=[lo, hi], capsize=2, color=color, label=label, error_kw={"lw": 0.8})
         ax.plot(xs, ps, "k_", ms=8, mew=1.5)
         for x, y in zip(xs, ys):  # a 0 % bar is invisible without its number
             ax.text(x, 1.5, f"{y:.0f}%", ha="center", va="bottom", fontsize=6, rotation=90)
     ax.plot([], [], "k_", ms=8, mew=1.5, label="Pass-ICA")
+    ax.set_xticks(range(len(methods)), methods, fontsize=8, rotation=15)
+    ax.set_ylabel("Final-ICA success (%)")
+    ax.set_ylim(0, 105)
+    return methods
+
+
+def robustness_png(conditions: dict[str, dict[tuple[str, str], dict[str, Any]]], out: Path) -> Path:
+    """Final-ICA (bars, Wilson 95 % error bars) and Pass-ICA (dots) by start x motion per method."""
+    conds = [k for k in CONDITION_COLORS if any(k in c for c in conditions.values())]
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(conditions) + 3), 4.5), dpi=110)
+    methods = _grouped_bars(ax, conditions, conds, [CONDITION_COLORS[k] for k in conds],
+                            [f"{k[0]} start, {k[1]}" for k in conds])
     for m, v in PAPER_MOVED_FINAL.items():
         if m in methods:
             ax.plot(methods.index(m) + 0.3, v * 100, "r*", ms=9)
     if any(m in methods for m in PAPER_MOVED_FINAL):
         ax.plot([], [], "r*", ms=9, label="paper, patient moved")
-    ax.set_xticks(range(len(methods)), methods, fontsize=8, rotation=15)
-    ax.set_ylabel("Final-ICA success (%)")
-    ax.set_ylim(0, 105)
     ax.set_title("Robustness: success by start condition and patient motion")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def variants_png(variants: dict[str, dict[str, dict[str, Any]]], subjects: dict[str, int], out: Path) -> Path:
+    """Final-ICA (bars, Wilson 95 % error bars) and Pass-ICA (dots) by the subjects' ICA variant."""
+    keys = [v for v in ICA_VARIANTS if v in subjects]
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(variants) + 3), 4.5), dpi=110)
+    _grouped_bars(ax, variants, keys, [VARIANT_COLORS[k] for k in keys],
+                  [f"{k} ({subjects[k]} subject{'s' * (subjects[k] != 1)})" for k in keys])
+    ax.set_title("Success by the subject's ICA variant")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     return _save(fig, out)
@@ -249,7 +294,12 @@ def write_report(cfg: Table1Config, records: list[dict[str, Any]], out: str | Pa
     summaries = [summarize_method(groups[m.name]) for m in cfg.methods]
     conditions = {m: {k: summarize_method(v) for k, v in by_condition(recs).items()} for m, recs in groups.items()}
     conditions = {m.name: conditions[m.name] for m in cfg.methods}
-    md = table1_markdown(summaries, settings, conditions)
+    variant_of = {j.subject.subject_id: j.subject.params.ica_variant for j in make_jobs(cfg)}
+    variant_subjects = {v: sum(x == v for x in variant_of.values()) for v in ICA_VARIANTS
+                        if v in variant_of.values()}
+    variants = {m.name: {v: summarize_method(rs) for v, rs in by_variant(groups[m.name], variant_of).items()}
+                for m in cfg.methods}
+    md = table1_markdown(summaries, settings, conditions, variants, variant_subjects)
     atomic_write_bytes(out / "table1.md", md.encode())
 
     def plain(s: dict[str, Any]) -> dict[str, Any]:
@@ -261,10 +311,13 @@ def write_report(cfg: Table1Config, records: list[dict[str, Any]], out: str | Pa
     atomic_write_json(out / "summary.json", {
         "settings": {**settings, "encoder": settings["encoder"] and encoder_text(settings["encoder"])},
         "methods": [plain(s) for s in summaries],
-        "conditions": {m: {f"{k[0]}/{k[1]}": plain(v) for k, v in c.items()} for m, c in conditions.items()}})
+        "conditions": {m: {f"{k[0]}/{k[1]}": plain(v) for k, v in c.items()} for m, c in conditions.items()},
+        "variant_subjects": variant_subjects,
+        "variants": {m: {v: plain(x) for v, x in g.items()} for m, g in variants.items()}})
     paths = {"table1": out / "table1.md", "summary": out / "summary.json",
              "failures": failures_png(summaries, out / "failures.png"),
-             "robustness": robustness_png(conditions, out / "robustness.png")}
+             "robustness": robustness_png(conditions, out / "robustness.png"),
+             "variants": variants_png(variants, variant_subjects, out / "variants.png")}
     if cfg.examples:
         for m in cfg.methods:
             job = example_job(cfg, m.name)
