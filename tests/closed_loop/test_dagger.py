@@ -9,9 +9,16 @@ import numpy as np
 import pytest
 
 from ultrahit.anatomy import Population, Subject
+from ultrahit.anatomy.cohort import Cohort, held_out_subjects
 from ultrahit.cli.main import main
 from ultrahit.closed_loop.dagger.loop import DaggerConfig, get_dagger_preset, run_dagger
-from ultrahit.closed_loop.dagger.rollout import RolloutJob, rollout_jobs, run_rollout
+from ultrahit.closed_loop.dagger.rollout import (
+    RolloutJob,
+    rollout_jobs,
+    rollout_subject,
+    rollout_subject_ids,
+    run_rollout,
+)
 from ultrahit.core.actions import STOP, get_action
 from ultrahit.data import LABEL_ACTION_KEY, NO_ACTION, DatasetReader
 from ultrahit.env import EnvConfig, ScanEnv
@@ -118,6 +125,46 @@ def test_a_state_run_rolls_out_through_the_privileged_policy_and_records_the_exp
     states = np.stack([f[EXPERT_STATE_KEY] for f in out["frames"]])
     assert states.shape == (len(out["frames"]), len(EXPERT_STATE_NAMES))
     assert np.isfinite(states[:, EXPERT_STATE_NAMES.index("s1_lateral_mm")]).all()
+
+
+def test_rounds_roll_out_on_new_cohort_anatomies_and_on_the_variants_asked_for():
+    """Each round meets a block of training anatomies no earlier round rolled out on; with
+    variants, only subjects of those ICA variants; never a held-out anatomy."""
+    pop = Population()
+    r1 = rollout_subject_ids(1, pop, 3, cohort_subjects=2)
+    r2 = rollout_subject_ids(2, pop, 3, cohort_subjects=2)
+    assert r1[:3] == r2[:3] == pop.split("train")[:3]
+    assert r1[3:] == ["C0000", "C0001"] and r2[3:] == ["C0002", "C0003"]
+    assert rollout_subject_ids(1, pop, 0, cohort_subjects=2) == ["C0000", "C0001"]
+    c = rollout_subject("C0003", pop, cohort_seed=1)
+    assert c.to_json() == Cohort(seed=1).subject("C0003").to_json()
+    assert rollout_subject("C0003", pop, cohort_seed=2).to_json() != c.to_json()
+    assert rollout_subject(pop.split("train")[0], pop).subject_id == pop.split("train")[0]
+    want = ("kink", "medial take-off")
+    v1, v2 = (rollout_subject_ids(k, pop, 20, cohort_subjects=3, variants=want) for k in (1, 2))
+    assert len(v1) == len(v2) and len(v1) >= 3 and not set(v1[-3:]) & set(v2[-3:])
+    for sid in v1 + v2:
+        assert rollout_subject(sid, pop).params.ica_variant in want
+    held = {s.to_json() for s in held_out_subjects(pop)}
+    assert not {rollout_subject(sid, pop).to_json() for sid in v1 + v2 + r1 + r2} & held
+
+
+def test_dagger_config_refuses_unknown_variants_and_no_subjects():
+    assert DaggerConfig(variants=["kink"]).variants == ("kink",)
+    with pytest.raises(ValueError, match="medial take-off"):
+        DaggerConfig(variants=("medial",))
+    with pytest.raises(ValueError, match="no subjects"):
+        DaggerConfig(train_subjects=0)
+    assert DaggerConfig(train_subjects=0, cohort_subjects=4).cohort_subjects == 4
+
+
+def test_a_rollout_scans_the_cohort_anatomy_its_job_names(run):
+    pop = Population()
+    job = RolloutJob("r01-C0002-0", 1, "C0002", "good", "still", 4, 1.0)
+    out = run_rollout(ScanEnv(EnvConfig(max_scan_time_s=4.0)), make_policy("ultrahit", run=run), job, pop,
+                      cohort_seed=1)
+    assert out["subject_json"] == Cohort(seed=1).subject("C0002").to_json(indent=None)
+    assert out["frames"] and out["result"]["subject_id"] == "C0002"
 
 
 def test_rollout_jobs_cover_every_condition_and_are_deterministic():

@@ -42,6 +42,7 @@ import torch
 from tqdm import tqdm
 
 from ...anatomy import Population
+from ...anatomy.params import ICA_VARIANTS
 from ...core.atomic import atomic_write_json
 from ...core.paths import recorded_path, resolve_recorded
 from ...core.settings import added_later, override, setting_changes, values_before
@@ -62,7 +63,7 @@ from ...training.recipes import _fit_linear, dense_stop_target, encode_all, stop
 from ...training.run import git_commit, recorded_preset
 from .perception import composed_entry, heads_record, is_composed, perception_round, require_image_policy
 from .report import write_learning_curve, write_round_card
-from .rollout import CONDITIONS, _worker_rollout, noted_stats, rollout_args, rollout_jobs
+from .rollout import CONDITIONS, _worker_rollout, noted_stats, rollout_args, rollout_jobs, rollout_subject_ids
 
 STATE = "dagger.json"
 ROLLOUT_OPERATOR = "policy-rollout"
@@ -110,6 +111,14 @@ class DaggerConfig:
         perception_lr: that fine-tuning's learning rate (``None``: its pre-training's).
         perception_data: further datasets with ``label.expert_state`` (e.g. the perception's
             own view datasets) that the perception rounds also train on.
+        cohort_subjects: training anatomies of the cohort (:mod:`ultrahit.anatomy.cohort`, the
+            ``C`` ids of ``ultrahit generate --cohort``) rolled out each round besides the first
+            ``train_subjects`` train subjects (which may then be 0): round k takes the k-th block
+            of that many, so every round meets anatomies no earlier round rolled out on.
+        cohort_seed: that cohort's seed (the demonstrations' ``GenerateConfig.cohort_seed``).
+        variants: roll out only subjects of these ICA variants (``SubjectParams.ica_variant``:
+            none, kink, coil, medial take-off), among the train subjects and the cohort; empty:
+            every subject. For rounds that rehearse the variations the policy fails on.
     """
 
     name: str = "cpu"
@@ -135,17 +144,29 @@ class DaggerConfig:
     perception_epochs: int = 0
     perception_lr: float | None = None
     perception_data: tuple[str, ...] = ()
+    cohort_subjects: int = 0
+    cohort_seed: int = 1
+    variants: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         stages = tuple(self.stages)
         if not stages or len(set(stages)) != len(stages) or not set(stages) <= {1, 2}:
             raise ValueError(f"DaggerConfig.stages must be a non-empty subset of (1, 2), got {self.stages!r}")
         object.__setattr__(self, "stages", tuple(sorted(stages)))
+        zero_ok = ("rounds", "val_subjects", "perception_epochs", "train_subjects", "cohort_subjects", "cohort_seed")
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
-                  "workers", "threads", "perception_epochs"):
-            v, lo = getattr(self, k), (0 if k in ("rounds", "val_subjects", "perception_epochs") else 1)
+                  "workers", "threads", "perception_epochs", "cohort_subjects", "cohort_seed"):
+            v, lo = getattr(self, k), (0 if k in zero_ok else 1)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"DaggerConfig.{k} must be an integer of at least {lo}, got {v!r}")
+        if self.train_subjects + self.cohort_subjects < 1:
+            raise ValueError("DaggerConfig: no subjects to roll out on (train_subjects and cohort_subjects are both 0)")
+        variants = tuple(str(v) for v in self.variants)
+        unknown = sorted(set(variants) - set(ICA_VARIANTS))
+        if unknown or len(set(variants)) != len(variants):
+            raise ValueError(f"DaggerConfig.variants must be distinct ICA variants of {list(ICA_VARIANTS)}, "
+                             f"got {list(self.variants)!r}")
+        object.__setattr__(self, "variants", variants)
         check_counts(workers=self.workers)  # the same [1, 64] as every other trial runner
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"DaggerConfig.beta0 must be in [0, 1], got {self.beta0!r}")
@@ -244,7 +265,7 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
                      pop: Population, progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     """Roll the round's jobs out (skipping those already saved) and save them as episodes; the
     rollouts run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes."""
-    ids = pop.split("train")[: cfg.train_subjects]
+    ids = rollout_subject_ids(round_, pop, cfg.train_subjects, cfg.cohort_subjects, cfg.cohort_seed, cfg.variants)
     jobs = rollout_jobs(round_, ids, cfg.rollouts_per_subject, cfg.beta(round_), cfg.seed)
     finished = jobs_in(writer.rows)
     todo = [j for j in jobs if j.job_id not in finished]
@@ -252,7 +273,8 @@ def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, poli
     stats: dict[str, Any] = {"jobs": len(jobs), "new": len(todo), "errors": [], "policy": policy}
     frames = 0
     args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs(),
-                        expert_state=EXPERT_STATE_KEY in writer.schema.features, policy=policy)
+                        expert_state=EXPERT_STATE_KEY in writer.schema.features, policy=policy,
+                        cohort_seed=cfg.cohort_seed)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo),
                desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})", unit="scan", disable=not progress)
     results = (executor or LocalPool(cfg.workers, "fork", maxtasksperchild=40)).map_unordered(_worker_rollout, args)

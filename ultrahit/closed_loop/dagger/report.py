@@ -46,6 +46,17 @@ def round_table(state: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _subjects_text(cfg: dict[str, Any], k: int) -> str:
+    """Which subjects round ``k`` rolled out on, in words."""
+    parts = [f"the first {cfg['train_subjects']} train subjects"] if cfg["train_subjects"] else []
+    n = cfg.get("cohort_subjects", 0)
+    if n:
+        parts.append(f"cohort anatomies {n * (k - 1) + 1}-{n * k} (seed {cfg.get('cohort_seed', 1)}; a block "
+                     "no earlier round rolled out on)")
+    variants = cfg.get("variants") or []
+    return " and ".join(parts) + (f", of ICA variants {', '.join(variants)} only" if variants else "")
+
+
 def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
     """``README.md`` in the round's run folder: how it was made and what it measured."""
     r = state["rounds"][str(k)]
@@ -76,7 +87,7 @@ Made by `{state.get('command', 'ultrahit dagger')}` (commit `{r.get('commit', 'u
 `{cfg['name']}`, from the base run `{recorded_path(state['base_run'])}` and its expert dataset
 `{recorded_path(state['base_data'])}` (paths relative to the repository).
 
-- **Rollouts:** {ro['jobs']} scans of the round-{k - 1} policy on the first {cfg['train_subjects']} train subjects
+- **Rollouts:** {ro['jobs']} scans of the round-{k - 1} policy on {_subjects_text(cfg, k)}
   (every start x motion condition, cycled), beta = {r['beta']:.3f} (expert action executed with that
   probability per decision, Ross et al. 2011); {ro['frames']} frames labelled by the privileged
   expert in its deterministic labelling mode; policy/expert agreement {_fmt(ro['agreement'])}.

@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from ...anatomy import Population
+from ...anatomy import Population, Subject
+from ...anatomy.cohort import COHORT_PREFIX, Cohort, check_separation, is_cohort_id
+from ...anatomy.subject import MAX_POPULATION
 from ...core.actions import STOP, get_action
 from ...data import LABEL_ACTION_KEY, NO_ACTION
 from ...data.schema import EXPERT_STATE_KEY
@@ -82,11 +84,21 @@ def expert_label_frame(obs: dict[str, Any], info: dict[str, Any], label, execute
     return frame
 
 
+def rollout_subject(subject_id: str, population: Population, cohort_seed: int = 1) -> Subject:
+    """The subject a rollout scans: a population id (``S0007``) or a training anatomy of the
+    cohort of seed ``cohort_seed`` (``C0007``, :mod:`ultrahit.anatomy.cohort`)."""
+    if is_cohort_id(subject_id):
+        return Cohort(seed=cohort_seed, size=int(subject_id[1:]) + 1).subject(subject_id)
+    return population.subject(subject_id)
+
+
 def run_rollout(env: ScanEnv, policy: Any, job: RolloutJob, population: Population,
-                expert_config: ExpertConfig | None = None, expert_state: bool = False) -> dict[str, Any]:
+                expert_config: ExpertConfig | None = None, expert_state: bool = False,
+                cohort_seed: int = 1) -> dict[str, Any]:
     """Roll one job out; returns its frames, the scan's outcome and labelling statistics
-    (``expert_state``: the frames carry ``label.expert_state``)."""
-    subject = population.subject(job.subject_id)
+    (``expert_state``: the frames carry ``label.expert_state``; ``cohort_seed``: the cohort
+    whose ``C`` ids the job may name)."""
+    subject = rollout_subject(job.subject_id, population, cohort_seed)
     obs, info = env.reset(subject, start=job.start, motion=None if job.motion == "still" else job.motion,
                           seed=job.seed, render_seed=job.seed)  # (whichever worker runs the job)
     expert = Expert(expert_config or ExpertConfig.labelling())
@@ -132,7 +144,7 @@ _POLICIES: dict[str, Any] = batch_cache({})  # per worker process and batch (a c
 def _worker_rollout(args: tuple) -> dict[str, Any]:
     """One rollout in a worker process (env and policy built once per worker and run folder)."""
     global _ENV
-    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs, expert_state, policy = args
+    job, run_dir, pop_seed, pop_size, max_time, policy_kwargs, expert_state, policy, cohort_seed = args
     from ...env import EnvConfig
     from ...policies import make_policy
     from ...policies.learned.run import hierarchy_policy_for
@@ -144,7 +156,7 @@ def _worker_rollout(args: tuple) -> dict[str, Any]:
             _POLICIES[key] = make_policy(policy or hierarchy_policy_for(run_dir), run=run_dir, device="cpu",
                                          **policy_kwargs)
         return run_rollout(_ENV, _POLICIES[key], job, Population(seed=pop_seed, size=pop_size),
-                           expert_state=expert_state)
+                           expert_state=expert_state, cohort_seed=cohort_seed)
     except (ValueError, RuntimeError) as e:
         # One unreachable start pose must not end a round: report it and go on.
         return {"job": job, "error": f"{type(e).__name__}: {e}"}
@@ -152,15 +164,46 @@ def _worker_rollout(args: tuple) -> dict[str, Any]:
 
 def rollout_args(jobs: list[RolloutJob], run_dir: Path, population: Population,
                  max_scan_time_s: float | None = None, policy_kwargs: dict[str, Any] | None = None,
-                 expert_state: bool = False, policy: str | None = None) -> list[tuple]:
+                 expert_state: bool = False, policy: str | None = None, cohort_seed: int = 1) -> list[tuple]:
     """Picklable worker arguments of :func:`_worker_rollout`; ``policy_kwargs`` are the learned
     policy's runtime options (:class:`~ultrahit.policies.learned.LearnedPolicyConfig`: the
     force guard band, the loop escape), the policy's defaults where absent; ``expert_state``:
     record the expert's state variables with every frame; ``policy``: the registered policy that
-    rolls out (``None``: :func:`~ultrahit.policies.learned.run.hierarchy_policy_for` the run)."""
+    rolls out (``None``: :func:`~ultrahit.policies.learned.run.hierarchy_policy_for` the run);
+    ``cohort_seed``: the cohort of the jobs' ``C`` subject ids."""
     kw = dict(policy_kwargs or {})
-    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state, policy)
-            for j in jobs]
+    return [(j, str(run_dir), population.seed, population.size, max_scan_time_s, kw, expert_state, policy,
+             int(cohort_seed)) for j in jobs]
+
+
+def rollout_subject_ids(round_: int, population: Population, train_subjects: int, cohort_subjects: int = 0,
+                        cohort_seed: int = 1, variants: tuple[str, ...] = ()) -> list[str]:
+    """The subjects a round rolls out on: the population's first ``train_subjects`` train
+    subjects, then ``cohort_subjects`` training anatomies of the cohort, the ``round_``-th block
+    of them (C0000.. onward), so each round meets anatomies the previous ones did not. With
+    ``variants`` (``SubjectParams.ica_variant`` values) only subjects of those ICA variants
+    count, in both groups: rounds that rehearse the variations the policy fails on. The cohort
+    subjects are checked against the held-out ones by their parameters (ValueError if equal)."""
+    keep = (lambda s: s.params.ica_variant in variants) if variants else (lambda s: True)
+    ids = [sid for sid in population.split("train")[:train_subjects] if keep(population.subject(sid))]
+    if cohort_subjects:
+        want, first = round_ * cohort_subjects, (round_ - 1) * cohort_subjects
+        found: list[Subject] = []
+        for i in range(MAX_POPULATION):
+            sid = f"{COHORT_PREFIX}{i:04d}"
+            s = rollout_subject(sid, population, cohort_seed)
+            if keep(s):
+                found.append(s)
+                if len(found) == want:
+                    break
+        block = found[first:want]
+        if len(block) < cohort_subjects:
+            raise ValueError(f"the cohort of seed {cohort_seed} has {len(found)} subjects of variants "
+                             f"{list(variants) or 'any'} in its {MAX_POPULATION} ids, fewer than round {round_} "
+                             f"needs ({want})")
+        check_separation(block, population)
+        ids += [s.subject_id for s in block]
+    return ids
 
 
 def noted_stats(notes: str) -> tuple[int, float] | None:
