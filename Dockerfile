@@ -27,10 +27,12 @@ COPY web_static web_static
 COPY docs docs
 # The shipped default model (the console's autonomous policy `ultrahit` loads it).
 COPY models models
-# The 1 kHz loop's kernels are compiled by numba on first use (~6 s); one smoke-test scan at
-# build time compiles them into the image's cache.
+# The simulator's numba kernels are compiled into the image's cache at build time (`ultrahit
+# warm`), so the console does not compile them itself (~5 s and ~50 MB it would keep); a
+# smoke-test scan then checks the image runs one.
 ENV NUMBA_CACHE_DIR=/app/.numba_cache
 RUN pip install -e '.[cluster]' --no-deps \
+    && ultrahit warm \
     && ultrahit scan --policy rule-based --subject standard --out /tmp/smoke_scan.png && rm /tmp/smoke_scan.png \
     && useradd --create-home --uid 1000 ultrahit \
     && mkdir -p /data/datasets /data/checkpoints \

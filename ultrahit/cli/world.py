@@ -86,3 +86,20 @@ def _run_population(args: argparse.Namespace) -> int:
         from ..anatomy.census import format_census, take_census
         print("\n" + format_census(take_census(pop)))
     return 0
+
+
+def _build_warm(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=int, default=2, help="actions of the warm-up scan")
+
+
+@command("warm", "compile the simulator's numba kernels into their on-disk cache (make setup does this; "
+                 "else each process's first scan compiles them: ~5 s and ~50 MB more)")(_build_warm)
+def _run_warm(args: argparse.Namespace) -> int:
+    if args.steps < 1:
+        raise ValueError(f"--steps {args.steps}: give at least 1 action")
+    from ..env.kernels import compile_kernels
+    report = compile_kernels(steps=args.steps)
+    print(f"ultrahit warm: {report.summary()}")
+    for name in report.compiled:
+        print(f"  compiled {name}")
+    return 0
