@@ -51,11 +51,21 @@ TOKEN = "soak-token-0123456789"
 BUDGET_MB = 1.5 * 1024
 
 
-def rss_mb() -> float:
+def rss_parts_mb() -> dict[str, float]:
+    """VmRSS and its two parts that matter here, in MB: RssAnon (what the console allocated) and
+    RssFile (mapped files: mostly the text of the shared libraries, which depends on the kernel's
+    page-cache folio sizes as much as on the console; torch's CUDA libraries are mapped even
+    without a GPU)."""
+    parts = {}
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
+        key = line.split(":", 1)[0]
+        if key in ("VmRSS", "RssAnon", "RssFile"):
+            parts[key] = int(line.split()[1]) / 1024.0
+    return parts
+
+
+def rss_mb() -> float:
+    return rss_parts_mb().get("VmRSS", float("nan"))
 
 
 class FrameReader(threading.Thread):
@@ -86,13 +96,16 @@ class MemoryCurve(threading.Thread):
         super().__init__(daemon=True)
         self.t_start, self.period = t_start, period
         self.samples: list[tuple[float, float]] = []  # (seconds, MB)
+        self.parts: list[tuple[float, float]] = []  # (RssAnon, RssFile) MB, beside each sample
         self.switches: list[dict] = []  # {t_s, subject, kind}
         self.stop_event = threading.Event()
         self.start()
 
     def run(self) -> None:
         while not self.stop_event.is_set():
-            self.samples.append((time.monotonic() - self.t_start, rss_mb()))
+            parts = rss_parts_mb()
+            self.samples.append((time.monotonic() - self.t_start, parts.get("VmRSS", float("nan"))))
+            self.parts.append((parts.get("RssAnon", float("nan")), parts.get("RssFile", float("nan"))))
             self.stop_event.wait(self.period)
 
     def mark(self, subject: str, kind: str) -> None:
@@ -116,7 +129,9 @@ class MemoryCurve(threading.Thread):
         """``memory.json`` and (with matplotlib) ``memory.png`` in ``out``."""
         js = out / "memory.json"
         js.write_text(json.dumps({**meta, "budget_mb": BUDGET_MB,
-                                  "samples": [{"t_s": round(t, 2), "rss_mb": round(m, 1)} for t, m in self.samples],
+                                  "samples": [{"t_s": round(t, 2), "rss_mb": round(m, 1), "anon_mb": round(a, 1),
+                                               "file_mb": round(f, 1)}
+                                              for (t, m), (a, f) in zip(self.samples, self.parts)],
                                   "switches": self.switches}, indent=1) + "\n")
         try:
             import matplotlib
@@ -125,7 +140,12 @@ class MemoryCurve(threading.Thread):
         except ImportError:
             return js, None
         fig, ax = plt.subplots(figsize=(10, 4.5))
-        ax.plot([t / 60 for t, _ in self.samples], [m for _, m in self.samples], color="k", lw=1.2, label="RSS")
+        minutes = [t / 60 for t, _ in self.samples]
+        ax.plot(minutes, [m for _, m in self.samples], color="k", lw=1.2, label="RSS (VmRSS)")
+        ax.plot(minutes[:len(self.parts)], [a for a, _ in self.parts], color="tab:purple", lw=0.9,
+                label="of it anonymous (RssAnon)")
+        ax.plot(minutes[:len(self.parts)], [f for _, f in self.parts], color="tab:gray", lw=0.9,
+                label="of it mapped files (RssFile)")
         colours = {"scan": "tab:blue", "recording": "tab:green", "trial": "tab:orange"}
         for kind, colour in colours.items():
             ts = [sw["t_s"] / 60 for sw in self.switches if sw["kind"] == kind]
@@ -238,9 +258,11 @@ def main() -> int:
 
     def report() -> None:
         s = http.get("/api/state").json()
-        m = rss_mb()
+        parts = rss_parts_mb()
+        m = parts.get("VmRSS", float("nan"))
         samples.append((time.monotonic() - t_start, m))
-        print(f"  t={samples[-1][0] / 60:5.1f} min  RSS {m:7.1f} MB  scans {counts['scans']:3d}  recordings "
+        print(f"  t={samples[-1][0] / 60:5.1f} min  RSS {m:7.1f} MB (anon {parts.get('RssAnon', float('nan')):6.1f}, "
+              f"files {parts.get('RssFile', float('nan')):6.1f})  scans {counts['scans']:3d}  recordings "
               f"{counts['recordings']:2d}  trials {counts['trials']:2d}  RTF {s['rtf']:.2f}  ws msgs "
               f"{reader.count}  frames {frames.frames}", flush=True)
 
@@ -332,6 +354,7 @@ def main() -> int:
                                 "subjects_kept": cfg.subjects_kept, "minutes": args.minutes,
                                 "max_scan_s": args.max_scan_s, "counts": counts, "max_mb": round(peak, 1),
                                 "curve_max_mb": round(curve_peak, 1),
+                                "curve_max_anon_mb": round(max((a for a, _ in curve.parts), default=float("nan")), 1),
                                 "mb_per_switch": None if slope is None else round(slope, 2)})
     print(f"memory curve: {len(curve.switches)} subject switches, max {curve_peak:.1f} MB (every {args.sample_s:g} s), "
           f"{'n/a' if slope is None else f'{slope:+.1f}'} MB per switch after the first {cfg.subjects_kept + 1}; "
