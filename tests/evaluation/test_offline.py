@@ -50,3 +50,37 @@ def test_evaluate_offline_leaves_a_shipped_models_own_card_alone(tiny_run, tmp_p
     capsys.readouterr()
     assert (run / "README.md").read_text() == "# hand-written model card\n"
     assert (run / "offline" / "table2.md").is_file()
+
+
+def test_a_state_run_is_scored_on_the_exact_state_and_a_composed_run_on_its_perceptions_estimates(
+        state_run, composed_run, state_data, tmp_path, capsys):
+    """The decision ceiling's heads read the expert's state; the same heads composed with a
+    perception read what it estimates from each frame, which is what the policy runs on."""
+    import shutil
+
+    import numpy as np
+
+    from ultrahit.data.schema import EXPERT_STATE_FEATURES
+    from ultrahit.evaluation.offline import _estimated_state
+    from ultrahit.policies.learned.perception import MEASURED_FEATURES
+    from ultrahit.training.data import FrameTable
+
+    runs = {}
+    for name, src in (("state", state_run), ("composed", composed_run)):
+        runs[name] = shutil.copytree(src, tmp_path / name)
+        assert main(["evaluate-offline", str(runs[name]), "--split", "val"]) == 0
+    md = capsys.readouterr().out
+    assert md.count("Ours (T=5) — ours") == 4  # stages 1 and 2 of each run
+    assert json.loads((runs["state"] / "offline" / "table2.json").read_text())["inputs"] == "expert_state"
+    res = json.loads((runs["composed"] / "offline" / "table2.json").read_text())
+    assert res["inputs"] == "perception estimates"
+    assert "estimates from each frame" in (runs["composed"] / "offline" / "table2.md").read_text()
+
+    state = FrameTable.load(state_data, 48, inputs="expert_state")
+    source_size = tuple(json.loads((composed_run / "run.json").read_text())["source_size"])
+    est = _estimated_state(runs["composed"], state, state_data, source_size, torch.device("cpu"))
+    measured = [i for i, f in enumerate(EXPERT_STATE_FEATURES) if f in MEASURED_FEATURES]
+    assert est.shape == state.frames.shape
+    np.testing.assert_array_equal(est[:, measured], state.frames[:, measured])
+    others = [i for i in range(est.shape[1]) if i not in measured]
+    assert not np.allclose(est[:, others], state.frames[:, others])  # estimates, not the exact state

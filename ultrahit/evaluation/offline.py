@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +91,15 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
     preset = recorded_preset(info, run)
     torch.set_num_threads(preset.threads)
     device = pick_device(preset.device)
-    table = FrameTable.load(data or resolve_recorded(info["dataset"]), preset.img_size, tuple(info["source_size"]))
+    root = data or resolve_recorded(info["dataset"])
+    table = FrameTable.load(root, preset.img_size, tuple(info["source_size"]), inputs=preset.inputs)
+    images = table
+    composed = isinstance(info.get("composed"), dict)
+    if composed:
+        # The heads of a composed run read the state its perception estimates from the image:
+        # score them on those estimates (what the policy runs on), not on the exact state.
+        images = FrameTable.load(root, preset.img_size, tuple(info["source_size"]))
+        table = replace(table, frames=_estimated_state(run, table, root, tuple(info["source_size"]), device))
     outdir = run / "offline"
     outdir.mkdir(exist_ok=True)
     from ..core.actions import ACTIONS
@@ -102,7 +111,8 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
             feats = encode_all(stop.encoder, table, device)
     else:
         stop = None
-    res: dict[str, Any] = {"split": split, "stages": {}, "ablation": {}, "copycat": {}}
+    res: dict[str, Any] = {"split": split, "stages": {}, "ablation": {}, "copycat": {},
+                           "inputs": "perception estimates" if composed else preset.inputs}
     for s in (1, 2):
         st: dict[str, Any] = {}
         idx = table.indices(split, s)
@@ -150,7 +160,7 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
         for s in (1, 2):
             idx = table.indices(split, s)
             with torch.no_grad():
-                logits = torch.cat([e2e(table.tensor(idx[lo:lo + 256], device),
+                logits = torch.cat([e2e(images.tensor(idx[lo:lo + 256], device),
                                         torch.from_numpy(table.stage[idx[lo:lo + 256]]).to(device))[0]
                                     for lo in range(0, len(idx), 256)]).argmax(-1).cpu().numpy()
             y = e2e_targets(table, idx)
@@ -166,6 +176,25 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
         # round's README is its own card (written by hand or by the round) and is left alone.
         write_card(run, info)
     return res
+
+
+def _estimated_state(run: Path, state: FrameTable, root: Path, source_size: tuple[int, int], device: torch.device,
+                     batch: int = 512) -> np.ndarray:
+    """The state features the run's perception estimates from each frame of the dataset
+    ``root`` (at the perception's own input size), with the measured features (force, stage
+    steps, stage) of ``state``, the same frames' table of the expert's state."""
+    from ..policies.learned.perception import load_perception
+    perception = load_perception(run, device, torch.float32)
+    if perception is None:
+        raise CheckpointError(f"{run} is a composed run without perception/pretrained_model: its heads read the "
+                              "state that model estimates")
+    images = FrameTable.load(root, perception.img_size, source_size)
+    if len(images.frames) != len(state.frames):
+        raise ValueError(f"the dataset gave {len(images.frames)} images for {len(state.frames)} state rows")
+    n = len(state.frames)
+    return np.concatenate([perception.batch_features(images.tensor(np.arange(lo, min(lo + batch, n))),
+                                                     state.frames[lo:lo + batch]) for lo in range(0, n, batch)]
+                          or [np.zeros((0, state.frames.shape[1]), np.float32)])
 
 
 def _is_corrective(y: np.ndarray, stage: int) -> np.ndarray:
@@ -188,8 +217,11 @@ def _copycat(table: FrameTable, preds: dict, T: int, s: int, run: Path, device: 
 
 def _markdown(res: dict[str, Any], preset: TrainPreset) -> str:
     T = preset.seq_len
+    fed = (" The heads read the state the run's perception estimates from each frame."
+           if res.get("inputs") == "perception estimates" else "")
     L = [f"Offline results on the **{res['split']}** subjects (ours) beside the paper's Table II. "
-         "Gate and stop: corrective / stop positive; corrector: macro over its classes, corrective frames only.", "",
+         "Gate and stop: corrective / stop positive; corrector: macro over its classes, corrective frames only."
+         + fed, "",
          "| Stage | Method | Gate Acc. | Prec. | Rec. | F1 | Corr. Acc. | mPrec. | mRec. | mF1 "
          "| Stop Acc. | Prec. | Rec. | F1 |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -77,6 +77,21 @@ class StatePerception:
         x = preprocess(image, self.img_size).to(self.device, self.dtype)  # [1, 1, S, S]
         return self.model(x)[0].float().cpu().numpy()
 
+    @torch.inference_mode()
+    def batch_features(self, images: torch.Tensor, measured: np.ndarray) -> np.ndarray:
+        """State features of a batch of frames ``images`` ``[N, 1, S, S]`` (preprocessed as
+        :func:`~ultrahit.policies.learned.history.preprocess` does): the estimated columns from
+        the encoder, the measured ones (force, stage steps, stage) from ``measured`` ``[N, F]``,
+        which holds what the robot knows at run time; for offline evaluation on a dataset."""
+        raw = self.model(images.to(self.device, self.dtype)).float().cpu().numpy()
+        out = np.array(measured, dtype=np.float64, copy=True)
+        est = self._cols >= 0
+        vals = raw[:, self._cols[est]].astype(np.float64)
+        bin_ = self._binary[est]
+        vals[:, bin_] = 1.0 / (1.0 + np.exp(-vals[:, bin_]))
+        out[:, est] = vals
+        return out.astype(np.float32)
+
     def features(self, image: np.ndarray, force_n: float | None, stage: int, stage_steps: int) -> np.ndarray:
         """The state features of this frame (float32, ``EXPERT_STATE_FEATURES`` order).
 
