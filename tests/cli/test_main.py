@@ -12,8 +12,9 @@ from tests.rollout.test_generate import CHILD_ENV, FAKE_JOB
 from ultrahit.cli.main import RESUME_HINTS, interrupted_line
 from ultrahit.data import DatasetReader
 
-# Demonstrations whose jobs are fast fakes, slowed so that Ctrl-C lands mid-run; workers are
-# forked, so they run the patched job too.
+# Demonstrations whose jobs are fast fakes, slowed so that Ctrl-C lands mid-run (3 s a job: the
+# interrupt must land while jobs are left, even when a loaded machine is slow to see the first
+# save); workers are forked, so they run the patched job too.
 CHILD = FAKE_JOB + '''
 import sys, time
 import ultrahit.rollout.generate as gen
@@ -35,7 +36,7 @@ def _saved(root: Path) -> int:
 def test_ctrl_c_stops_generate_with_one_line_and_the_next_run_continues(tmp_path):
     script, root = tmp_path / "child.py", tmp_path / "ds"
     script.write_text(CHILD)
-    p = subprocess.Popen([sys.executable, str(script), str(root), "1.0"], stdout=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, str(script), str(root), "3.0"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=CHILD_ENV, start_new_session=True)
     try:
         deadline = time.time() + 90
