@@ -85,12 +85,17 @@ class StatePerception:
         which holds what the robot knows at run time; for offline evaluation on a dataset."""
         raw = self.model(images.to(self.device, self.dtype)).float().cpu().numpy()
         out = np.array(measured, dtype=np.float64, copy=True)
+        self._put_estimates(raw, out)
+        return out.astype(np.float32)
+
+    def _put_estimates(self, raw: np.ndarray, out: np.ndarray) -> None:
+        """Write the encoder's raw outputs ``[N, n_targets]`` into the estimated columns of the
+        state features ``out`` ``[N, F]`` (probabilities where the target is 0/1)."""
         est = self._cols >= 0
         vals = raw[:, self._cols[est]].astype(np.float64)
         bin_ = self._binary[est]
         vals[:, bin_] = 1.0 / (1.0 + np.exp(-vals[:, bin_]))
         out[:, est] = vals
-        return out.astype(np.float32)
 
     def features(self, image: np.ndarray, force_n: float | None, stage: int, stage_steps: int) -> np.ndarray:
         """The state features of this frame (float32, ``EXPERT_STATE_FEATURES`` order).
@@ -101,13 +106,9 @@ class StatePerception:
             stage: the policy's current stage (1 or 2).
             stage_steps: decisions taken in this stage, this one included.
         """
-        raw = self.estimates(image)
-        out = np.zeros(len(EXPERT_STATE_FEATURES), dtype=np.float64)
-        est = self._cols >= 0
-        vals = raw[self._cols[est]].astype(np.float64)
-        bin_ = self._binary[est]
-        vals[bin_] = 1.0 / (1.0 + np.exp(-vals[bin_]))
-        out[est] = vals
+        rows = np.zeros((1, len(EXPERT_STATE_FEATURES)), dtype=np.float64)
+        self._put_estimates(self.estimates(image)[None], rows)
+        out = rows[0]
         lo, hi = self.rule.force_band_n
         f = (lo + hi) / 2 if force_n is None else float(force_n)
         out[self._idx["force"]] = (f - (lo + hi) / 2) / ((hi - lo) / 2)
