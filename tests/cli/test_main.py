@@ -12,11 +12,13 @@ from tests.rollout.test_generate import CHILD_ENV, FAKE_JOB
 from ultrahit.cli.main import RESUME_HINTS, interrupted_line
 from ultrahit.data import DatasetReader
 
-# Demonstrations whose jobs are fast fakes, slowed so that Ctrl-C lands mid-run (3 s a job: the
-# interrupt must land while jobs are left, even when a loaded machine is slow to see the first
-# save); workers are forked, so they run the patched job too.
+# Demonstrations whose jobs are fast fakes, slowed so that Ctrl-C lands mid-run; workers are
+# forked, so they run the patched job too. The child takes back Python's own SIGINT handler: a
+# test run started in the background of a shell inherits SIGINT ignored, and Python then
+# installs none, so the interrupt would never arrive.
 CHILD = FAKE_JOB + '''
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import ultrahit.rollout.generate as gen
 from ultrahit.cli.main import main
 slow = float(sys.argv[2])
@@ -36,7 +38,7 @@ def _saved(root: Path) -> int:
 def test_ctrl_c_stops_generate_with_one_line_and_the_next_run_continues(tmp_path):
     script, root = tmp_path / "child.py", tmp_path / "ds"
     script.write_text(CHILD)
-    p = subprocess.Popen([sys.executable, str(script), str(root), "3.0"], stdout=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, str(script), str(root), "1.0"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=CHILD_ENV, start_new_session=True)
     try:
         deadline = time.time() + 90
