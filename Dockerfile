@@ -33,6 +33,7 @@ COPY models models
 ENV NUMBA_CACHE_DIR=/app/.numba_cache
 RUN pip install -e '.[cluster]' --no-deps \
     && ultrahit warm \
+    && ultrahit export-onnx models/ultrahit-cpu \
     && ultrahit scan --policy rule-based --subject standard --out /tmp/smoke_scan.png && rm /tmp/smoke_scan.png \
     && useradd --create-home --uid 1000 ultrahit \
     && mkdir -p /data/datasets /data/checkpoints \

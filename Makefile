@@ -4,6 +4,10 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The shipped model's ONNX export (derived from its checkpoints, not committed): the console
+# runs the learned policy on ONNX Runtime with it, without importing torch.
+MODEL := models/ultrahit-cpu
+ONNX := $(MODEL)/onnx/manifest.json
 
 .PHONY: setup run lint test test-slow bench clean
 
@@ -14,17 +18,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/ultrahit warm
 	touch $(STAMP)
 
-setup: $(STAMP)
+$(ONNX): $(STAMP) $(wildcard $(MODEL)/*/pretrained_model/model.safetensors)
+	$(BIN)/ultrahit export-onnx $(MODEL)
+
+setup: $(STAMP) $(ONNX)
 
 # The main job: the console on the standard simulated subject.
-run: $(STAMP)
+run: $(STAMP) $(ONNX)
 	$(BIN)/ultrahit serve --subject standard
 
 # Static checks (ruff: pyflakes, pycodestyle, import order, bugbear); part of `make test`.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP) lint
+test: $(STAMP) $(ONNX) lint
 	bash scripts/install_test_deps.sh
 	$(BIN)/pytest -q --durations=25
 

@@ -1,6 +1,7 @@
 """What the console's resident memory is made of, stage by stage.
 
     .venv/bin/python bench/bench_memory_parts.py [--run models/ultrahit-cpu] [--subjects S0000,S0001]
+        [--backend auto|onnx|torch]
 
 Imports what ``ultrahit serve`` imports, one library at a time, then builds the simulated world
 on each subject and loads the learned policy, and prints after each stage the process's VmRSS
@@ -8,7 +9,9 @@ with its two parts: RssAnon (memory the process allocated) and RssFile (mapped f
 text and read-only data of shared libraries: shared with every other process that maps them, and
 given back by the kernel under pressure, but counted in VmRSS). Each row's "+" columns are what
 that stage added. Run it alone: it reads its own process only, so other jobs do not change its
-figures, but it also loads a world, which takes a core for a few seconds.
+figures, but it also loads a world, which takes a core for a few seconds. ``--backend`` is the
+learned policy's (as ``ultrahit serve --backend``; default ``auto``, the console's): with ONNX
+Runtime the process never imports torch, and the table says so.
 """
 from __future__ import annotations
 
@@ -35,6 +38,8 @@ def main() -> int:
     ap.add_argument("--run", default=str(ROOT / "models" / "ultrahit-cpu"),
                     help="learned run folder the policy loads (default: the shipped model)")
     ap.add_argument("--subjects", default="S0000,S0001", help="comma-separated subjects to build, in turn")
+    ap.add_argument("--backend", default="auto", choices=["auto", "onnx", "torch"],
+                    help="what runs the policy's networks (default: auto, as the console)")
     args = ap.parse_args()
     subjects = [s for s in args.subjects.split(",") if s]
     if not subjects:
@@ -50,8 +55,13 @@ def main() -> int:
     import numba  # noqa: F401
     import numpy  # noqa: F401
     stage("numpy + numba")
-    import torch  # noqa: F401
-    stage("torch")
+    from ultrahit.policies.learned.backend import choose_backend
+    backend = choose_backend(args.run)[0] if args.backend == "auto" else args.backend
+    if backend == "torch":
+        import torch  # noqa: F401
+    else:
+        import onnxruntime  # noqa: F401
+    stage(backend if backend == "torch" else "onnxruntime")
     import mujoco  # noqa: F401
     import pinocchio  # noqa: F401
     stage("mujoco + pinocchio")
@@ -69,8 +79,8 @@ def main() -> int:
         env.reset(pop.subject(sid))
         stage(f"world on {sid}")
     from ultrahit.policies.registry import make_policy
-    make_policy("ultrahit", run=args.run)
-    stage("learned policy loaded")
+    make_policy("ultrahit", run=args.run, backend=backend)
+    stage(f"learned policy loaded ({backend})")
     import server.app  # noqa: F401
     stage("server.app")
 
@@ -80,6 +90,7 @@ def main() -> int:
         print(f"{name:28s} {s['VmRSS']:7d} {s['RssAnon']:7d} {s['RssFile']:7d} {s['VmRSS'] - prev['VmRSS']:+7d} "
               f"{s['RssAnon'] - prev['RssAnon']:+7d} {s['RssFile'] - prev['RssFile']:+7d}")
         prev = s
+    print(f"learned policy backend: {backend}; torch imported: {'torch' in sys.modules}")
     return 0
 
 

@@ -197,6 +197,8 @@ def main() -> int:
                     help="abort a scan after S seconds (default: every scan runs to its end)")
     ap.add_argument("--subjects-kept", type=int, default=None, metavar="N",
                     help="the console's subjects_kept (default: its own default)")
+    ap.add_argument("--backend", default="auto", choices=["auto", "onnx", "torch"],
+                    help="what runs the learned policy's networks (the console's --backend; default auto)")
     ap.add_argument("--sample-s", type=float, default=2.0, help="seconds between points of the memory curve (2)")
     ap.add_argument("--tracemalloc", action="store_true",
                     help="trace Python allocations and write the lines that grew most (tracemalloc.txt)")
@@ -215,7 +217,7 @@ def main() -> int:
     extra = {} if args.subjects_kept is None else {"subjects_kept": args.subjects_kept}
     try:
         cfg = ConsoleConfig(api_port=free_port(), viser_port=free_port(), token=TOKEN, dataset_root=tmp / "ds",
-                            log_level="warning", lease_timeout_s=60.0, **extra)
+                            log_level="warning", lease_timeout_s=60.0, backend=args.backend, **extra)
     except ValueError as e:
         ap.error(str(e))
     if args.tracemalloc:
@@ -344,6 +346,7 @@ def main() -> int:
             browser.stop()
         srv.stop()
     peak = max(m for _, m in samples)
+    print(f"learned policies' backend: {cfg.backend}; torch imported: {'torch' in sys.modules}")
     print(f"soak done: {counts}; RSS first {samples[0][1]:.1f} MB, last {samples[-1][1]:.1f} MB, max {peak:.1f} MB "
           f"-> {'within' if peak < BUDGET_MB else 'OVER'} the {BUDGET_MB:.0f} MB budget")
     if baseline is not None:
@@ -355,7 +358,8 @@ def main() -> int:
                                 "max_scan_s": args.max_scan_s, "counts": counts, "max_mb": round(peak, 1),
                                 "curve_max_mb": round(curve_peak, 1),
                                 "curve_max_anon_mb": round(max((a for a, _ in curve.parts), default=float("nan")), 1),
-                                "mb_per_switch": None if slope is None else round(slope, 2)})
+                                "mb_per_switch": None if slope is None else round(slope, 2),
+                                "backend": cfg.backend, "torch_imported": "torch" in sys.modules})
     print(f"memory curve: {len(curve.switches)} subject switches, max {curve_peak:.1f} MB (every {args.sample_s:g} s), "
           f"{'n/a' if slope is None else f'{slope:+.1f}'} MB per switch after the first {cfg.subjects_kept + 1}; "
           f"{js}{'' if png is None else f', {png}'}")

@@ -74,6 +74,9 @@ class ConsoleConfig:
             loads, else ``expert``; see :mod:`server.policies`).
         run: run folder of the learned policies (``None``: ``models/ultrahit-cpu/`` or
             ``$ULTRAHIT_MODEL``).
+        backend: what runs the learned policies' networks (``LearnedPolicyConfig.backend``):
+            ``auto`` (ONNX Runtime where the run has a current ONNX export, else torch), ``onnx``
+            or ``torch``. ONNX Runtime keeps torch out of the console: ~600 MB less memory.
         allowed_origins: web origins (``"https://lab.example:8443"``) whose pages may open the
             console's WebSockets besides its own and the viser console's (none).
     """
@@ -106,6 +109,7 @@ class ConsoleConfig:
     allowed_origins: tuple[str, ...] = ()
     policy: str | None = None
     run: Path | None = None
+    backend: str = "auto"
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -116,6 +120,8 @@ class ConsoleConfig:
             _positive(name, getattr(self, name))
         if self.viser_detail not in ("full", "light"):
             raise ValueError(f"ConsoleConfig.viser_detail must be 'full' or 'light', got {self.viser_detail!r}")
+        if self.backend not in ("auto", "onnx", "torch"):
+            raise ValueError(f"ConsoleConfig.backend must be 'auto', 'onnx' or 'torch', got {self.backend!r}")
         if not isinstance(self.tick_batch, int) or not 1 <= self.tick_batch <= 50:
             raise ValueError(f"ConsoleConfig.tick_batch must be an integer in 1..50, got {self.tick_batch!r}")
         if not 0.0 <= self.estop_stiffness_scale <= 1.0:

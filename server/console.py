@@ -52,7 +52,8 @@ class ConsoleService:
         # First, before the simulator is built: a bad --policy / --run fails fast (ValueError).
         self.env_config = env_config or EnvConfig()
         size = self.env_config.probe.image_size
-        self.policies = PolicyPool(cfg.run, evaluate_all=True, image_size=size)  # the pages show every head
+        # evaluate_all: the pages show every head at every decision
+        self.policies = PolicyPool(cfg.run, evaluate_all=True, image_size=size, backend=cfg.backend)
         self.autonomy: AutonomyChoice = choose_default(self.policies, cfg.policy, cfg.run)
         log.info("autonomous policy: %s (%s)", self.autonomy.policy, self.autonomy.reason)
         self.catalog = SubjectCatalog(Population(seed=cfg.population_seed, size=cfg.population_size))
@@ -67,7 +68,7 @@ class ConsoleService:
         self.reports = ScanReports(cfg.reports_dir)
         self.loop.scan_ended = self.reports.submit
         self.trials = TrialManager(self.catalog, self.env_config, max_scans=cfg.max_trial_scans,
-                                   pool=PolicyPool(cfg.run, image_size=size))
+                                   pool=PolicyPool(cfg.run, image_size=size, backend=cfg.backend))
         self._prep_lock = threading.Lock()
         self._scan_ids = itertools.count(1)
         self.started_at = time.time()

@@ -70,7 +70,7 @@ def _run_key(run: str | os.PathLike[str] | None) -> str | None:
 def _named_run_key(run: str | os.PathLike[str]) -> str:
     """The key of a run folder a client named; NotFound when no run folder is there (nothing,
     a file, or a folder that holds no trained model, such as ``~`` or ``/``)."""
-    from ultrahit.policies.learned.run import PRETRAINED  # torch: a learned policy loads it next anyway
+    from ultrahit.policies.learned.run_folder import PRETRAINED
     try:
         path = Path(run).expanduser()
         if path.is_dir():
@@ -97,11 +97,13 @@ class PolicyPool:
             console sets it; scripted trials do not.
         image_size: ``(H, W)`` of the simulator's B-mode frames: a learned run trained on
             another size is refused when it loads (not at its first decision).
+        backend: what runs the learned policies' networks (``auto``, ``onnx``, ``torch``).
     """
 
     def __init__(self, default_run: str | os.PathLike[str] | None = None, keep: int = 1,
-                 evaluate_all: bool = False, image_size: tuple[int, int] | None = None):
+                 evaluate_all: bool = False, image_size: tuple[int, int] | None = None, backend: str = "auto"):
         self.default_run = None if default_run is None else str(default_run)
+        self.backend = backend
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.keep = keep
         self.evaluate_all = evaluate_all
@@ -128,7 +130,7 @@ class PolicyPool:
                 return idle.pop(), k
         if not takes_run_folder(name):
             return make_policy(name), k
-        pol = make_policy(name, run=k[1], evaluate_all=self.evaluate_all)
+        pol = make_policy(name, run=k[1], evaluate_all=self.evaluate_all, backend=self.backend)
         self._check_fits(pol)
         return pol, k
 
@@ -149,7 +151,7 @@ class PolicyPool:
         want = getattr(models, "source_size", None)
         if self.image_size is None or want is None or tuple(want) == self.image_size:
             return
-        from ultrahit.policies.learned.run import RunFolderError
+        from ultrahit.policies.learned.run_folder import RunFolderError
         raise RunFolderError(f"the run {models.root} was trained on {want[0]}x{want[1]} images, this console's "
                              f"simulator renders {self.image_size[0]}x{self.image_size[1]}")
 
@@ -188,13 +190,14 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
         except ConsoleError as e:  # an unknown name, a run folder it does not take or that is not there
             raise ValueError(e.message) from None
         if takes_run_folder(policy):
-            from ultrahit.policies.learned.run import default_run_dir  # torch: only for a learned policy
+            from ultrahit.policies.learned.run_folder import default_run_dir
             inst, k = pool.take(policy, run)  # RunFolderError (a ValueError) when it cannot load
             pool.give_back(k, inst)
             where = k[1] or str(default_run_dir())
-            return AutonomyChoice(policy, where, f"named by --policy; model loaded from {where}", "operator", True)
+            return AutonomyChoice(policy, where, f"named by --policy; model loaded from {where}{_on(inst)}",
+                                  "operator", True)
         return AutonomyChoice(policy, None, "named by --policy", "operator", False)
-    from ultrahit.policies.learned.run import default_run_dir  # torch: only for a learned policy
+    from ultrahit.policies.learned.run_folder import default_run_dir
     try:
         inst, k = pool.take(PREFERRED, run)
     except ValueError as e:  # RunFolderError: no (usable) model, the expert scans instead
@@ -206,7 +209,13 @@ def choose_default(pool: PolicyPool, policy: str | None, run: str | os.PathLike[
         return AutonomyChoice(FALLBACK, None, f"{PREFERRED} model at {where} is not the console default "
                               f"({held_back}); using {FALLBACK} (choose {PREFERRED} in the policy list, "
                               f"or `ultrahit serve --policy {PREFERRED}`)", "console", False)
-    return AutonomyChoice(PREFERRED, where, f"trained model loaded from {where}", "console", True)
+    return AutonomyChoice(PREFERRED, where, f"trained model loaded from {where}{_on(inst)}", "console", True)
+
+
+def _on(policy: Policy) -> str:
+    """`` on ONNX Runtime`` / `` on torch``: which backend runs a learned policy's networks."""
+    backend = getattr(getattr(policy, "models", None), "backend", None)
+    return {"onnx": " on ONNX Runtime", "torch": " on torch"}.get(backend, "")
 
 
 def _held_back(run: Path) -> str | None:

@@ -231,10 +231,9 @@ def test_cached_features_give_the_logits_of_re_encoding_the_window(run):
     n = 12
     for _ in range(n):
         d = policy.act({"image": rng.integers(0, 255, (256, 256), dtype=np.uint8)})
-        with torch.inference_mode():
-            for task in ("gate", "corrector"):
-                cached, full = policy.head_logits(task), policy.head_logits(task, reencode=True)
-                torch.testing.assert_close(cached, full, rtol=1e-5, atol=1e-5)
+        for task in ("gate", "corrector"):
+            cached, full = policy.head_logits(task), policy.head_logits(task, reencode=True)
+            np.testing.assert_allclose(cached, full, rtol=1e-5, atol=1e-5)
         assert d.extras["gate_prob"] is not None and d.extras["corrector_top"] is not None
     # every frame encoded once in total, for the Stop Model, gate and corrector together
     assert policy.history.encoded_frames == {"stop": n}
@@ -249,7 +248,7 @@ def test_windows_are_padded_as_in_training(data, run):
     enc = m.encoders[key][0]
     table = FrameTable.load(data, 32)
     raw = load_frames(table.reader, "observation.images.ultrasound", "memory", None, 1)
-    np.testing.assert_array_equal((preprocess(raw[5], 32)[0, 0] * 255).round().numpy().astype(np.uint8),
+    np.testing.assert_array_equal(np.rint(preprocess(raw[5], 32)[0, 0] * 255).astype(np.uint8),
                                   table.frames[5])
     for stage in (1, 2):
         ws = windows(table, "train", stage, 5)
@@ -260,10 +259,10 @@ def test_windows_are_padded_as_in_training(data, run):
             for idx in np.flatnonzero((episode == ep) & (table.stage == stage)):
                 h.push(raw[idx])
                 i = row_of[int(idx)]
-                np.testing.assert_array_equal(h.action_history().numpy()[0], ws.action_history[i])
+                np.testing.assert_array_equal(h.action_history()[0], ws.action_history[i])
                 with torch.inference_mode():
-                    want = enc(table.tensor(ws.window[i]))[None]
-                    torch.testing.assert_close(h.features(key), want, rtol=1e-5, atol=1e-5)
+                    want = enc(table.tensor(ws.window[i]))[None].numpy()
+                np.testing.assert_allclose(h.features(key), want, rtol=1e-5, atol=1e-5)
                 a = int(table.action[idx])
                 h.set_action(a if a >= 0 else None)
 

@@ -13,7 +13,7 @@ from ultrahit.models.encoders import BINARY_ESTIMATES
 from ultrahit.policies import make_policy
 from ultrahit.policies.learned.perception import StatePerception
 from ultrahit.policies.learned.policy import UltraHiTPolicy
-from ultrahit.policies.learned.run import RunFolderError
+from ultrahit.policies.learned.run import RunFolderError, load_perception
 from ultrahit.rollout.scan import run_scan
 
 IDX = {f: i for i, f in enumerate(EXPERT_STATE_FEATURES)}
@@ -23,9 +23,29 @@ def _frame(seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (256, 256), dtype=np.uint8)
 
 
+def load_perception_of(pretrain_dir):
+    """The torch-backed perception of a pre-training folder, as a run folder holds it."""
+    run = pretrain_dir.parent / "as_run"
+    if not (run / "perception").exists():
+        run.mkdir(exist_ok=True)
+        (run / "perception").symlink_to(pretrain_dir)
+    return load_perception(run, torch.device("cpu"), torch.float32)
+
+
+def test_a_perception_is_any_function_from_frames_to_estimates():
+    """The estimator is a plain function (torch module or ONNX Runtime session alike)."""
+    names = [f"state:{f}" for f in EXPERT_STATE_FEATURES if f not in ("force", "stage_steps", "s2_focus_known")]
+    p = StatePerception(lambda x: np.tile(np.arange(len(names), dtype=np.float32), (len(x), 1)), names, 16,
+                        BINARY_ESTIMATES)
+    f = p.features(_frame(1), force_n=None, stage=1, stage_steps=3)
+    assert f[IDX["s1_lateral"]] == names.index("state:s1_lateral")
+    with pytest.raises(ValueError, match="lacks state:s1_lateral"):
+        StatePerception(lambda x: x, [n for n in names if n != "state:s1_lateral"], 16, BINARY_ESTIMATES)
+
+
 def test_features_are_the_estimates_with_force_stage_and_steps_measured(state_pretrain):
     model = load_pretrained(state_pretrain / "pretrained_model")
-    p = StatePerception(model, torch.device("cpu"))
+    p = load_perception_of(state_pretrain)
     img = _frame(0)
     raw = p.estimates(img)
     names = list(model.config.target_names)

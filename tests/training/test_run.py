@@ -130,7 +130,7 @@ def test_frame_table_resizes_while_decoding_to_the_same_frames(data, threads):
     from ultrahit.models.frames import resize_levels
     table = FrameTable.load(data, 32, decode_threads=threads)
     raw = load_frames(table.reader, "observation.images.ultrasound", "memory", None, 1)
-    want = resize_levels(raw[..., 0], 32)[:, 0].to(torch.uint8).numpy()
+    want = resize_levels(raw[..., 0], 32)[:, 0].astype(np.uint8)
     assert np.array_equal(table.frames, want)
     starts, n = [], 0
     for start, arr in iter_decoded(table.reader, "observation.images.ultrasound", threads):

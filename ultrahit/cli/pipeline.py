@@ -156,6 +156,10 @@ def _build_serve(p: argparse.ArgumentParser) -> None:
                    help="default autonomous policy (default: ultrahit when its model folder loads, else expert)")
     p.add_argument("--run", default=None, help="run folder of the learned policies (default: models/ultrahit-cpu/ "
                                                "or $ULTRAHIT_MODEL)")
+    p.add_argument("--backend", default="auto", choices=["auto", "onnx", "torch"],
+                   help="what runs the learned policies' networks: onnx (the run's export, `ultrahit export-onnx`: "
+                        "no torch in the console, ~600 MB less), torch, or auto (onnx where the run has a "
+                        "current export; default)")
     p.add_argument("--display-fps", type=float, default=20.0, help="ultrasound display frames per second")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
@@ -177,7 +181,7 @@ def _run_serve(args: argparse.Namespace) -> int:
                         subjects_kept=args.subjects_kept,
                         display_fps=args.display_fps, log_level=args.log_level,
                         allowed_origins=tuple(args.allow_origin), policy=args.policy,
-                        run=None if args.run is None else Path(args.run))
+                        run=None if args.run is None else Path(args.run), backend=args.backend)
     return serve(cfg)
 
 
@@ -214,6 +218,30 @@ def _build_compose(p: argparse.ArgumentParser) -> None:
 def _run_compose(args: argparse.Namespace) -> int:
     from .train import run_compose
     return run_compose(args)
+
+
+def _build_export_onnx(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", nargs="?", default=None,
+                   help="run folder (default: the shipped model, models/ultrahit-cpu/ or $ULTRAHIT_MODEL)")
+    p.add_argument("--check", action="store_true",
+                   help="export nothing: say whether the run's export is current (exit 0) or not (exit 1)")
+
+
+@command("export-onnx", "export a run's runtime networks to RUN/onnx/ so the learned policies run on ONNX "
+                        "Runtime without torch (the console's ~600 MB; make setup does this for the shipped "
+                        "model)")(_build_export_onnx)
+def _run_export_onnx(args: argparse.Namespace) -> int:
+    from ..policies.learned.onnx_runtime import export_problem
+    from ..policies.learned.run_folder import resolve_run
+    root = resolve_run(args.run)
+    problem = export_problem(root)
+    if args.check:
+        print(f"ultrahit export-onnx: {problem}" if problem else f"ultrahit export-onnx: {root}/onnx is current")
+        return 1 if problem else 0
+    from ..policies.learned.onnx_export import export_onnx
+    print(f"ultrahit export-onnx: {root} ({'re-export: ' + problem if problem else 'refreshing a current export'})")
+    export_onnx(root)
+    return 0
 
 
 def _build_evaluate_offline(p: argparse.ArgumentParser) -> None:

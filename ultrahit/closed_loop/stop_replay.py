@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from ..anatomy import Population
@@ -126,21 +125,21 @@ def record_trace(env: ScanEnv, policy: UltraHiTPolicy, job: TraceJob, population
         in_stage2 = policy.stage == 2 and obs["stage"] == 2
         dec = policy.act(obs, None)  # never reads info
         if in_stage2:
-            f = policy.history.features(key, newest_only=True).float()
-            feats.append(f[0].cpu().numpy().astype(np.float32))
+            f = policy.history.features(key, newest_only=True)
+            feats.append(np.asarray(f[0], dtype=np.float32))
             probs.append(policy.stop_prob())  # unrounded (the decision's extras round it for display)
             reached.append(bool(info["view"].ica_longitudinal))
             score.append(float(info["view"].stage2))
             guard.append(bool(dec.extras.get("force_guard", False)))
             if image_size:
-                images.append((preprocess(obs["image"], image_size)[0, 0] * 255.0).round().to(torch.uint8).numpy())
+                images.append(np.rint(preprocess(obs["image"], image_size)[0, 0] * 255.0).astype(np.uint8))
         tally.note_action(dec.action, obs["stage"])
         obs, info = env.step(dec.action)
         if tally.note_outcome(info):
             info.update(done=True, reason="aborted")
         if info["done"]:
             break
-    width = policy.models.stop.head.in_features
+    width = policy.models.stop.head.in_features  # the torch backend's models (the traces load with it)
     end = str(info.get("reason")) if feats else "stage-1"
     return StopTrace(job, np.array(feats, np.float32).reshape(-1, width), np.array(probs, np.float32),
                      np.array(reached, bool), np.array(score, np.float32), np.array(guard, bool), end,

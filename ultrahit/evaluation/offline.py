@@ -183,7 +183,7 @@ def _estimated_state(run: Path, state: FrameTable, root: Path, source_size: tupl
     """The state features the run's perception estimates from each frame of the dataset
     ``root`` (at the perception's own input size), with the measured features (force, stage
     steps, stage) of ``state``, the same frames' table of the expert's state."""
-    from ..policies.learned.perception import load_perception
+    from ..policies.learned.run import load_perception
     perception = load_perception(run, device, torch.float32)
     if perception is None:
         raise CheckpointError(f"{run} is a composed run without perception/pretrained_model: its heads read the "

@@ -4,19 +4,44 @@ Grey ``uint8`` frames are area-resized to the encoder's input size and rounded b
 ``uint8`` levels; training stores those levels (``training.data.FrameTable``) and the runtime
 divides them by 255 (``policies.learned.history.preprocess``). Keeping both on this function is
 what guarantees that a deployed policy sees exactly the pixels it was trained on.
+
+It is NumPy, not torch, so that a policy running its networks on ONNX Runtime prepares its
+frames without importing torch. The area resize is PyTorch's (``F.interpolate(mode="area")``,
+i.e. adaptive average pooling: output cell ``i`` averages input rows ``floor(i H / S)`` to
+``ceil((i + 1) H / S)``), computed from exact integer bin sums and divided in float32 as
+PyTorch's kernel divides (``sum / kh / kw``), so the rounded levels are the same bits
+(``tests/models/test_frames.py`` compares the two).
 """
 from __future__ import annotations
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 __all__ = ["resize_levels"]
 
 
-def resize_levels(frames: np.ndarray, img_size: int) -> torch.Tensor:
-    """``uint8 [N, H, W]`` -> ``float [N, 1, S, S]`` of rounded 0..255 levels (area resize)."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).float()[:, None]
-    if x.shape[-2:] != (img_size, img_size):
-        x = F.interpolate(x, size=(img_size, img_size), mode="area")
-    return x.round_().clamp_(0, 255)
+def _bins(n: int, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start (inclusive) and end (exclusive) input index of each of ``s`` adaptive-pooling bins."""
+    i = np.arange(s)
+    return (i * n) // s, -((-(i + 1) * n) // s)
+
+
+def resize_levels(frames: np.ndarray, img_size: int) -> np.ndarray:
+    """``uint8 [N, H, W]`` -> ``float32 [N, 1, S, S]`` of rounded 0..255 levels (area resize)."""
+    x = np.asarray(frames)
+    if x.ndim != 3:
+        raise ValueError(f"resize_levels expects frames [N, H, W], got shape {list(x.shape)}")
+    n, h, w = x.shape
+    if (h, w) == (img_size, img_size):
+        return np.clip(np.rint(x.astype(np.float32)), 0, 255)[:, None]
+    # Summed-area table in int64: every bin's sum is exact, whatever its size.
+    c = np.zeros((n, h + 1, w + 1), np.int64)
+    np.cumsum(x, axis=1, dtype=np.int64, out=c[:, 1:, 1:])
+    np.cumsum(c[:, 1:, 1:], axis=2, out=c[:, 1:, 1:])
+    r0, r1 = _bins(h, img_size)
+    c0, c1 = _bins(w, img_size)
+    rows_hi, rows_lo = c[:, r1], c[:, r0]
+    sums = rows_hi[:, :, c1] - rows_lo[:, :, c1] - rows_hi[:, :, c0] + rows_lo[:, :, c0]
+    kh = (r1 - r0).astype(np.float32)[:, None]
+    kw = (c1 - c0).astype(np.float32)[None, :]
+    out = sums.astype(np.float32) / kh / kw
+    return np.clip(np.rint(out), 0, 255, out=out)[:, None]

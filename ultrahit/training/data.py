@@ -146,7 +146,7 @@ class FrameTable:
         for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, threads):
             for a in range(0, len(raw), 512):
                 chunk = raw[a:a + 512, :, :, 0]
-                frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].to(torch.uint8).numpy()
+                frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].astype(np.uint8)
         return frames
 
     def indices(self, split: str | tuple[str, ...], stage: int | None = None) -> np.ndarray:

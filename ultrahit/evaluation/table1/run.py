@@ -229,7 +229,7 @@ def _learned_options(options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any
 def settings_of(cfg: Table1Config, encoder: FeatureEncoder | None) -> dict[str, Any]:
     """Everything that decides the scans' results (not ``workers``): compared on resume. A learned
     run's own runtime recommendations (``run.json`` ``runtime``) decide them too."""
-    from ...policies.learned.run import run_runtime
+    from ...policies.learned.run_folder import run_runtime
     return {"schema": SETTINGS_SCHEMA,
             "methods": [{"label": m.name, "policy": m.policy, "run": str(Path(m.run).resolve()) if m.run else None,
                          **({"options": _learned_options(m.options), "run_runtime": run_runtime(m.run)}

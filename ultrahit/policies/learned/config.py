@@ -12,6 +12,8 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
+from .run_folder import BACKENDS
+
 FORCE_BAND_N = (2.0, 6.5)  # the expert's comfortable contact-force band (N), kept by the force guard
 FORCE_STEP_N = 0.7  # contact force change of one 1 mm press or ease on the simulated neck (~0.65 N)
 LOOP_WINDOW = 6  # motions inspected by the loop escape (the evaluation's motion loop is 3 reversals)
@@ -35,6 +37,12 @@ class LearnedPolicyConfig:
             ``None`` leaves it as it is). 1 by default: the console runs inference beside the
             1 kHz simulation thread, and one decision is cheap on one core.
         precision: ``fp32``, ``bf16`` or ``fp16`` (CUDA only).
+        backend: what runs the networks: ``torch`` (the run's checkpoints), ``onnx`` (the run's
+            ONNX export, ``ultrahit export-onnx``, on ONNX Runtime's CPU provider, without
+            importing torch: ~600 MB less resident memory) or ``auto`` (``onnx`` where the run
+            has a current export, onnxruntime is installed, the precision is fp32 and the device
+            is not ``cuda``; else ``torch``). Both decide alike: their logits agree to ~1e-5
+            (``tests/policies/test_learned_onnx.py``). The console uses ``auto``.
         stop_threshold: stop when the Stop Model's probability reaches it (0.5 = its argmax).
         stop_threshold_s2: the same in stage 2 (``None``: ``stop_threshold``). The stage-2 stop
             decides Final-ICA, and a Stop Model trained on expert scans is under-confident on
@@ -88,6 +96,7 @@ class LearnedPolicyConfig:
     device: str = "auto"
     threads: int | None = 1
     precision: str = "fp32"
+    backend: str = "torch"
     stop_threshold: float = 0.5
     stop_threshold_s2: float | None = STOP_THRESHOLD_S2
     stop_consecutive_s2: int | None = None
@@ -134,6 +143,8 @@ class LearnedPolicyConfig:
             raise ValueError(f"stop_consecutive_s2 must be an integer in 1..10 (or None: the run's), got {k!r}")
         if not 1 <= self.top_k <= 12:
             raise ValueError(f"top_k must be in 1..12, got {self.top_k!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be at least 1 (or None), got {self.threads!r}")
 

@@ -12,36 +12,40 @@ windows never reach back across the stage change.
 Preprocessing is ``ultrahit.training.data.FrameTable.load``'s: the grey ``uint8`` image is
 area-resized to the encoder's input size, rounded back to ``uint8`` values and divided by 255
 (:func:`preprocess`).
+
+Frames, features and actions are NumPy arrays, whichever backend runs the networks (torch or
+ONNX Runtime): the history calls ``encode(key, frames) -> features``, nothing else.
 """
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-from torch import nn
 
 from ...models.frames import resize_levels
 
 __all__ = ["FeatureHistory", "preprocess"]
 
 
-def preprocess(image: np.ndarray, img_size: int) -> torch.Tensor:
-    """One grey frame ``uint8 [H, W]`` (or ``[H, W, 1]``) -> ``float [1, 1, S, S]`` in [0, 1],
+def preprocess(image: np.ndarray, img_size: int) -> np.ndarray:
+    """One grey frame ``uint8 [H, W]`` (or ``[H, W, 1]``) -> ``float32 [1, 1, S, S]`` in [0, 1],
     exactly as training prepares it (area resize, rounded to ``uint8`` levels, / 255)."""
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[-1] == 1:
         img = img[..., 0]
     if img.ndim != 2:
         raise ValueError(f"expected a grey image [H, W] or [H, W, 1], got shape {list(np.shape(image))}")
-    return resize_levels(img[None], img_size).div_(255.0)
+    out = resize_levels(img[None], img_size)
+    out /= np.float32(255.0)
+    return out
 
 
 @dataclass
 class _Frame:
-    images: dict[int, torch.Tensor]  # input size -> [1, 1, S, S]
-    features: dict[str, torch.Tensor] = field(default_factory=dict)  # encoder key -> [F]
+    images: dict[int, np.ndarray]  # input size -> [1, 1, S, S]
+    features: dict[str, np.ndarray] = field(default_factory=dict)  # encoder key -> [F]
     action: int | None = None  # action taken after this frame (None: not yet, or a stop)
 
 
@@ -50,22 +54,23 @@ class FeatureHistory:
 
     Args:
         length: the window length ``T``.
-        encoders: encoder key -> (encoder module, input size); every key is encoded lazily,
-            when a model first asks for it, and each frame at most once per key.
-        device / dtype: where and in which precision the encoders run.
+        sizes: encoder key -> its input size; every key is encoded lazily, when a model first
+            asks for it, and each frame at most once per key.
+        encode: ``(key, frames [N, 1, S, S]) -> features [N, F]``, the run's encoders
+            (:meth:`~.run_folder.RuntimeModels.encode`).
         pad_action: the pad token id (12).
     """
 
-    def __init__(self, length: int, encoders: dict[str, tuple[nn.Module, int]], device: torch.device,
-                 dtype: torch.dtype = torch.float32, pad_action: int = 12) -> None:
+    def __init__(self, length: int, sizes: dict[str, int], encode: Callable[[str, np.ndarray], np.ndarray],
+                 pad_action: int = 12) -> None:
         if length < 1:
             raise ValueError(f"length must be at least 1, got {length}")
         self.length = length
-        self.encoders = encoders
-        self.device, self.dtype = device, dtype
+        self.encoder_sizes = dict(sizes)
+        self._encode = encode
         self.pad_action = pad_action
-        self.sizes = sorted({size for _, size in encoders.values()})
-        self.encoded_frames = {k: 0 for k in encoders}  # frames encoded so far, per key (a check)
+        self.sizes = sorted(set(self.encoder_sizes.values()))
+        self.encoded_frames = {k: 0 for k in self.encoder_sizes}  # frames encoded so far, per key (a check)
         self.reset()
 
     def reset(self) -> None:
@@ -89,17 +94,17 @@ class FeatureHistory:
 
     def push(self, image: np.ndarray) -> None:
         """Add the newest frame (preprocessed once per input size, not yet encoded)."""
-        imgs = {s: preprocess(image, s).to(self.device, self.dtype) for s in self.sizes}
+        imgs = {s: preprocess(image, s) for s in self.sizes}
         self._frames.append(_Frame(imgs))
         self._seen += 1
 
-    def push_features(self, features: dict[str, torch.Tensor]) -> None:
+    def push_features(self, features: dict[str, np.ndarray]) -> None:
         """Add the newest frame as features already computed for every encoder key (a policy
         fed the simulator's state has no image to encode)."""
-        missing = sorted(set(self.encoders) - set(features))
+        missing = sorted(set(self.encoder_sizes) - set(features))
         if missing:
             raise ValueError(f"push_features needs a feature for every encoder key; missing {', '.join(missing)}")
-        self._frames.append(_Frame({}, {k: v.to(self.device, self.dtype) for k, v in features.items()}))
+        self._frames.append(_Frame({}, {k: np.asarray(v, dtype=np.float32) for k, v in features.items()}))
         self._seen += 1
 
     def set_action(self, action: int | None) -> None:
@@ -118,30 +123,30 @@ class FeatureHistory:
     def _n_pad(self) -> int:
         return self.length - len(self._frames)
 
-    def features(self, key: str, newest_only: bool = False) -> torch.Tensor:
+    def features(self, key: str, newest_only: bool = False) -> np.ndarray:
         """Window features ``[1, T, F]`` (or ``[1, F]`` of the newest frame) of encoder ``key``;
         frames not yet encoded by it are encoded now, together, once."""
         window = [self._frames[-1]] if newest_only else self._window()
         todo = list({id(f): f for f in window if key not in f.features}.values())
         if todo:
-            enc, size = self.encoders[key]
-            feats = enc(torch.cat([f.images[size] for f in todo]))
+            size = self.encoder_sizes[key]
+            feats = self._encode(key, np.concatenate([f.images[size] for f in todo]))
             for f, v in zip(todo, feats):
                 f.features[key] = v
             self.encoded_frames[key] += len(todo)
         if newest_only:
             return window[0].features[key][None]
-        return torch.stack([f.features[key] for f in window])[None]
+        return np.stack([f.features[key] for f in window])[None]
 
-    def frames(self, key: str) -> torch.Tensor:
+    def frames(self, key: str) -> np.ndarray:
         """The window's preprocessed frames ``[1, T, 1, S, S]`` for encoder ``key`` (for the
         re-encoding reference path: benchmarks and tests)."""
-        size = self.encoders[key][1]
-        return torch.cat([f.images[size] for f in self._window()])[None]
+        size = self.encoder_sizes[key]
+        return np.concatenate([f.images[size] for f in self._window()])[None]
 
-    def action_history(self) -> torch.Tensor:
+    def action_history(self) -> np.ndarray:
         """Past actions of the window ``[1, T-1]`` (pad token on padded positions and stops)."""
         window, n_pad = self._window(), self._n_pad()
         acts = [self.pad_action if (i < n_pad or f.action is None) else int(f.action)
                 for i, f in enumerate(window[:-1])]
-        return torch.tensor([acts], dtype=torch.long, device=self.device)
+        return np.array([acts], dtype=np.int64).reshape(1, len(acts))

@@ -16,24 +16,24 @@ from what a real robot has:
 
 The policy that runs it is the ordinary image policy (``ultrahit``): it reads the image, the
 force and its own clock, never the simulator's state. ``ultrahit compose`` writes such a folder.
+
+This module imports no torch: the estimator is any function from preprocessed frames to the
+encoder's raw outputs, a torch module's (:func:`~.run.load_perception`) or an ONNX Runtime
+session's (:mod:`.onnx_runtime`).
 """
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Callable, Collection, Sequence
 
 import numpy as np
-import torch
 
 from ...data.schema import EXPERT_STATE_FEATURES
-from ...models import CheckpointError, load_pretrained
-from ...models.encoders import BINARY_ESTIMATES
-from ...models.pretrain import MultiTaskEncoder
 from ..expert_rule import RuleConfig
 from .history import preprocess
+from .run_folder import PERCEPTION_DIR
 
-__all__ = ["MEASURED_FEATURES", "PERCEPTION_DIR", "StatePerception", "load_perception", "missing_state_targets"]
+__all__ = ["MEASURED_FEATURES", "PERCEPTION_DIR", "StatePerception", "missing_state_targets"]
 
-PERCEPTION_DIR = "perception"  #: the sub-folder of a run folder that holds the state estimator
 #: Features taken from the robot itself rather than estimated from the image.
 MEASURED_FEATURES = ("force", "stage_steps", "s2_focus_known")
 
@@ -48,42 +48,43 @@ class StatePerception:
     """One frame (+ force, stage, step count) -> the ``EXPERT_STATE_FEATURES`` vector ``[22]``.
 
     Args:
-        model: a pre-trained multi-task encoder whose targets include ``state:NAME`` for every
-            estimated feature (all but :data:`MEASURED_FEATURES`).
-        device / dtype: where it runs.
+        estimate: preprocessed frames ``float32 [N, 1, S, S]`` -> the encoder's raw outputs
+            ``[N, n_targets]`` (logits for 0/1 targets).
+        target_names: the encoder's targets, in its output order; they must include
+            ``state:NAME`` for every estimated feature (all but :data:`MEASURED_FEATURES`).
+        img_size: the encoder's input size ``S``.
+        binary_targets: the targets that are 0/1 (their logits become probabilities).
         rule: the rule whose scaling the features use (force band, stage-2 step budget).
     """
 
-    def __init__(self, model: MultiTaskEncoder, device: torch.device, dtype: torch.dtype = torch.float32,
-                 rule: RuleConfig = RuleConfig()) -> None:
-        names = tuple(model.config.target_names)
+    def __init__(self, estimate: Callable[[np.ndarray], np.ndarray], target_names: Sequence[str], img_size: int,
+                 binary_targets: Collection[str], rule: RuleConfig = RuleConfig()) -> None:
+        names = tuple(target_names)
         missing = missing_state_targets(names)
         if missing:
             raise ValueError(f"a perception encoder must estimate every state feature; this one lacks "
                              f"{', '.join(missing)}")
-        self.model = model.to(device=device, dtype=dtype).eval().requires_grad_(False)
-        self.device, self.dtype = device, dtype
-        self.img_size = model.config.encoder.img_size
+        self._estimate = estimate
+        self.target_names = names
+        self.img_size = int(img_size)
         self.rule = rule
         # Column of each feature in the encoder's output (-1: measured), and which are logits.
         self._cols = np.array([-1 if f in MEASURED_FEATURES else names.index(f"state:{f}")
                                for f in EXPERT_STATE_FEATURES])
-        self._binary = np.array([f"state:{f}" in BINARY_ESTIMATES for f in EXPERT_STATE_FEATURES])
+        self._binary = np.array([f"state:{f}" in binary_targets for f in EXPERT_STATE_FEATURES])
         self._idx = {f: i for i, f in enumerate(EXPERT_STATE_FEATURES)}
 
-    @torch.inference_mode()
     def estimates(self, image: np.ndarray) -> np.ndarray:
         """The encoder's raw outputs for one frame ``[n_targets]`` (logits for 0/1 targets)."""
-        x = preprocess(image, self.img_size).to(self.device, self.dtype)  # [1, 1, S, S]
-        return self.model(x)[0].float().cpu().numpy()
+        return np.asarray(self._estimate(preprocess(image, self.img_size)), dtype=np.float32)[0]
 
-    @torch.inference_mode()
-    def batch_features(self, images: torch.Tensor, measured: np.ndarray) -> np.ndarray:
+    def batch_features(self, images: np.ndarray, measured: np.ndarray) -> np.ndarray:
         """State features of a batch of frames ``images`` ``[N, 1, S, S]`` (preprocessed as
-        :func:`~ultrahit.policies.learned.history.preprocess` does): the estimated columns from
-        the encoder, the measured ones (force, stage steps, stage) from ``measured`` ``[N, F]``,
-        which holds what the robot knows at run time; for offline evaluation on a dataset."""
-        raw = self.model(images.to(self.device, self.dtype)).float().cpu().numpy()
+        :func:`~ultrahit.policies.learned.history.preprocess` does; an array or a CPU tensor):
+        the estimated columns from the encoder, the measured ones (force, stage steps, stage)
+        from ``measured`` ``[N, F]``, which holds what the robot knows at run time; for offline
+        evaluation on a dataset."""
+        raw = np.asarray(self._estimate(np.ascontiguousarray(np.asarray(images, dtype=np.float32))), dtype=np.float32)
         out = np.array(measured, dtype=np.float64, copy=True)
         self._put_estimates(raw, out)
         return out.astype(np.float32)
@@ -115,19 +116,3 @@ class StatePerception:
         out[self._idx["stage_steps"]] = stage_steps / self.rule.max_stage2_steps
         out[self._idx["s2_focus_known"]] = float(stage == 2)
         return out.astype(np.float32)
-
-
-def load_perception(root: Path, device: torch.device, dtype: torch.dtype) -> StatePerception | None:
-    """The run folder's ``perception/pretrained_model`` as a :class:`StatePerception`, or ``None``
-    when the run has none; a clear ``ValueError`` when it is not a usable state estimator."""
-    folder = Path(root) / PERCEPTION_DIR / "pretrained_model"
-    if not (folder / "config.json").is_file():
-        return None
-    try:
-        model = load_pretrained(folder, expected_type=MultiTaskEncoder.model_type)
-    except CheckpointError as e:
-        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
-    try:
-        return StatePerception(model, device, dtype)
-    except ValueError as e:
-        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None

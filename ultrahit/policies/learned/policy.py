@@ -16,6 +16,10 @@ encoded once per encoder; the small heads then run over the cached features of t
 (:class:`~ultrahit.policies.learned.history.FeatureHistory`). How a policy is configured, and the
 tuned defaults of its guards, is :mod:`.config`.
 
+The networks run on one of two backends (``LearnedPolicyConfig.backend``, :mod:`.backend`): torch
+on the run's checkpoints, or ONNX Runtime on the run's ONNX export without importing torch (a
+console's memory). The decision logic here is NumPy and the same for both.
+
 ``Decision.extras`` carries what the console shows: ``stage``, ``stop_prob``, ``gate_prob``
 ("corrective"), ``corrector_top`` (the corrector's ``top_k`` ``[name, probability]``; both
 ``None`` when not evaluated), ``T`` and ``infer_ms`` (this decision's inference time).
@@ -27,24 +31,40 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
-import torch
 
 from ...core.actions import ACTIONS, OPPOSITE, ROUTINE, STOP, get_action
 from ...core.decisions import Decision
-from ...models import E2E_STOP_CLASS as E2E_STOP
 from ...models.families import LEARNED_POLICIES
+from .backend import load_models
 from .config import FORCE_STEP_N, LOOP_WINDOW, LearnedPolicyConfig
 from .history import FeatureHistory
 from .revisit import Revisit
-from .run import LoadedRun, RunFolderError, load_run
+from .run_folder import RunFolderError, RuntimeModels
 from .settle import Settle
 
 __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
 
 
-def _top(probs: torch.Tensor, k: int) -> list[list[Any]]:
-    p, i = probs.float().topk(k)
-    return [[ACTIONS[int(j)].name, round(float(q), 4)] for q, j in zip(p, i)]
+#: Class index of "stop" in the E2E baseline's output, after the 12 motions (the model's
+#: ``E2E_STOP_CLASS``, which this module does not import: that would import torch).
+E2E_STOP = len(ACTIONS)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis, in float32: a probability is then exactly what a float32
+    trace stores of it, so a threshold read off a trace fires on the same decision."""
+    z = np.asarray(logits, dtype=np.float32)
+    z = np.exp(z - z.max(axis=-1, keepdims=True))
+    return z / z.sum(axis=-1, keepdims=True)
+
+
+def _ranked(probs: np.ndarray) -> np.ndarray:
+    """Class indices, most probable first (ties in index order)."""
+    return np.argsort(-probs, kind="stable")
+
+
+def _top(probs: np.ndarray, k: int) -> list[list[Any]]:
+    return [[ACTIONS[int(j)].name, round(float(probs[j]), 4)] for j in _ranked(probs)[:k]]
 
 
 class _LearnedBase:
@@ -58,13 +78,11 @@ class _LearnedBase:
     def __init__(self, config: LearnedPolicyConfig | None = None, **kwargs: Any) -> None:
         cfg = config or LearnedPolicyConfig()
         self.config = replace(cfg, **kwargs) if kwargs else cfg
-        if self.config.threads is not None:
-            torch.set_num_threads(self.config.threads)
-        self.models: LoadedRun = load_run(self.config.run, self._kind, self._seq_len(), self.config.device,
-                                          self.config.precision)
+        c = self.config
+        self.models: RuntimeModels = load_models(c.run, self._kind, self._seq_len(), device=c.device,
+                                                 precision=c.precision, threads=c.threads, backend=c.backend)
         self._check_inputs()
-        self.history = FeatureHistory(self.models.seq_len, self.models.encoders, self.models.device,
-                                      self.models.dtype)
+        self.history = FeatureHistory(self.models.seq_len, self.models.encoder_sizes, self.models.encode)
         k = self.config.stop_consecutive_s2
         self.stop_consecutive_s2: int = k if k is not None else int(self.models.runtime.get("stop_consecutive_s2", 1))
         self.reset()
@@ -78,7 +96,7 @@ class _LearnedBase:
         ``ultrahit-state`` runs those."""
         if self.models.perception is not None:
             return
-        if any(getattr(m, "privileged", False) for m, _ in self.models.encoders.values()):
+        if any(self.models.privileged(k) for k in self.models.encoder_sizes):
             raise RunFolderError(f"run {self.models.root} was trained on the expert's privileged state (preset "
                                  f"state): only the privileged ultrahit-state policy runs it, {self.name} needs a "
                                  f"run trained on images")
@@ -118,8 +136,8 @@ class _LearnedBase:
         else:  # heads trained on the expert's state, fed its estimate from this frame
             ft = obs.get("force_torque")
             force = None if ft is None else -float(np.asarray(ft, dtype=float)[2])
-            f = torch.from_numpy(perception.features(img, force, self.stage, self._stage_steps))
-            self.history.push_features({k: f.to(self.models.device, self.models.dtype) for k in self.models.encoders})
+            f = perception.features(img, force, self.stage, self._stage_steps)
+            self.history.push_features({k: f for k in self.models.encoder_sizes})
         self._obs = obs
         t = obs.get("time")
         if t is not None and self._t_start is None:
@@ -184,8 +202,7 @@ class _LearnedBase:
         if guard is not None:
             return self._decision(guard, 1, "force guard", t0, stop_prob=None, gate_prob=None, corrector_top=None,
                                   force_guard=True)
-        with torch.inference_mode():
-            return self._decide(t0)
+        return self._decide(t0)
 
     def _force_guard(self, obs: dict[str, Any]) -> str | None:
         """``down`` / ``up`` when the F/T sensor's axial force is outside ``force_band_n``."""
@@ -217,14 +234,14 @@ class _LearnedBase:
         """The best-ranked action the force veto allows (the routine action if none is)."""
         return next((a for a in ranked if self._allowed(a)), ROUTINE[self.stage])
 
-    def _hold_direction(self, ranked: list[str], probs: torch.Tensor) -> str:
+    def _hold_direction(self, ranked: list[str], probs: np.ndarray) -> str:
         """The reversal hysteresis (``reversal_margin``): ``ranked[0]``, or the previous motion
         when ``ranked[0]`` undoes it without beating it by the margin."""
         margin, prev = self.config.reversal_margin, (self._motions[-1] if self._motions else None)
         top = ranked[0]
         if margin is None or prev is None or OPPOSITE.get(prev) != top:
             return top
-        p = {ACTIONS[int(j)].name: float(q) for j, q in enumerate(probs.float())}
+        p = {ACTIONS[int(j)].name: float(q) for j, q in enumerate(probs)}
         return prev if p[top] - p.get(prev, 0.0) < margin else top
 
     def _escaping(self, action: str) -> bool:
@@ -259,28 +276,27 @@ class UltraHiTPolicy(_LearnedBase):
         c = self.config
         return c.stop_threshold if self.stage == 1 or c.stop_threshold_s2 is None else c.stop_threshold_s2
 
-    def _stage_tensor(self) -> torch.Tensor:
-        return torch.tensor([self.stage], device=self.models.device)
-
     def stop_prob(self) -> float:
         """The Stop Model's probability that the current stage is complete (newest frame); in
         stage 2 the run's own stage-2 Stop Model where it has one (``stop_s2``)."""
         m = self.models
-        name, model = ("stop_s2", m.stop_s2) if self.stage == 2 and m.stop_s2 is not None else ("stop", m.stop)
+        name = "stop_s2" if self.stage == 2 and m.has("stop_s2") else "stop"
         f = self.history.features(m.encoder_keys[name], newest_only=True)
-        return float(torch.softmax(model.forward_features(f, self._stage_tensor()).float(), -1)[0, 1])
+        return float(softmax(m.stop_logits(name, f, self.stage))[0, 1])
 
-    def head_logits(self, task: str, reencode: bool = False) -> torch.Tensor:
+    def head_logits(self, task: str, reencode: bool = False) -> np.ndarray:
         """Logits ``[1, classes]`` of this stage's gate or corrector on the current window:
-        from the cached features, or (``reencode``) encoding every frame of the window again
-        (the reference path that benchmarks and tests compare with)."""
+        from the cached features, or (``reencode``, torch backend only) encoding every frame of
+        the window again (the reference path that benchmarks and tests compare with)."""
         m = self.models
         name = f"{task}_s{self.stage}_T{m.seq_len}"
-        model = (m.gates if task == "gate" else m.correctors)[self.stage]
         hist = self.history.action_history()
         if reencode:
-            return model(self.history.frames(m.encoder_keys[name]), hist)
-        return model.forward_features(self.history.features(m.encoder_keys[name]), hist)
+            if m.backend != "torch":
+                raise RuntimeError(f"re-encoding the window is the torch backend's reference path; this policy "
+                                   f"runs on {m.backend}")
+            return m.reencoded_head_logits(name, self.history.frames(m.encoder_keys[name]), hist)
+        return m.head_logits(name, self.history.features(m.encoder_keys[name]), hist)
 
     def _revisit_step(self, p_stop: float) -> str | None:
         """Stage 2 with ``revisit_after_s``: remember the best view; once due, the motion back
@@ -310,10 +326,10 @@ class UltraHiTPolicy(_LearnedBase):
         stop = self._stop_run >= (self.stop_consecutive_s2 if self.stage == 2 else 1)
         p_gate = top = None
         if not (stop or settling) or c.evaluate_all:
-            p_gate = float(torch.softmax(self.head_logits("gate").float(), -1)[0, 1])
+            p_gate = float(softmax(self.head_logits("gate"))[0, 1])
         corrective = p_gate is not None and p_gate >= c.gate_threshold
         if (corrective and not (stop or settling)) or (c.evaluate_all and p_gate is not None):
-            probs = torch.softmax(self.head_logits("corrector").float(), -1)[0]
+            probs = softmax(self.head_logits("corrector"))[0]
             top = _top(probs, c.top_k)
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None if p_gate is None else round(p_gate, 4),
                   "corrector_top": top}
@@ -332,7 +348,7 @@ class UltraHiTPolicy(_LearnedBase):
                                       t0, revisit=True, **extras)
             return self._decision(back, 1, "revisit: back to the best view", t0, revisit=True, **extras)
         if corrective:
-            ranked = [ACTIONS[int(j)].name for j in probs.float().argsort(descending=True)]
+            ranked = [ACTIONS[int(j)].name for j in _ranked(probs)]
             held = self._hold_direction(ranked, probs)
             if held != ranked[0]:
                 ranked = [held] + [a for a in ranked if a != held]
@@ -343,7 +359,7 @@ class UltraHiTPolicy(_LearnedBase):
             note = f"corrector (gate {p_gate:.2f})"
             if held != action:
                 note += f", {held} vetoed by force"
-            elif held != ACTIONS[int(probs.argmax())].name:
+            elif held != ACTIONS[int(np.argmax(probs))].name:
                 note += f", holds {held} (reversal margin)"
             return self._decision(action, int(action != ROUTINE[self.stage]), note, t0, **extras)
         return self._decision(ROUTINE[self.stage], 0, f"routine (gate {p_gate:.2f})", t0, **extras)
@@ -373,14 +389,13 @@ class E2ESinglePolicy(_LearnedBase):
     def _decide(self, t0: float) -> Decision:
         m = self.models
         f = self.history.features(m.encoder_keys["e2e"], newest_only=True)
-        logits, _ = m.e2e.forward_features(f, torch.tensor([self.stage], device=m.device))
-        probs = torch.softmax(logits.float(), -1)[0]
+        probs = softmax(m.e2e_logits(f, self.stage))[0]
         p_stop = float(probs[E2E_STOP])
         top = _top(probs[:E2E_STOP], self.config.top_k)
         extras = {"stop_prob": round(p_stop, 4), "gate_prob": None, "corrector_top": top}
-        if int(probs.argmax()) == E2E_STOP:
+        if int(np.argmax(probs)) == E2E_STOP:
             return self._decision(STOP, None, f"e2e stop ({p_stop:.2f})", t0, **extras)
-        ranked = [ACTIONS[int(j)].name for j in probs[:E2E_STOP].float().argsort(descending=True)]
+        ranked = [ACTIONS[int(j)].name for j in _ranked(probs[:E2E_STOP])]
         if self._escaping(ranked[0]):
             return self._decision(ROUTINE[self.stage], 0, f"loop escape ({ranked[0]})", t0, loop_escape=True, **extras)
         action = self._first_allowed(ranked)

@@ -25,56 +25,42 @@ encodes each frame once for all of them (:attr:`LoadedRun.encoder_keys`).
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from ...models import CausalTransformerPolicy, CheckpointError, E2EModel, StopModel, load_pretrained
+from ...models.encoders import BINARY_ESTIMATES
 from ...models.families import family_of_folder, runtime_folders
-from .perception import PERCEPTION_DIR, StatePerception, load_perception
+from ...models.pretrain import MultiTaskEncoder
+from .perception import StatePerception
+from .run_folder import (
+    DEFAULT_RUN_ENV,
+    PERCEPTION_DIR,
+    PRETRAINED,
+    RunFolderError,
+    default_run_dir,
+    encoder_owner,
+    hierarchy_policy_for,
+    present_models,
+    read_run_json,
+    read_runtime,
+    read_source_size,
+    resolve_run,
+    run_runtime,
+    window_length,
+)
 
 __all__ = ["DEFAULT_RUN_ENV", "PRECISIONS", "LoadedRun", "RunFolderError", "default_run_dir", "hierarchy_policy_for",
-           "load_run", "pick_device", "resolve_run"]
+           "load_perception", "load_run", "pick_device", "resolve_run", "run_runtime"]
 
-DEFAULT_RUN_ENV = "ULTRAHIT_MODEL"  #: environment variable naming the default run folder
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-PRETRAINED = "pretrained_model"
-_TRAIN_HINT = ("`ultrahit generate --preset cpu --out datasets/expert` then "
-               "`ultrahit train --data datasets/expert --preset cpu --out runs/cpu`")
-
-
-class RunFolderError(ValueError):
-    """A run folder is missing, incomplete or does not fit the policy (one-line message)."""
-
-
-def default_run_dir() -> Path:
-    """The shipped default model: ``$ULTRAHIT_MODEL`` if set, else ``models/ultrahit-cpu/``
-    at the repository root (beside the ``ultrahit`` package), wherever the command runs from."""
-    env = os.environ.get(DEFAULT_RUN_ENV)
-    if env:
-        return Path(env).expanduser()
-    return Path(__file__).resolve().parents[3] / "models" / "ultrahit-cpu"
-
-
-def resolve_run(run: str | os.PathLike[str] | None) -> Path:
-    """The run folder to load: ``run``, or the default when ``None``; a clear error if absent."""
-    if run is None:
-        path = default_run_dir()
-        if not path.is_dir():
-            raise RunFolderError(f"no trained model at {path} (the default): train one with {_TRAIN_HINT} and "
-                                 f"pass --run runs/cpu, or put a run folder at {path} (or set ${DEFAULT_RUN_ENV})")
-        return path
-    path = Path(run).expanduser()
-    if not path.is_dir():
-        what = "is a file, not a run folder" if path.exists() else "does not exist"
-        raise RunFolderError(f"run folder {path} {what} (a folder written by `ultrahit train --out`)")
-    return path
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -127,6 +113,58 @@ class LoadedRun:
     encoders: dict[str, tuple[nn.Module, int]] = field(default_factory=dict)
     runtime: dict[str, Any] = field(default_factory=dict)
     perception: StatePerception | None = None
+    modules: dict[str, nn.Module] = field(default_factory=dict)  # folder name -> model
+    perception_model: nn.Module | None = None
+
+    backend = "torch"
+
+    @property
+    def encoder_sizes(self) -> dict[str, int]:
+        """Encoder key -> its input size."""
+        return {k: size for k, (_, size) in self.encoders.items()}
+
+    def privileged(self, key: str) -> bool:
+        """Whether the encoder ``key`` reads the expert's state rather than an image."""
+        return bool(getattr(self.encoders[key][0], "privileged", False))
+
+    def has(self, name: str) -> bool:
+        """Whether the model ``name`` (a run sub-folder, e.g. ``stop_s2``) was loaded."""
+        return name in self.modules
+
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(self.device, self.dtype)
+
+    @torch.inference_mode()
+    def encode(self, key: str, images: np.ndarray) -> np.ndarray:
+        """Frames ``[N, 1, S, S]`` -> features ``[N, F]`` of encoder ``key`` (float32)."""
+        return self.encoders[key][0](self._tensor(images)).float().cpu().numpy()
+
+    def _stage(self, stage: int) -> torch.Tensor:
+        return torch.tensor([int(stage)], device=self.device)
+
+    @torch.inference_mode()
+    def stop_logits(self, name: str, features: np.ndarray, stage: int) -> np.ndarray:
+        """The Stop Model ``name``'s logits ``[1, 2]`` for features ``[1, F]``."""
+        return self.modules[name].forward_features(self._tensor(features), self._stage(stage)).float().cpu().numpy()
+
+    @torch.inference_mode()
+    def head_logits(self, name: str, features: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """A gate's or corrector's logits ``[1, C]`` for a window ``[1, T, F]`` and its past actions."""
+        hist = torch.from_numpy(np.asarray(actions, dtype=np.int64)).to(self.device)
+        return self.modules[name].forward_features(self._tensor(features), hist).float().cpu().numpy()
+
+    @torch.inference_mode()
+    def reencoded_head_logits(self, name: str, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """As :meth:`head_logits`, encoding every frame of the window ``[1, T, 1, S, S]`` again
+        (the reference path that benchmarks and tests compare the feature cache with)."""
+        hist = torch.from_numpy(np.asarray(actions, dtype=np.int64)).to(self.device)
+        return self.modules[name](self._tensor(frames), hist).float().cpu().numpy()
+
+    @torch.inference_mode()
+    def e2e_logits(self, features: np.ndarray, stage: int) -> np.ndarray:
+        """The E2E baseline's logits ``[1, 13]`` for features ``[1, F]``."""
+        logits, _ = self.modules["e2e"].forward_features(self._tensor(features), self._stage(stage))
+        return logits.float().cpu().numpy()
 
     @property
     def n_parameters(self) -> int:
@@ -139,55 +177,6 @@ class LoadedRun:
         return sum(seen.values())
 
 
-def _run_json(root: Path) -> dict[str, Any]:
-    path = root / "run.json"
-    if not path.is_file():
-        return {}
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise RunFolderError(f"{path} is not valid JSON: {e}") from None
-
-
-RUNTIME_KEYS = {"stop_consecutive_s2": (1, 10)}  # run.json "runtime" entries a policy honours, and their range
-
-
-def _runtime(root: Path, meta: dict[str, Any]) -> dict[str, Any]:
-    rt = meta.get("runtime") or {}
-    if not isinstance(rt, dict):
-        raise RunFolderError(f"{root / 'run.json'}: 'runtime' must be an object, got {rt!r}")
-    out = {}
-    for k, (lo, hi) in RUNTIME_KEYS.items():
-        if k in rt:
-            v = rt[k]
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise RunFolderError(f"{root / 'run.json'}: runtime {k} must be an integer in {lo}..{hi}, got {v!r}")
-            out[k] = v
-    return out
-
-
-def hierarchy_policy_for(run: str | os.PathLike[str] | None) -> str:
-    """The hierarchy policy that runs a run folder: ``ultrahit-state`` for a run trained on the
-    expert's state (``--preset state``, privileged) that has no perception of its own, else
-    ``ultrahit`` (an image run, or state heads fed the state estimated from the image)."""
-    root = resolve_run(run)
-    stop = (_run_json(root).get("preset") or {}).get("stop") or {}
-    state = isinstance(stop, dict) and stop.get("encoder") == "expert_state"
-    perceived = (root / PERCEPTION_DIR / PRETRAINED / "config.json").is_file()
-    return "ultrahit-state" if state and not perceived else "ultrahit"
-
-
-def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:
-    """The runtime recommendations of a run folder (``None``: the default one), checked."""
-    root = resolve_run(run)
-    return _runtime(root, _run_json(root))
-
-
-def _present(root: Path) -> str:
-    have = sorted(p.parent.parent.name for p in root.glob(f"*/{PRETRAINED}/config.json"))
-    return ", ".join(have) if have else "no trained models"
-
-
 def _load(root: Path, name: str, model_type: str) -> nn.Module:
     """One sub-model of the run, with errors that name the run and what to do."""
     folder = root / name / PRETRAINED
@@ -196,7 +185,7 @@ def _load(root: Path, name: str, model_type: str) -> nn.Module:
         fam = family_of_folder(name, (int(seq.group(1)),) if seq else ())
         family = fam.name if fam else name.split("_")[0]
         lengths = f" --lengths {seq.group(1)}" if seq else ""
-        raise RunFolderError(f"run folder {root} lacks the model {name}/{PRETRAINED} (it has: {_present(root)}); "
+        raise RunFolderError(f"run folder {root} lacks the model {name}/{PRETRAINED} (it has: {present_models(root)}); "
                              f"train it with `ultrahit train --data DATASET --out {root} --model {family}{lengths}` "
                              f"(same --preset as the run)")
     try:
@@ -205,32 +194,11 @@ def _load(root: Path, name: str, model_type: str) -> nn.Module:
         raise RunFolderError(f"run folder {root}: {e}") from None
 
 
-def _source_size(root: Path, names: list[str], run: dict[str, Any]) -> tuple[int, int] | None:
-    """The dataset image size every model was trained on (all must agree)."""
-    sizes: dict[str, tuple[int, int]] = {}
-    for n in names:
-        tc = root / n / PRETRAINED / "train_config.json"
-        try:
-            s = json.loads(tc.read_text()).get("source_size") if tc.is_file() else None
-        except json.JSONDecodeError as e:
-            raise RunFolderError(f"{tc} is not valid JSON: {e}") from None
-        if s:
-            sizes[n] = (int(s[0]), int(s[1]))
-    if run.get("source_size"):
-        sizes["run.json"] = tuple(int(v) for v in run["source_size"])  # type: ignore[assignment]
-    if len(set(sizes.values())) > 1:
-        listing = ", ".join(f"{k} {v[0]}x{v[1]}" for k, v in sizes.items())
-        raise RunFolderError(f"run folder {root} mixes models trained on different image sizes ({listing})")
-    return next(iter(sizes.values()), None)
-
-
 def _share_encoders(run: LoadedRun, models: dict[str, nn.Module]) -> None:
     """Give models that use the same frozen encoder one module; fill ``encoder_keys``."""
     owner_of: dict[str, str] = {}
     for name, m in models.items():
-        ref = getattr(m.config, "encoder_ref", None)
-        folder = (run.root / name / PRETRAINED).resolve()
-        owner = str((folder / ref).resolve()) if ref else str(folder)
+        owner = encoder_owner(run.root, name, getattr(m.config, "encoder_ref", None))
         if owner in owner_of:
             m.encoder = models[owner_of[owner]].encoder  # the same weights: load_pretrained copied them
         else:
@@ -241,13 +209,41 @@ def _share_encoders(run: LoadedRun, models: dict[str, nn.Module]) -> None:
 
 def _finish(run: LoadedRun, models: dict[str, nn.Module]) -> LoadedRun:
     _share_encoders(run, models)
+    run.modules = dict(models)
     for m in models.values():
         m.to(device=run.device, dtype=run.dtype).eval().requires_grad_(False)
     return run
 
 
+def load_perception(root: Path, device: torch.device, dtype: torch.dtype) -> StatePerception | None:
+    """The run folder's ``perception/pretrained_model`` as a :class:`StatePerception` on a torch
+    module, or ``None`` when the run has none; a clear ``ValueError`` when it is not a usable
+    state estimator."""
+    folder = Path(root) / PERCEPTION_DIR / PRETRAINED
+    if not (folder / "config.json").is_file():
+        return None
+    try:
+        model = load_pretrained(folder, expected_type=MultiTaskEncoder.model_type)
+    except CheckpointError as e:
+        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
+    model = model.to(device=device, dtype=dtype).eval().requires_grad_(False)
+
+    @torch.inference_mode()
+    def estimate(images: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32)).to(device, dtype)
+        return model(x).float().cpu().numpy()
+
+    try:
+        perception = StatePerception(estimate, model.config.target_names, model.config.encoder.img_size,
+                                     BINARY_ESTIMATES)
+    except ValueError as e:
+        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
+    perception.model = model  # the module itself, for code that counts or exports it
+    return perception
+
+
 def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_len: int | None = None,
-             device: str = "auto", precision: str = "fp32") -> LoadedRun:
+             device: str = "auto", precision: str = "fp32", threads: int | None = None) -> LoadedRun:
     """Load the models a runtime policy needs from a run folder (``None``: the default).
 
     Args:
@@ -258,11 +254,14 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
             preset ``seq_len``), else 5 (the paper's).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         precision: ``fp32``, ``bf16`` or ``fp16`` (weights and activations; fp16 on CUDA only).
+        threads: torch's CPU threads (process-wide ``torch.set_num_threads``; ``None``: as is).
     """
     runtime_folders(kind, 1)  # an unknown kind is refused before anything loads
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     dev = pick_device(device)
+    if threads is not None:
+        torch.set_num_threads(threads)
     # Weights decayed by training into float32 subnormals (and activations that reach them)
     # cost microcode on the CPU; flushing them to zero changes nothing a decision depends on.
     torch.set_flush_denormal(True)
@@ -272,19 +271,14 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
     if not any(root.glob(f"*/{PRETRAINED}/config.json")):
         raise RunFolderError(f"{root} is not a run folder: it holds no trained models (*/{PRETRAINED}/); "
                              f"write one with `ultrahit train --out {root}`")
-    meta = _run_json(root)
-    if kind == "e2e":
-        T = 1
-    else:
-        T = int(seq_len if seq_len is not None else meta.get("preset", {}).get("seq_len", 5))
-        if T < 1:
-            raise ValueError(f"seq_len must be at least 1, got {T}")
+    meta = read_run_json(root)
+    T = window_length(kind, seq_len, meta)
     names = runtime_folders(kind, T)
     if "stop" in names and (root / "stop_s2" / PRETRAINED / "config.json").is_file():
         names["stop_s2"] = StopModel.model_type  # written by `ultrahit stop-refit --fine-tune-epochs`
     models = {n: _load(root, n, t) for n, t in names.items()}
-    out = LoadedRun(root, T, _source_size(root, list(names), meta), dev, PRECISIONS[precision],
-                    runtime=_runtime(root, meta))
+    out = LoadedRun(root, T, read_source_size(root, list(names), meta), dev, PRECISIONS[precision],
+                    runtime=read_runtime(root, meta))
     if kind == "e2e":
         out.e2e = models["e2e"]  # type: ignore[assignment]
         return _finish(out, models)

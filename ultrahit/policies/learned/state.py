@@ -20,7 +20,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import torch
 
 from ...data.schema import EXPERT_STATE_NAMES
 from ...models.families import LEARNED_POLICIES
@@ -92,14 +91,14 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
         vec = state_vector(self.reader.read(self._info, self.stage, self._stage_steps))
         if self._noise_std.any():
             vec = (vec + self._noise_std * self._rng.standard_normal(len(vec))).astype(np.float32)
-        f = torch.from_numpy(state_features(vec[None])[0])
-        self.history.push_features({k: f for k in self.models.encoders})
+        f = state_features(vec[None])[0]
+        self.history.push_features({k: f for k in self.models.encoder_sizes})
         self._obs = obs
         t = obs.get("time")
         if t is not None and self._t_start is None:
             self._t_start = float(t)
 
     def _check_inputs(self) -> None:
-        if not all(getattr(m, "privileged", False) for m, _ in self.models.encoders.values()):
+        if not all(self.models.privileged(k) for k in self.models.encoder_sizes):
             raise RunFolderError(f"run {self.models.root} was trained on images; ultrahit-state needs a run trained "
                                  f"on the expert's state (`ultrahit train --preset state`)")
