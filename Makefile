@@ -7,9 +7,8 @@ STAMP := $(VENV)/.installed
 # The shipped model's ONNX export (derived from its checkpoints, not committed): the console
 # runs the learned policy on ONNX Runtime with it, without importing torch.
 MODEL := models/ultrahit-cpu
-ONNX := $(MODEL)/onnx/manifest.json
 
-.PHONY: setup run lint test test-slow bench clean
+.PHONY: setup onnx run lint test test-slow bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -18,20 +17,21 @@ $(STAMP): pyproject.toml
 	$(BIN)/ultrahit warm
 	touch $(STAMP)
 
-$(ONNX): $(STAMP) $(wildcard $(MODEL)/*/pretrained_model/model.safetensors)
-	$(BIN)/ultrahit export-onnx $(MODEL)
+# Re-exported whenever the checkpoints differ from what the export recorded (a quick check).
+onnx: $(STAMP)
+	$(BIN)/ultrahit export-onnx $(MODEL) --check || $(BIN)/ultrahit export-onnx $(MODEL)
 
-setup: $(STAMP) $(ONNX)
+setup: $(STAMP) onnx
 
 # The main job: the console on the standard simulated subject.
-run: $(STAMP) $(ONNX)
+run: $(STAMP) onnx
 	$(BIN)/ultrahit serve --subject standard
 
 # Static checks (ruff: pyflakes, pycodestyle, import order, bugbear); part of `make test`.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP) $(ONNX) lint
+test: $(STAMP) onnx lint
 	bash scripts/install_test_deps.sh
 	$(BIN)/pytest -q --durations=25
 

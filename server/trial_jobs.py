@@ -173,6 +173,7 @@ class TrialManager:
         if takes_run_folder(s.policy):  # the run folder by its path, the same on every worker
             from ultrahit.policies.learned.run_folder import default_run_dir
             kwargs["run"] = self.pool.key(s.policy, s.run)[1] or str(default_run_dir())
+            kwargs["backend"] = self.pool.backend  # the same networks as a batch run here
         args = [(s.policy, kwargs, self.catalog.resolve(sid), st, None if m == "still" else m,
                  s.seed + 1000 * r + i, self.env_config) for i, (sid, st, m, r) in enumerate(jobs)]
         with DaskCluster(s.cluster, log=log.warning) as ex:

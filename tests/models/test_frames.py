@@ -26,6 +26,8 @@ def test_resize_levels_equals_torch_area_resize_bit_for_bit(shape, size):
     np.testing.assert_array_equal(got, _torch_levels(frames, size))
 
 
-def test_resize_levels_refuses_frames_that_are_not_a_stack_of_grey_images():
+def test_resize_levels_refuses_frames_that_are_not_a_stack_of_grey_levels():
     with pytest.raises(ValueError, match=r"frames \[N, H, W\]"):
         resize_levels(np.zeros((4, 4), np.uint8), 2)
+    with pytest.raises(ValueError, match="expects uint8 grey levels.*float64"):
+        resize_levels(np.zeros((1, 4, 4)), 2)

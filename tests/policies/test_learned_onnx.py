@@ -137,3 +137,34 @@ def test_bad_backend_requests_are_clear_errors(sim_run, image_run):
     pol.act({"image": np.zeros((256, 256), np.uint8)})
     with pytest.raises(RuntimeError, match="torch backend's reference path"):
         pol.head_logits("gate", reencode=True)
+
+
+def test_the_privileged_state_policy_on_onnx_imports_no_torch_either(state_run, tmp_path_factory):
+    run = _exported(state_run, tmp_path_factory, "state")
+    code = ("import sys; from ultrahit.policies import make_policy\n"
+            f"p = make_policy('ultrahit-state', run={str(run)!r}, backend='onnx')\n"
+            "print(p.models.backend, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["onnx", "False"]
+
+
+def test_a_model_added_after_the_export_makes_it_stale(image_run, tmp_path):
+    run = tmp_path / "refit"
+    shutil.copytree(image_run, run)
+    shutil.copytree(run / "stop", run / "stop_s2")  # as `ultrahit stop-refit --fine-tune-epochs` adds one
+    problem = export_problem(run)
+    assert problem is not None and "added stop_s2/pretrained_model" in problem
+    assert make_policy("ultrahit", run=str(run), backend="auto").models.backend == "torch"
+
+
+def test_a_missing_or_unreadable_graph_is_a_run_folder_error_and_auto_falls_back(image_run, tmp_path):
+    run = tmp_path / "broken"
+    shutil.copytree(image_run, run)
+    (run / "onnx" / "gate_s1_T5.onnx").unlink()
+    assert "lacks gate_s1_T5.onnx" in export_problem(run)
+    shutil.copy(image_run / "onnx" / "gate_s1_T5.onnx", run / "onnx" / "gate_s1_T5.onnx")
+    (run / "onnx" / "corrector_s1_T5.onnx").write_bytes(b"not a graph")
+    with pytest.raises(RunFolderError, match="ONNX Runtime cannot load .*corrector_s1_T5.onnx"):
+        make_policy("ultrahit", run=str(run), backend="onnx")
+    assert make_policy("ultrahit", run=str(run), backend="auto").models.backend == "torch"

@@ -99,7 +99,8 @@ class _NoStage2Stop(UltraHiTPolicy):
     the best view, itself a stop, is off too, so a trace runs to the timeout."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(**{**kwargs, "revisit_after_s": None})
+        # torch: the trace reads the Stop Model's width off its module
+        super().__init__(**{**kwargs, "revisit_after_s": None, "backend": "torch"})
 
     def stop_threshold(self) -> float:
         return NEVER if self.stage == 2 else super().stop_threshold()

@@ -30,12 +30,17 @@ def resize_levels(frames: np.ndarray, img_size: int) -> np.ndarray:
     x = np.asarray(frames)
     if x.ndim != 3:
         raise ValueError(f"resize_levels expects frames [N, H, W], got shape {list(x.shape)}")
+    if x.dtype != np.uint8:
+        raise ValueError(f"resize_levels expects uint8 grey levels (what the renderer and the datasets hold), "
+                         f"got {x.dtype}")
     n, h, w = x.shape
     if (h, w) == (img_size, img_size):
-        return np.clip(np.rint(x.astype(np.float32)), 0, 255)[:, None]
-    # Summed-area table in int64: every bin's sum is exact, whatever its size.
-    c = np.zeros((n, h + 1, w + 1), np.int64)
-    np.cumsum(x, axis=1, dtype=np.int64, out=c[:, 1:, 1:])
+        return x.astype(np.float32)[:, None]
+    # Summed-area table: every bin's sum is exact, whatever its size (int32 holds 255 * H * W
+    # up to 8.4 M pixels, at half the memory of int64).
+    acc = np.int32 if h * w * 255 < 2**31 else np.int64
+    c = np.zeros((n, h + 1, w + 1), acc)
+    np.cumsum(x, axis=1, dtype=acc, out=c[:, 1:, 1:])
     np.cumsum(c[:, 1:, 1:], axis=2, out=c[:, 1:, 1:])
     r0, r1 = _bins(h, img_size)
     c0, c1 = _bins(w, img_size)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 
-from .run_folder import BACKENDS, RuntimeModels, resolve_run
+from .run_folder import BACKENDS, RunFolderError, RuntimeModels, resolve_run
 
 __all__ = ["choose_backend", "load_models"]
 
@@ -48,13 +48,19 @@ def load_models(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if backend == "auto":
+    auto = backend == "auto"
+    if auto:
         backend, _ = choose_backend(run, device, precision)
     if backend == "onnx":
         if device not in ("auto", "cpu") or precision != "fp32":
             raise ValueError(f"backend onnx runs fp32 on the CPU; device {device!r} with precision {precision!r} "
                              f"needs backend torch")
         from .onnx_runtime import load_onnx_run
-        return load_onnx_run(run, kind, seq_len, threads)
+        try:
+            return load_onnx_run(run, kind, seq_len, threads)
+        except RunFolderError as e:
+            if not auto:
+                raise
+            log.warning("learned policy on torch: %s", e)  # e.g. an export without this window length
     from .run import load_run
     return load_run(run, kind, seq_len, device, precision, threads)

@@ -33,16 +33,18 @@ class LearnedPolicyConfig:
             ``models/ultrahit-cpu/`` or ``$ULTRAHIT_MODEL``).
         seq_len: window ``T`` of the gate and corrector (``None``: the run's, else 5).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        threads: torch CPU threads for inference (process-wide ``torch.set_num_threads``;
-            ``None`` leaves it as it is). 1 by default: the console runs inference beside the
-            1 kHz simulation thread, and one decision is cheap on one core.
+        threads: CPU threads for inference (torch: process-wide ``torch.set_num_threads``,
+            ``None`` leaves it as it is; ONNX Runtime: each session's, ``None`` its default). 1
+            by default: the console runs inference beside the 1 kHz simulation thread, and one
+            decision is cheap on one core.
         precision: ``fp32``, ``bf16`` or ``fp16`` (CUDA only).
         backend: what runs the networks: ``torch`` (the run's checkpoints), ``onnx`` (the run's
             ONNX export, ``ultrahit export-onnx``, on ONNX Runtime's CPU provider, without
             importing torch: ~600 MB less resident memory) or ``auto`` (``onnx`` where the run
             has a current export, onnxruntime is installed, the precision is fp32 and the device
-            is not ``cuda``; else ``torch``). Both decide alike: their logits agree to ~1e-5
-            (``tests/policies/test_learned_onnx.py``). The console uses ``auto``.
+            is not ``cuda``; else ``torch``). Both decide alike: on the shipped model their
+            logits agree to ~1e-5 (the export refuses a graph off by more than 1e-3;
+            ``tests/policies/test_learned_onnx.py``). The console uses ``auto``.
         stop_threshold: stop when the Stop Model's probability reaches it (0.5 = its argmax).
         stop_threshold_s2: the same in stage 2 (``None``: ``stop_threshold``). The stage-2 stop
             decides Final-ICA, and a Stop Model trained on expert scans is under-confident on
@@ -153,7 +155,10 @@ class LearnedPolicyConfig:
         Table-I folder records them, so scans of differently configured policies never mix."""
         settle = {} if self.settle_max_steps is None else {  # only when on: older folders stay resumable
             "settle_max_steps": self.settle_max_steps, "settle_margin": self.settle_margin}
-        return {**settle, "seq_len": self.seq_len, "precision": self.precision, "stop_threshold": self.stop_threshold,
+        # The backend only where it is not torch: older folders (all torch) stay resumable.
+        backend = {} if self.backend == "torch" else {"backend": self.backend}
+        return {**settle, **backend, "seq_len": self.seq_len, "precision": self.precision,
+                "stop_threshold": self.stop_threshold,
                 "stop_threshold_s2": self.stop_threshold_s2, "stop_consecutive_s2": self.stop_consecutive_s2,
                 "gate_threshold": self.gate_threshold,
                 "force_band_n": None if self.force_band_n is None else list(self.force_band_n),

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import time
 import warnings
@@ -33,7 +34,7 @@ import torch
 from torch import nn
 
 from ...models.encoders import BINARY_ESTIMATES
-from .onnx_runtime import EXPORT_DIR, FORMAT, MANIFEST, file_digests, new_session
+from .onnx_runtime import EXPORT_DIR, FORMAT, MANIFEST, file_digests, model_folders, new_session
 from .run import load_run
 from .run_folder import PERCEPTION_DIR, PRETRAINED, RunFolderError, encoder_owner, resolve_run
 
@@ -100,10 +101,19 @@ def _export(net: nn.Module, inputs: dict[str, torch.Tensor], path: Path) -> floa
     return diff
 
 
-def _runtime_kinds(root: Path) -> list[tuple[str, int]]:
-    """Every (runtime kind, window length) the run folder holds models for."""
-    kinds = [("hierarchy", int(p.parent.parent.name.rsplit("_T", 1)[1]))
-             for p in sorted(root.glob(f"gate_s1_T*/{PRETRAINED}/config.json"))]
+def _runtime_kinds(root: Path, log: Callable[[str], None]) -> list[tuple[str, int]]:
+    """Every (runtime kind, window length) the run folder holds all the models of."""
+    kinds = []
+    lengths = sorted({int(m.group(1)) for p in root.glob(f"gate_s1_T*/{PRETRAINED}/config.json")
+                      if (m := re.fullmatch(r"gate_s1_T(\d+)", p.parent.parent.name))})
+    has_stop = (root / "stop" / PRETRAINED / "config.json").is_file()
+    for T in lengths:
+        need = [f"{t}_s{s}_T{T}" for t in ("gate", "corrector") for s in (1, 2)]
+        lacking = [n for n in need if not (root / n / PRETRAINED / "config.json").is_file()]
+        if lacking or not has_stop:
+            log(f"  T = {T} skipped: the run lacks {', '.join(lacking + ([] if has_stop else ['stop']))}")
+        else:
+            kinds.append(("hierarchy", T))
     if (root / "e2e" / PRETRAINED / "config.json").is_file():
         kinds.append(("e2e", 1))
     return kinds
@@ -117,11 +127,14 @@ def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], 
         log: where progress lines go.
     """
     root = resolve_run(run)
-    kinds = _runtime_kinds(root)
+    kinds = _runtime_kinds(root, log)
     if not kinds:
         raise RunFolderError(f"{root} holds no runtime models to export (a gate_s1_T*/ or e2e/ "
                              f"{PRETRAINED}): write a run with `ultrahit train --out {root}`")
     t0 = time.perf_counter()
+    # The checkpoints as they are before loading: a training that rewrites one meanwhile must
+    # not leave an export that calls itself current.
+    before = file_digests(root, model_folders(root))
     models: dict[str, nn.Module] = {}
     perception = None
     for kind, T in kinds:
@@ -178,7 +191,12 @@ def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], 
                                   "max_abs_diff": diff}
         folders.append(f"{PERCEPTION_DIR}/{PRETRAINED}")
         log(f"  {PERCEPTION_DIR}: {diff:.1e}")
+    if file_digests(root, model_folders(root)) != before:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise RunFolderError(f"the checkpoints of {root} changed while they were exported: export again once "
+                             f"nothing writes to the run")
     manifest["sources"] = file_digests(root, sorted(set(folders)))
+    manifest["folders"] = model_folders(root)
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     out = root / EXPORT_DIR
     old = root / f"{EXPORT_DIR}.old"

@@ -35,7 +35,8 @@ from .run_folder import (
     window_length,
 )
 
-__all__ = ["EXPORT_DIR", "MANIFEST", "OnnxRun", "export_problem", "load_onnx_run", "onnxruntime_available"]
+__all__ = ["EXPORT_DIR", "MANIFEST", "OnnxRun", "export_problem", "load_onnx_run", "model_folders",
+           "onnxruntime_available"]
 
 EXPORT_DIR = "onnx"  #: the sub-folder of a run folder that holds its ONNX export
 MANIFEST = "manifest.json"
@@ -67,6 +68,23 @@ def file_digests(root: Path, folders: list[str]) -> dict[str, str]:
     return out
 
 
+def model_folders(root: Path) -> list[str]:
+    """Every checkpoint folder of the run (``stop/pretrained_model``, ``e2e/encoder/pretrained_model``...):
+    an export made before one was added or removed is stale."""
+    root = Path(root)
+    found = [*root.glob("*/pretrained_model/config.json"), *root.glob("*/*/pretrained_model/config.json")]
+    rel = [p.parent.relative_to(root) for p in found]
+    return sorted(r.as_posix() for r in rel if r.parts[0] not in (EXPORT_DIR, f"{EXPORT_DIR}.tmp", f"{EXPORT_DIR}.old"))
+
+
+def _graph_files(manifest: dict[str, Any]) -> list[str]:
+    files = [m["file"] for m in manifest.get("models", {}).values()]
+    files += [e["file"] for e in manifest.get("encoders", {}).values() if e.get("file")]
+    if manifest.get("perception"):
+        files.append(manifest["perception"]["file"])
+    return files
+
+
 def _read_manifest(root: Path) -> dict[str, Any]:
     path = root / EXPORT_DIR / MANIFEST
     try:
@@ -90,6 +108,20 @@ def export_problem(run: str | os.PathLike[str] | None) -> str | None:
     except RunFolderError as e:
         return str(e)
     recorded = manifest.get("sources") or {}
+    if not recorded or not manifest.get("models"):
+        return f"the ONNX export of {root} records no models: re-export with `ultrahit export-onnx {root}`"
+    missing = [f for f in _graph_files(manifest) if not (root / EXPORT_DIR / f).is_file()]
+    if missing:
+        return (f"the ONNX export of {root} lacks {', '.join(missing[:3])}: re-export with "
+                f"`ultrahit export-onnx {root}`")
+    folders_now = model_folders(root)
+    if folders_now != manifest.get("folders"):
+        added = sorted(set(folders_now) - set(manifest.get("folders") or []))
+        gone = sorted(set(manifest.get("folders") or []) - set(folders_now))
+        what = "; ".join(x for x in (f"added {', '.join(added)}" if added else "",
+                                     f"removed {', '.join(gone)}" if gone else "") if x)
+        return (f"the ONNX export of {root} was made before its models changed ({what}): re-export with "
+                f"`ultrahit export-onnx {root}`")
     folders = sorted({k.rsplit("/", 1)[0] for k in recorded})
     now = file_digests(root, folders)
     changed = sorted(k for k in set(recorded) | set(now) if recorded.get(k) != now.get(k))
@@ -131,7 +163,15 @@ class OnnxRun:
         self.root, self.seq_len, self.source_size, self.runtime = root, seq_len, source_size, runtime
         self.manifest = manifest
         folder = root / EXPORT_DIR
-        self._sessions = {n: new_session(folder / manifest["models"][n]["file"], threads) for n in names}
+
+        def session(file: str) -> Any:
+            try:
+                return new_session(folder / file, threads)
+            except Exception as e:  # onnxruntime's own errors (no such file, invalid protobuf) are not ValueErrors
+                raise RunFolderError(f"ONNX Runtime cannot load {folder / file} ({str(e).splitlines()[0]}): "
+                                     f"re-export with `ultrahit export-onnx {root}`") from None
+
+        self._sessions = {n: session(manifest["models"][n]["file"]) for n in names}
         self._inputs = {n: tuple(manifest["models"][n]["inputs"]) for n in names}
         # Models that read one encoder share one key: the first model loaded that reads it, as
         # the torch loader keys them.
@@ -146,13 +186,13 @@ class OnnxRun:
                 entry = manifest["encoders"][owner]
                 self._encoders[n] = entry
                 if entry["file"]:
-                    self._encoder_sessions[n] = new_session(folder / entry["file"], threads)
+                    self._encoder_sessions[n] = session(entry["file"])
             self.encoder_keys[n] = owner_key[owner]
         self.perception: StatePerception | None = None
         p = manifest.get("perception") if perception else None
         if p is not None:
-            session = new_session(folder / p["file"], threads)
-            self.perception = StatePerception(lambda x: session.run(None, {"frames": x})[0], p["target_names"],
+            estimator = session(p["file"])
+            self.perception = StatePerception(lambda x: estimator.run(None, {"frames": x})[0], p["target_names"],
                                               p["img_size"], set(p["binary_targets"]))
 
     @property
@@ -199,13 +239,13 @@ def load_onnx_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", s
     """Load the models a runtime policy needs from the run folder's ONNX export (``None``: the
     default run), as :func:`~.run.load_run` does from its checkpoints.
 
-    Raises :class:`~.run_folder.RunFolderError` when the export is absent, stale or lacks a
-    model the policy needs, and ``ImportError`` (with what to install) without onnxruntime.
+    Raises :class:`~.run_folder.RunFolderError` when the export is absent, stale, unreadable or
+    lacks a model the policy needs, and ``ValueError`` (with what to install) without onnxruntime.
     """
     runtime_folders(kind, 1)  # an unknown kind is refused before anything loads
     if not onnxruntime_available():
-        raise ImportError("the onnx backend needs onnxruntime (`pip install onnxruntime`, part of the project's "
-                          "dependencies); or use backend torch")
+        raise ValueError("the onnx backend needs onnxruntime (`pip install onnxruntime`, part of the project's "
+                         "dependencies); or use backend torch")
     root = resolve_run(run)
     problem = export_problem(root)
     if problem is not None:

@@ -25,7 +25,7 @@ from ...data.schema import EXPERT_STATE_NAMES
 from ...models.families import LEARNED_POLICIES
 from ..expert_rule import StateReader, state_features, state_vector
 from .policy import UltraHiTPolicy
-from .run import RunFolderError
+from .run_folder import RunFolderError
 
 __all__ = ["UltraHiTStatePolicy"]
 
