@@ -221,3 +221,30 @@ def test_a_pretraining_can_start_from_an_earlier_one_and_refuses_another_kind(pr
         pretrain([state_data], replace(cfg, init=str(tmp_path)), tmp_path / "bad", **QUIET)
     with pytest.raises(ValueError, match="init: .*another configuration .*img_size"):
         pretrain([state_data], replace(cfg, init=str(pre), img_size=48), tmp_path / "bad2", **QUIET)
+
+
+def test_frames_are_tagged_with_their_subjects_ica_variant_and_can_be_drawn_more_often():
+    from ultrahit.anatomy import Population, Subject
+    from ultrahit.training.pretrain import _variants
+    pop = Population()
+    kinked = next(s for s in pop.split("train") if pop.subject(s).params.ica_variant == "kink")
+    eps = [{"subject_id": kinked, "subject_json": pop.subject(kinked).to_json(indent=None)},
+           {"subject_id": "standard", "subject_json": Subject.standard().to_json(indent=None)},
+           {"subject_id": "old", "subject_json": "{}"}]
+    assert _variants(eps) == {kinked: "kink", "standard": "none", "old": "unknown"}
+    assert "variant_weight" not in get_pretrain_preset("cpu").recipe()  # older folders resume unchanged
+    assert get_pretrain_preset("cpu", {"variant_weight": 2.0}).recipe()["variant_weight"] == 2.0
+    with pytest.raises(ValueError, match="variant_weight must be in"):
+        get_pretrain_preset("cpu", {"variant_weight": 0.0})
+
+
+def test_validation_reports_the_state_r2_of_each_variants_frames(pre):
+    rows = [json.loads(x) for x in (pre / "metrics.jsonl").read_text().splitlines()]
+    assert "val_state_r2.unknown" in rows[-1]  # the synthetic subjects record no parameters
+
+
+def test_a_variant_weighted_pretraining_runs_and_records_its_weight(state_data, tmp_path):
+    out = tmp_path / "w"
+    pretrain([state_data], get_pretrain_preset("tiny", {"epochs": 1, "variant_weight": 3.0}), out, **QUIET)
+    rec = json.loads((out / "pretrain.json").read_text())
+    assert rec["recipe"]["variant_weight"] == 3.0 and (out / "pretrained_model" / "model.safetensors").is_file()

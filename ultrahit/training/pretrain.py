@@ -79,6 +79,11 @@ class PretrainConfig:
         init: an earlier pre-training (its folder or ``pretrained_model``) of the same encoder and
             head whose weights this one starts from, so the compute spent on it is kept when the
             data grows (``None``: fresh weights from ``seed``).
+        variant_weight: how much more often a training frame of a subject with an ICA variant
+            (``SubjectParams.ica_variant``: kink, coil, medial take-off) is drawn than one of a
+            plain ICA (1: every frame once per epoch, shuffled; else drawn with replacement,
+            an epoch the same number of frames). The variants are a quarter of the anatomies
+            and where the learned policy fails most.
     """
 
     name: str = "cpu"
@@ -105,6 +110,7 @@ class PretrainConfig:
     device: str = "auto"
     threads: int = 1
     init: str | None = None
+    variant_weight: float = 1.0
 
     def __post_init__(self) -> None:
         for k in ("epochs", "batch_size", "threads"):
@@ -116,6 +122,8 @@ class PretrainConfig:
             raise ValueError(f"the loss weights must be >= 0 with a positive sum, got {weights}")
         if min(self.gain_db, self.tgc_db, self.speckle_db) < 0 or self.display_range_db <= 0:
             raise ValueError("gain_db, tgc_db and speckle_db must be >= 0 and display_range_db > 0")
+        if not 0.0 < self.variant_weight <= 20.0:
+            raise ValueError(f"variant_weight must be in (0, 20], got {self.variant_weight!r}")
         if not 0.0 <= self.shift < 0.25:
             raise ValueError(f"shift must be a fraction of the side in [0, 0.25), got {self.shift!r}")
         self.model_config()  # the encoder kind, size and head, checked by the model's config
@@ -126,7 +134,10 @@ class PretrainConfig:
 
     def recipe(self) -> dict[str, Any]:
         """What changes the result (not ``device`` / ``threads``), as a resume compares it."""
-        return {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
+        out = {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
+        if self.variant_weight == 1.0:  # as folders written before it existed record it
+            del out["variant_weight"]
+        return out
 
 
 PRESETS: dict[str, PretrainConfig] = {
@@ -154,6 +165,7 @@ class PretrainData:
     view_scores: np.ndarray  # float32 [N, 2]
     success: np.ndarray  # float32 [N], NaN where the dataset has no success test
     datasets: list[dict[str, Any]]
+    variant: np.ndarray | None = None  # the subject's ICA variant per frame ("unknown" without its parameters)
 
 
 def state_targets(raw: np.ndarray, stage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -168,6 +180,22 @@ def state_targets(raw: np.ndarray, stage: np.ndarray) -> tuple[np.ndarray, np.nd
         if n.startswith(("s1_", "s2_")):
             mask[:, j] &= stage == int(n[1])
     return state_features(raw)[:, cols], mask
+
+
+def _variants(episodes: list[dict[str, Any]]) -> dict[str, str]:
+    """Subject id -> its ICA variant, from the parameters each episode records."""
+    from ..anatomy import Subject
+
+    out: dict[str, str] = {}
+    for e in episodes:
+        sid = e.get("subject_id")
+        if sid in out:
+            continue
+        try:
+            out[sid] = Subject.from_json(e.get("subject_json") or "").params.ica_variant
+        except ValueError:
+            out[sid] = "unknown"  # an episode recorded without the subject's parameters
+    return out
 
 
 def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
@@ -186,8 +214,11 @@ def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
         has_success = SUCCESS_KEY in feats
         success = (table.reader.column(SUCCESS_KEY)[keep].astype(np.float32) if has_success
                    else np.full(len(stage), np.nan, np.float32))
+        variant_of = _variants(table.reader.episodes)
+        variant = np.array([variant_of.get(s, "unknown") for s in table.subject[keep].tolist()], dtype=object)
         parts.append({"frames": table.frames[keep], "split": table.split[keep], "stage": stage, "state": state,
-                      "state_mask": mask, "view_scores": table.view_scores[keep], "success": success})
+                      "state_mask": mask, "view_scores": table.view_scores[keep], "success": success,
+                      "variant": variant})
         records.append({"path": recorded_path(root), "fingerprint": table.fingerprint, "success_test": has_success,
                         **{f"{s}_frames": int((table.split == s).sum()) for s in ("train", "val")}})
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -293,6 +324,14 @@ def evaluate(pred: np.ndarray, d: PretrainData, idx: np.ndarray) -> dict[str, fl
     # negative R²) must not decide which epoch is kept.
     r2s = [max(out[f"r2.{n}"], -1.0) for n in STATE_TARGETS if np.isfinite(out.get(f"r2.{n}", np.nan))]
     out["state_r2"] = float(np.mean(r2s)) if r2s else 0.0
+    if d.variant is not None:  # the same mean on the frames of each ICA variant (not what selects)
+        for v in sorted(set(d.variant[idx].tolist())):
+            sub = np.flatnonzero(d.variant[idx] == v)
+            r2v = [max(_r2(y[sub][m[sub, j], j], pred[sub][m[sub, j], j]), -1.0)
+                   for j, n in enumerate(STATE_TARGETS) if n not in BINARY_STATE and m[sub, j].sum() > 1]
+            r2v = [r for r in r2v if np.isfinite(r)]
+            out[f"state_r2.{v}"] = float(np.mean(r2v)) if r2v else float("nan")
+            out[f"n.{v}"] = float(len(sub))
     return {k: (v if np.isfinite(v) else None) for k, v in out.items()}
 
 
@@ -356,8 +395,14 @@ def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, r
         loss = losses(torch.from_numpy(pred), _targets(d, va, torch.device("cpu")), cfg)[0]
         return {"loss": float(loss), **evaluate(pred, d, va)}
 
+    weights = None
+    if cfg.variant_weight != 1.0:
+        varied = np.isin(d.variant[tr], ("kink", "coil", "medial take-off"))
+        weights = np.where(varied, cfg.variant_weight, 1.0)
+        log(f"pretrain: {varied.mean():.0%} of the train frames show an ICA variant, drawn {cfg.variant_weight:g}x "
+            f"as often: {float(weights[varied].sum() / weights.sum()):.0%} of each epoch")
     spec = FitSpec("pretrain", out, len(tr), cfg.epochs, cfg.batch_size, cfg.lr, cfg.weight_decay, cfg.min_lr,
-                   seed=cfg.seed, select="state_r2",
+                   seed=cfg.seed, select="state_r2", sample_weights=weights,
                    train_config={"preset": cfg.name, "img_size": cfg.img_size, "datasets": d.datasets,
                                  "targets": "ultrahit.training.pretrain (state features masked by stage)"})
     res = fit(model, spec, step, validate, device, resume, on_step, log)

@@ -184,8 +184,13 @@ def write_pretrain_card(out: Path, s: dict[str, Any]) -> Path:
     succ = (f"{f(v['acc.success'])} (F1 {f(v['f1.success'])})" if v["n.success"] else "no label.success in the data")
     L += [f"| success test | {int(v['n.success'] or 0)} | | | {succ} |",
           f"| stage | all | | | {f(v['acc.stage'])} |", "",
-          f"Mean R² of the state features (each counted at least -1): **{v['state_r2']:.3f}**.", "",
-          "## Curves", "", "![training curves](curves.png)", "",
+          f"Mean R² of the state features (each counted at least -1): **{v['state_r2']:.3f}**.", ""]
+    by_variant = sorted(k.split(".", 1)[1] for k in v if k.startswith("state_r2."))
+    if by_variant:  # where the policy fails most: the subjects whose ICA is kinked, coiled or takes off medially
+        L += ["| val frames by the subject's ICA variant | frames | mean R² of the state features |", "|---|---|---|"]
+        L += [f"| {k} | {int(v.get(f'n.{k}') or 0)} | {f(v.get(f'state_r2.{k}'))} |" for k in by_variant]
+        L += [""]
+    L += ["## Curves", "", "![training curves](curves.png)", "",
           "## Settings", "", "```json", json.dumps(c, indent=1), "```", ""]
     atomic_write_bytes(out / "README.md", "\n".join(L).encode())
     return out / "README.md"
