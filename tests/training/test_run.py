@@ -248,3 +248,20 @@ def test_a_run_folder_continues_with_the_preset_and_dataset_its_run_json_records
     assert "--data is required" in capsys.readouterr().err and not (tmp_path / "new").exists()
     assert main(["train", "--out", str(out), "--set", "heads.epochs=many"]) == 2
     assert "--set heads.epochs: expected an integer, got 'many'" in capsys.readouterr().err
+
+
+def test_train_subjects_trains_on_a_nested_seeded_part_of_the_training_anatomies(data, tmp_path):
+    table = FrameTable.load(data, 32)
+    all_train = sorted(table.subjects_by_split()["train"])
+    val_before = int((table.split == "val").sum())
+    one = FrameTable.load(data, 32).keep_train_subjects(1)
+    two = table.keep_train_subjects(2)
+    assert len(one) == 1 and len(two) == 2 and set(one) <= set(two) <= set(all_train)
+    assert table.subjects_by_split()["train"] == set(two) and int((table.split == "val").sum()) == val_before
+    with pytest.raises(TrainingDataError, match=f"has {len(all_train)} training anatomies"):
+        FrameTable.load(data, 32).keep_train_subjects(len(all_train) + 1)
+    out = tmp_path / "sub"
+    assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--model", "stop",
+                 "--set", "train_subjects=1"]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["preset"]["train_subjects"] == 1 and run["subjects"]["train"] == one

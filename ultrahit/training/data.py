@@ -161,6 +161,21 @@ class FrameTable:
             raise TrainingDataError(f"dataset {self.root} has no frames in {what} (splits present: {', '.join(have)})")
         return idx
 
+    def keep_train_subjects(self, n: int, seed: int = 0) -> list[str]:
+        """Keep the training frames of ``n`` of the training anatomies only: the others' frames
+        move to the split ``unused`` (val frames are untouched). The draw is a seeded
+        permutation of the sorted subject ids, so the ``n`` kept for a smaller ``n`` are among
+        those of a larger one. Returns the kept ids."""
+        subjects = sorted(set(self.subject[self.split == "train"].tolist()))
+        if not 1 <= n <= len(subjects):
+            raise TrainingDataError(f"train_subjects {n}: dataset {self.root} has {len(subjects)} training "
+                                    f"anatomies (give 1..{len(subjects)}, or leave it out for all)")
+        order = np.random.default_rng(seed).permutation(len(subjects))
+        kept = sorted(subjects[i] for i in order[:n])
+        drop = (self.split == "train") & ~np.isin(self.subject, kept)
+        self.split = np.where(drop, "unused", self.split)
+        return kept
+
     def subjects_by_split(self) -> dict[str, set[str]]:
         """Subject ids of each split (used to prove no subject is in two splits)."""
         return {s: set(self.subject[self.split == s].tolist()) for s in sorted(set(self.split.tolist()))}

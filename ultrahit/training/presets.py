@@ -168,6 +168,10 @@ class TrainPreset:
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         threads: torch CPU threads. 1 for ``cpu`` / ``tiny``: on a shared, oversubscribed 2-core
             machine, threads spin-wait for each other at every op.
+        train_subjects: train on the frames of this many of the dataset's training anatomies
+            only (a seeded draw, nested: the anatomies of a smaller number are among those of a
+            larger one), the others left out; ``None``: all. The learning curve's knob
+            (``scripts/learning_curve.py``); val frames are never touched.
     """
 
     name: str
@@ -182,8 +186,12 @@ class TrainPreset:
     augment: bool = False
     device: str = "auto"
     threads: int = 2
+    train_subjects: int | None = added_later(None, before=None)
 
     def __post_init__(self) -> None:
+        n = self.train_subjects
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"train_subjects must be a positive integer (or None: all), got {n!r}")
         bad = [t for t in self.lengths if isinstance(t, bool) or not isinstance(t, int) or t < 1]
         if bad:
             raise ValueError(f"lengths (window lengths T) must be integers of at least 1, got {list(self.lengths)}")

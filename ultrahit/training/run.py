@@ -99,6 +99,10 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
         # would be described as trained on this one.
         raise ValueError(f"{out} was trained on {prev.get('dataset')} (fingerprint {prev['dataset_fingerprint']}); "
                          f"{data} is another dataset (fingerprint {table.fingerprint}): use another --out")
+    if preset.train_subjects is not None:
+        kept = table.keep_train_subjects(preset.train_subjects)
+        log(f"train_subjects {preset.train_subjects}: training on {len(kept)} of the dataset's training anatomies, "
+            f"{int((table.split == 'train').sum())} frames")
     out.mkdir(parents=True, exist_ok=True)  # only once the data loads: a bad --data leaves no empty run folder
     by_split = table.subjects_by_split()
     log(f"dataset {data}: {len(table.frames)} frames, fingerprint {table.fingerprint}, "
