@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from ..models.families import families
@@ -239,7 +240,8 @@ def _run_export_onnx(args: argparse.Namespace) -> int:
         print(f"ultrahit export-onnx: {problem}" if problem else f"ultrahit export-onnx: {root}/onnx is current")
         return 1 if problem else 0
     from ..policies.learned.onnx_export import export_onnx
-    print(f"ultrahit export-onnx: {root} ({'re-export: ' + problem if problem else 'refreshing a current export'})")
+    why = re.sub(r"(: re-export with | \(write it with )`[^`]*`\)?", "", problem) if problem else "current; refreshed"
+    print(f"ultrahit export-onnx: exporting {root} ({why})")
     export_onnx(root)
     return 0
 
