@@ -34,8 +34,10 @@ sys.path.insert(0, str(ROOT))
 
 from ultrahit.core.atomic import atomic_write_json  # noqa: E402
 
-#: Training options of every point (the decision-ceiling recipe at the runtime's window).
-TRAIN = ["--preset", "state", "--lengths", "5", "--set", "threads=2"]
+#: Training options of every point: the decision-ceiling recipe at the runtime's window with the
+#: shipped heads' 8 epochs; one thread, since the curve runs beside other jobs (two threads
+#: spin-wait for each other on a shared 2-core machine).
+TRAIN = ["--preset", "state", "--lengths", "5", "--set", "heads.epochs=8", "--set", "threads=1"]
 
 
 def _parse_subjects(text: str) -> list[int | None]:
