@@ -55,13 +55,17 @@ def main() -> int:
     import numba  # noqa: F401
     import numpy  # noqa: F401
     stage("numpy + numba")
-    from ultrahit.policies.learned.backend import choose_backend
-    backend = choose_backend(args.run)[0] if args.backend == "auto" else args.backend
-    if backend == "torch":
+    # Which library to import as its own stage, guessed without importing the project (which
+    # would move the project's imports into this stage): the policy below says what it used.
+    import importlib.util
+    has_export = (Path(args.run) / "onnx" / "manifest.json").is_file()
+    guess = args.backend if args.backend != "auto" else (
+        "onnx" if has_export and importlib.util.find_spec("onnxruntime") else "torch")
+    if guess == "torch":
         import torch  # noqa: F401
     else:
         import onnxruntime  # noqa: F401
-    stage(backend if backend == "torch" else "onnxruntime")
+    stage("torch" if guess == "torch" else "onnxruntime")
     import mujoco  # noqa: F401
     import pinocchio  # noqa: F401
     stage("mujoco + pinocchio")
@@ -79,7 +83,8 @@ def main() -> int:
         env.reset(pop.subject(sid))
         stage(f"world on {sid}")
     from ultrahit.policies.registry import make_policy
-    make_policy("ultrahit", run=args.run, backend=backend)
+    policy = make_policy("ultrahit", run=args.run, backend=args.backend)
+    backend = policy.models.backend
     stage(f"learned policy loaded ({backend})")
     import server.app  # noqa: F401
     stage("server.app")
