@@ -58,9 +58,8 @@ def main() -> int:
     # Which library to import as its own stage, guessed without importing the project (which
     # would move the project's imports into this stage): the policy below says what it used.
     import importlib.util
-    has_export = (Path(args.run) / "onnx" / "manifest.json").is_file()
     guess = args.backend if args.backend != "auto" else (
-        "onnx" if has_export and importlib.util.find_spec("onnxruntime") else "torch")
+        "onnx" if importlib.util.find_spec("onnxruntime") else "torch")
     if guess == "torch":
         import torch  # noqa: F401
     else:

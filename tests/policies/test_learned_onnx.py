@@ -15,8 +15,16 @@ from ultrahit.env import EnvConfig, ScanEnv
 from ultrahit.policies import make_policy
 from ultrahit.policies.learned.backend import choose_backend
 from ultrahit.policies.learned.onnx_export import export_onnx
-from ultrahit.policies.learned.onnx_runtime import export_problem
+from ultrahit.policies.learned.onnx_runtime import CACHE_ENV, export_dir, export_problem
 from ultrahit.policies.learned.run_folder import RunFolderError
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache(tmp_path_factory):
+    """The exports of this module's runs go to a cache of their own (the subprocesses inherit it)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(CACHE_ENV, str(tmp_path_factory.mktemp("cache")))
+        yield
 
 
 def _exported(src, tmp_path_factory, name):
@@ -27,13 +35,13 @@ def _exported(src, tmp_path_factory, name):
 
 
 @pytest.fixture(scope="module")
-def image_run(sim_run, tmp_path_factory):
+def image_run(sim_run, tmp_path_factory, cache):
     """The tiny 256 px image run (hierarchy T = 1, 5 and the E2E baseline), exported."""
     return _exported(sim_run, tmp_path_factory, "image")
 
 
 @pytest.fixture(scope="module")
-def composed(composed_run, tmp_path_factory):
+def composed(composed_run, tmp_path_factory, cache):
     """The composed run (state heads + perception), exported."""
     return _exported(composed_run, tmp_path_factory, "composed")
 
@@ -84,10 +92,13 @@ def test_the_onnx_backend_decides_as_torch_on_a_composed_run(composed):
 
 
 def test_the_manifest_records_each_graph_and_its_check(image_run):
-    manifest = json.loads((image_run / "onnx" / "manifest.json").read_text())
+    folder = export_dir(image_run)
+    assert not (image_run / "onnx").exists()  # exporting leaves the run folder as it was
+    manifest = json.loads((folder / "manifest.json").read_text())
     assert {"stop", "gate_s1_T5", "corrector_s2_T1", "e2e"} <= set(manifest["models"])
+    assert manifest["run"] == str(image_run.resolve())
     for entry in manifest["models"].values():
-        assert (image_run / "onnx" / entry["file"]).is_file() and entry["max_abs_diff"] <= 1e-3
+        assert (folder / entry["file"]).is_file() and entry["max_abs_diff"] <= 1e-3
     assert any(k.endswith("model.safetensors") for k in manifest["sources"])
 
 
@@ -105,6 +116,8 @@ def test_a_policy_on_the_onnx_backend_never_imports_torch(composed):
 def test_an_export_older_than_its_checkpoints_is_refused_and_auto_falls_back_to_torch(image_run, tmp_path):
     run = tmp_path / "changed"
     shutil.copytree(image_run, run)
+    assert "has no ONNX export" in export_problem(run)  # a copy is another run: it has its own export
+    export_onnx(run, log=lambda s: None)
     weights = run / "gate_s1_T5" / "pretrained_model" / "model.safetensors"
     shutil.copy(run / "gate_s2_T5" / "pretrained_model" / "model.safetensors", weights)  # a retrained gate
     problem = export_problem(run)
@@ -139,7 +152,7 @@ def test_bad_backend_requests_are_clear_errors(sim_run, image_run):
         pol.head_logits("gate", reencode=True)
 
 
-def test_the_privileged_state_policy_on_onnx_imports_no_torch_either(state_run, tmp_path_factory):
+def test_the_privileged_state_policy_on_onnx_imports_no_torch_either(state_run, tmp_path_factory, cache):
     run = _exported(state_run, tmp_path_factory, "state")
     code = ("import sys; from ultrahit.policies import make_policy\n"
             f"p = make_policy('ultrahit-state', run={str(run)!r}, backend='onnx')\n"
@@ -152,6 +165,7 @@ def test_the_privileged_state_policy_on_onnx_imports_no_torch_either(state_run, 
 def test_a_model_added_after_the_export_makes_it_stale(image_run, tmp_path):
     run = tmp_path / "refit"
     shutil.copytree(image_run, run)
+    export_onnx(run, log=lambda s: None)
     shutil.copytree(run / "stop", run / "stop_s2")  # as `ultrahit stop-refit --fine-tune-epochs` adds one
     problem = export_problem(run)
     assert problem is not None and "added stop_s2/pretrained_model" in problem
@@ -161,10 +175,12 @@ def test_a_model_added_after_the_export_makes_it_stale(image_run, tmp_path):
 def test_a_missing_or_unreadable_graph_is_a_run_folder_error_and_auto_falls_back(image_run, tmp_path):
     run = tmp_path / "broken"
     shutil.copytree(image_run, run)
-    (run / "onnx" / "gate_s1_T5.onnx").unlink()
+    export_onnx(run, log=lambda s: None)
+    folder = export_dir(run)
+    (folder / "gate_s1_T5.onnx").unlink()
     assert "lacks gate_s1_T5.onnx" in export_problem(run)
-    shutil.copy(image_run / "onnx" / "gate_s1_T5.onnx", run / "onnx" / "gate_s1_T5.onnx")
-    (run / "onnx" / "corrector_s1_T5.onnx").write_bytes(b"not a graph")
+    shutil.copy(export_dir(image_run) / "gate_s1_T5.onnx", folder / "gate_s1_T5.onnx")
+    (folder / "corrector_s1_T5.onnx").write_bytes(b"not a graph")
     with pytest.raises(RunFolderError, match="ONNX Runtime cannot load .*corrector_s1_T5.onnx"):
         make_policy("ultrahit", run=str(run), backend="onnx")
     assert make_policy("ultrahit", run=str(run), backend="auto").models.backend == "torch"

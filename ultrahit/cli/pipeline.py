@@ -228,20 +228,22 @@ def _build_export_onnx(p: argparse.ArgumentParser) -> None:
                    help="export nothing: say whether the run's export is current (exit 0) or not (exit 1)")
 
 
-@command("export-onnx", "export a run's runtime networks to RUN/onnx/ so the learned policies run on ONNX "
+@command("export-onnx", "export a run's runtime networks (into .cache/onnx/, or $ULTRAHIT_CACHE) so the learned "
+                        "policies run on ONNX "
                         "Runtime without torch (the console's ~600 MB; make setup does this for the shipped "
                         "model)")(_build_export_onnx)
 def _run_export_onnx(args: argparse.Namespace) -> int:
-    from ..policies.learned.onnx_runtime import export_problem
+    from ..policies.learned.onnx_runtime import export_dir, export_problem
     from ..policies.learned.run_folder import resolve_run
     root = resolve_run(args.run)
     problem = export_problem(root)
     if args.check:
-        print(f"ultrahit export-onnx: {problem}" if problem else f"ultrahit export-onnx: {root}/onnx is current")
+        print(f"ultrahit export-onnx: {problem}" if problem else
+              f"ultrahit export-onnx: the export of {root} is current ({export_dir(root)})")
         return 1 if problem else 0
     from ..policies.learned.onnx_export import export_onnx
     why = re.sub(r"(: re-export with | \(write it with )`[^`]*`\)?", "", problem) if problem else "current; refreshed"
-    print(f"ultrahit export-onnx: exporting {root} ({why})")
+    print(f"ultrahit export-onnx: exporting {root} ({why}) to {export_dir(root)}")
     export_onnx(root)
     return 0
 

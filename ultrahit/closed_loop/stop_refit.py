@@ -164,8 +164,7 @@ def copy_run(src: Path, dst: Path) -> Path:
         raise FileExistsError(f"{dst} already exists; choose another --out (nothing was overwritten)")
     tmp = dst.with_name(dst.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("closed_loop", "*.partial", "training_state",
-                                                           "onnx"))  # an export of the old models
+    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("closed_loop", "*.partial", "training_state"))
     return tmp
 
 

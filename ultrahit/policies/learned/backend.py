@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 def choose_backend(run: str | os.PathLike[str] | None, device: str = "auto",
                    precision: str = "fp32") -> tuple[str, str]:
     """What ``backend="auto"`` picks for this run, device and precision, and why."""
-    from .onnx_runtime import EXPORT_DIR, export_problem, onnxruntime_available
+    from .onnx_runtime import export_dir, export_problem, onnxruntime_available
 
     if device not in ("auto", "cpu"):
         return "torch", f"device {device} (ONNX Runtime runs on the CPU here)"
@@ -32,7 +32,7 @@ def choose_backend(run: str | os.PathLike[str] | None, device: str = "auto",
     root = resolve_run(run)
     problem = export_problem(root)
     if problem is not None:
-        if (root / EXPORT_DIR).exists():
+        if export_dir(root).exists():
             log.warning("learned policy on torch: %s", problem)
         return "torch", problem
     return "onnx", f"the ONNX export of {root}"

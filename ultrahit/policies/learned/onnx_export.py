@@ -1,6 +1,8 @@
 """Exporting a run folder's runtime networks to ONNX, for a policy that runs them on ONNX Runtime.
 
-``ultrahit export-onnx [RUN]`` writes ``RUN/onnx/``: one ``.onnx`` graph per runtime model (the
+``ultrahit export-onnx [RUN]`` writes the run's export into the cache (:func:`~.onnx_runtime.export_dir`:
+``.cache/onnx/NAME-HASH/`` at the repository root, or under ``$ULTRAHIT_CACHE``; the run folder
+itself is never changed): one ``.onnx`` graph per runtime model (the
 Stop Model(s), every gate and corrector, the E2E baseline), one per image encoder they read
 (shared encoders once) and one for the perception, plus ``manifest.json``, which says what each
 graph is, which encoder each model reads, and the SHA-256 of every checkpoint file it was made
@@ -34,7 +36,7 @@ import torch
 from torch import nn
 
 from ...models.encoders import BINARY_ESTIMATES
-from .onnx_runtime import EXPORT_DIR, FORMAT, MANIFEST, file_digests, model_folders, new_session
+from .onnx_runtime import FORMAT, MANIFEST, export_dir, file_digests, model_folders, new_session
 from .run import load_run
 from .run_folder import PERCEPTION_DIR, PRETRAINED, RunFolderError, encoder_owner, resolve_run
 
@@ -120,7 +122,8 @@ def _runtime_kinds(root: Path, log: Callable[[str], None]) -> list[tuple[str, in
 
 
 def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], None] = print) -> Path:
-    """Export the run folder's runtime networks to ``RUN/onnx/`` and return that folder.
+    """Export the run folder's runtime networks to its export folder (:func:`~.onnx_runtime.export_dir`)
+    and return that folder.
 
     Args:
         run: the run folder (``None``: the shipped default model).
@@ -142,10 +145,13 @@ def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], 
         models.update(loaded.modules)
         perception = perception or loaded.perception
     rng = torch.Generator().manual_seed(0)
-    tmp = root / f"{EXPORT_DIR}.tmp"
+    out = export_dir(root)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.parent.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    manifest: dict[str, Any] = {"format": FORMAT, "exporter": f"torch {torch.__version__} (TorchScript-based)",
+    manifest: dict[str, Any] = {"format": FORMAT, "run": str(root.resolve()),
+                                "exporter": f"torch {torch.__version__} (TorchScript-based)",
                                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "models": {}, "encoders": {},
                                 "perception": None}
     folders: list[str] = []
@@ -198,8 +204,7 @@ def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], 
     manifest["sources"] = file_digests(root, sorted(set(folders)))
     manifest["folders"] = model_folders(root)
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    out = root / EXPORT_DIR
-    old = root / f"{EXPORT_DIR}.old"
+    old = out.with_name(out.name + ".old")
     shutil.rmtree(old, ignore_errors=True)
     if out.exists():
         out.rename(old)

@@ -1,6 +1,7 @@
 """A run folder's networks on ONNX Runtime: the learned policies without importing torch.
 
-``ultrahit export-onnx RUN`` (:mod:`.onnx_export`) writes ``RUN/onnx/``; :func:`load_onnx_run`
+``ultrahit export-onnx RUN`` (:mod:`.onnx_export`) writes the run's export into the cache
+(:func:`export_dir`: ``.cache/onnx/NAME-HASH/``, or under ``$ULTRAHIT_CACHE``); :func:`load_onnx_run`
 reads it into an :class:`OnnxRun`, which offers the policy what the torch loader's
 :class:`~.run.LoadedRun` offers (:class:`~.run_folder.RuntimeModels`: NumPy in, NumPy out), so
 the decision logic is one. The point is memory: ``import torch`` maps ~670 MB into a process
@@ -35,10 +36,12 @@ from .run_folder import (
     window_length,
 )
 
-__all__ = ["EXPORT_DIR", "MANIFEST", "OnnxRun", "export_problem", "load_onnx_run", "model_folders",
+__all__ = ["CACHE_ENV", "EXPORT_DIR", "MANIFEST", "OnnxRun", "cache_dir", "export_dir", "export_problem",
+           "load_onnx_run", "model_folders",
            "onnxruntime_available"]
 
-EXPORT_DIR = "onnx"  #: the sub-folder of a run folder that holds its ONNX export
+EXPORT_DIR = "onnx"  #: the sub-folder of the cache that holds the ONNX exports
+CACHE_ENV = "ULTRAHIT_CACHE"  #: environment variable naming the cache folder (default: .cache/ at the repository root)
 MANIFEST = "manifest.json"
 FORMAT = 1  #: the export layout this module reads
 _CHECKPOINT_FILES = ("config.json", "model.safetensors")
@@ -68,13 +71,26 @@ def file_digests(root: Path, folders: list[str]) -> dict[str, str]:
     return out
 
 
+def cache_dir() -> Path:
+    """Where derived files live: ``$ULTRAHIT_CACHE``, else ``.cache/`` at the repository root."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path(__file__).resolve().parents[3] / ".cache"
+
+
+def export_dir(root: str | os.PathLike[str]) -> Path:
+    """The folder of a run folder's ONNX export: in the cache, named by the run folder's name and
+    its resolved path. Outside the run folder, so that exporting never changes a run (a shipped
+    model stays what is committed, a read-only install can still be exported)."""
+    path = Path(root).resolve()
+    return cache_dir() / EXPORT_DIR / f"{path.name}-{hashlib.sha1(str(path).encode()).hexdigest()[:12]}"
+
+
 def model_folders(root: Path) -> list[str]:
     """Every checkpoint folder of the run (``stop/pretrained_model``, ``e2e/encoder/pretrained_model``...):
     an export made before one was added or removed is stale."""
     root = Path(root)
     found = [*root.glob("*/pretrained_model/config.json"), *root.glob("*/*/pretrained_model/config.json")]
-    rel = [p.parent.relative_to(root) for p in found]
-    return sorted(r.as_posix() for r in rel if r.parts[0] not in (EXPORT_DIR, f"{EXPORT_DIR}.tmp", f"{EXPORT_DIR}.old"))
+    return sorted(p.parent.relative_to(root).as_posix() for p in found)
 
 
 def _graph_files(manifest: dict[str, Any]) -> list[str]:
@@ -86,7 +102,7 @@ def _graph_files(manifest: dict[str, Any]) -> list[str]:
 
 
 def _read_manifest(root: Path) -> dict[str, Any]:
-    path = root / EXPORT_DIR / MANIFEST
+    path = export_dir(root) / MANIFEST
     try:
         manifest = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -101,7 +117,7 @@ def export_problem(run: str | os.PathLike[str] | None) -> str | None:
     """Why the run folder's ONNX export cannot be used (``None``: it can): absent, of another
     format, or made from checkpoints that have changed since."""
     root = resolve_run(run)
-    if not (root / EXPORT_DIR / MANIFEST).is_file():
+    if not (export_dir(root) / MANIFEST).is_file():
         return f"{root} has no ONNX export (write it with `ultrahit export-onnx {root}`)"
     try:
         manifest = _read_manifest(root)
@@ -110,7 +126,7 @@ def export_problem(run: str | os.PathLike[str] | None) -> str | None:
     recorded = manifest.get("sources") or {}
     if not recorded or not manifest.get("models"):
         return f"the ONNX export of {root} records no models: re-export with `ultrahit export-onnx {root}`"
-    missing = [f for f in _graph_files(manifest) if not (root / EXPORT_DIR / f).is_file()]
+    missing = [f for f in _graph_files(manifest) if not (export_dir(root) / f).is_file()]
     if missing:
         return (f"the ONNX export of {root} lacks {', '.join(missing[:3])}: re-export with "
                 f"`ultrahit export-onnx {root}`")
@@ -162,7 +178,7 @@ class OnnxRun:
                  manifest: dict[str, Any], names: list[str], threads: int | None, perception: bool = True) -> None:
         self.root, self.seq_len, self.source_size, self.runtime = root, seq_len, source_size, runtime
         self.manifest = manifest
-        folder = root / EXPORT_DIR
+        folder = export_dir(root)
 
         def session(file: str) -> Any:
             try:
