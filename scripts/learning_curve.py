@@ -132,9 +132,11 @@ def _plot(points: list[dict[str, Any]], path: Path) -> Path | None:
     ax.set_ylabel("val Final-ICA (%)")
     ax.set_ylim(0, 100)
     ax.set_title("Closed-loop val success against training anatomies")
-    ax.legend(fontsize=7, loc="lower right")
-    for p in points:
-        ax.annotate(f"{p['frames'] / 1000:.0f}k frames", (p["anatomies"], 3), fontsize=6, ha="center")
+    ax.legend(fontsize=7, loc="lower left")
+    for p in points:  # each point's training frames, under its lowest marker (clear of the legend)
+        low = min(100 * p[k]["final"] / max(p[k]["n"], 1) for k in ("exact", "perception") if k in p)
+        ax.annotate(f"{p['frames'] / 1000:.0f}k frames", (p["anatomies"], max(low - 14, 2)), fontsize=6,
+                    ha="center")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
