@@ -56,6 +56,24 @@ def onnxruntime_available() -> bool:
     return True
 
 
+# (resolved path, inode, size, mtime in ns) -> SHA-256: choosing a backend and then loading the
+# export both check it, and a console loads a policy per scan batch; a file is read again only
+# when it has changed.
+_DIGESTS: dict[tuple[str, int, int, int], str] = {}
+
+
+def _sha256(path: Path) -> str:
+    st = path.stat()
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _DIGESTS:
+        h = hashlib.sha256()
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key]
+
+
 def file_digests(root: Path, folders: list[str]) -> dict[str, str]:
     """SHA-256 of the checkpoint files of ``folders`` (paths relative to ``root``)."""
     out = {}
@@ -63,11 +81,7 @@ def file_digests(root: Path, folders: list[str]) -> dict[str, str]:
         for name in _CHECKPOINT_FILES:
             path = Path(root) / folder / name
             if path.is_file():
-                h = hashlib.sha256()
-                with path.open("rb") as f:
-                    for block in iter(lambda: f.read(1 << 20), b""):
-                        h.update(block)
-                out[f"{folder}/{name}"] = h.hexdigest()
+                out[f"{folder}/{name}"] = _sha256(path)
     return out
 
 
