@@ -10,10 +10,12 @@ MODEL := models/ultrahit-cpu
 
 .PHONY: setup onnx run lint test test-slow bench clean
 
+# --no-cache-dir: torch's CUDA build pulls ~4 GB of wheels; a cached copy beside the installed
+# one would double what a fresh machine needs on disk.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet --no-cache-dir --upgrade pip
+	$(BIN)/pip install --quiet --no-cache-dir -e '.[dev]'
 	$(BIN)/ultrahit warm
 	touch $(STAMP)
 
