@@ -248,3 +248,40 @@ def test_a_variant_weighted_pretraining_runs_and_records_its_weight(state_data, 
     pretrain([state_data], get_pretrain_preset("tiny", {"epochs": 1, "variant_weight": 3.0}), out, **QUIET)
     rec = json.loads((out / "pretrain.json").read_text())
     assert rec["recipe"]["variant_weight"] == 3.0 and (out / "pretrained_model" / "model.safetensors").is_file()
+
+
+def _data(subjects, split):
+    from ultrahit.training.pretrain import NS, PretrainData
+    n = len(subjects)
+    return PretrainData(frames=np.arange(n, dtype=np.uint8)[:, None, None].repeat(4, 1).repeat(4, 2),
+                        split=np.array(split), stage=np.ones(n, np.int64), state=np.zeros((n, NS), np.float32),
+                        state_mask=np.ones((n, NS), bool), view_scores=np.zeros((n, 2), np.float32),
+                        success=np.full(n, np.nan, np.float32), datasets=[],
+                        variant=np.array(["none"] * n, dtype=object), subject=np.array(subjects, dtype=object))
+
+
+def test_train_subjects_keeps_nested_anatomies_across_datasets_and_every_val_frame():
+    subjects = [f"C{i:04d}" for i in range(10) for _ in range(3)] + ["S0140"] * 2
+    split = ["train"] * 30 + ["val"] * 2
+    small, large = _data(subjects, split), _data(subjects, split)
+    kept3, kept7 = small.keep_train_subjects(3), large.keep_train_subjects(7)
+    assert len(kept3) == 3 and set(kept3) <= set(kept7)  # a curve's points grow by adding anatomies
+    assert sorted(set(small.subject[small.split == "train"].tolist())) == kept3
+    assert (small.split == "train").sum() == 9 and (small.split == "val").sum() == 2
+    assert len(small.frames) == len(small.state) == len(small.variant) == 11  # every field follows
+    with pytest.raises(TrainingDataError, match="hold 10 training anatomies"):
+        _data(subjects, split).keep_train_subjects(11)
+    assert "train_subjects" not in get_pretrain_preset("cpu").recipe()  # older folders resume unchanged
+    with pytest.raises(ValueError, match="train_subjects must be a positive integer"):
+        get_pretrain_preset("cpu", {"train_subjects": 0})
+
+
+def test_a_pretraining_on_fewer_anatomies_trains_on_fewer_frames(state_data, tmp_path):
+    lines = []
+    out = tmp_path / "few"
+    pretrain([state_data], get_pretrain_preset("tiny", {"epochs": 1, "train_subjects": 1}), out, log=lines.append)
+    assert any("train_subjects 1: the train frames of 1 anatomies" in s for s in lines)
+    rec = json.loads((out / "pretrain.json").read_text())
+    assert rec["recipe"]["train_subjects"] == 1
+    every = [int(s.split()[1]) for s in lines if s.startswith("pretrain: ") and " train / " in s]
+    assert every and every[0] < sum(r["train_frames"] for r in rec["datasets"])

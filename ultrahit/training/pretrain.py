@@ -84,6 +84,10 @@ class PretrainConfig:
             plain ICA (1: every frame once per epoch, shuffled; else drawn with replacement,
             an epoch the same number of frames). The variants are a quarter of the anatomies
             and where the learned policy fails most.
+        train_subjects: train on the frames of this many training anatomies only (``None``:
+            all), drawn from the union of every dataset's training anatomies by a seeded
+            permutation of their sorted ids, so a smaller set is inside a larger one; val frames
+            are kept whole. A perception learning curve and resolution studies use it.
     """
 
     name: str = "cpu"
@@ -111,6 +115,7 @@ class PretrainConfig:
     threads: int = 1
     init: str | None = None
     variant_weight: float = 1.0
+    train_subjects: int | None = None
 
     def __post_init__(self) -> None:
         for k in ("epochs", "batch_size", "threads"):
@@ -124,6 +129,9 @@ class PretrainConfig:
             raise ValueError("gain_db, tgc_db and speckle_db must be >= 0 and display_range_db > 0")
         if not 0.0 < self.variant_weight <= 20.0:
             raise ValueError(f"variant_weight must be in (0, 20], got {self.variant_weight!r}")
+        n = self.train_subjects
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"train_subjects must be a positive integer (or None: all), got {n!r}")
         if not 0.0 <= self.shift < 0.25:
             raise ValueError(f"shift must be a fraction of the side in [0, 0.25), got {self.shift!r}")
         self.model_config()  # the encoder kind, size and head, checked by the model's config
@@ -137,6 +145,8 @@ class PretrainConfig:
         out = {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
         if self.variant_weight == 1.0:  # as folders written before it existed record it
             del out["variant_weight"]
+        if self.train_subjects is None:
+            del out["train_subjects"]
         return out
 
 
@@ -166,6 +176,24 @@ class PretrainData:
     success: np.ndarray  # float32 [N], NaN where the dataset has no success test
     datasets: list[dict[str, Any]]
     variant: np.ndarray | None = None  # the subject's ICA variant per frame ("unknown" without its parameters)
+    subject: np.ndarray | None = None  # the subject id per frame
+
+    def keep_train_subjects(self, n: int, seed: int = 0) -> list[str]:
+        """Drop the training frames of all but ``n`` training anatomies (val frames stay); the
+        ``n`` are a seeded permutation's first of the sorted ids, nested across ``n``. Returns them."""
+        if self.subject is None:
+            raise TrainingDataError("train_subjects needs the subject of every frame; these data carry none")
+        subjects = sorted(set(self.subject[self.split == "train"].tolist()))
+        if not 1 <= n <= len(subjects):
+            raise TrainingDataError(f"train_subjects {n}: the datasets hold {len(subjects)} training anatomies "
+                                    f"(give 1..{len(subjects)}, or leave it out for all)")
+        order = np.random.default_rng(seed).permutation(len(subjects))
+        kept = sorted(subjects[i] for i in order[:n])
+        keep = (self.split != "train") | np.isin(self.subject, kept)
+        for f in ("frames", "split", "stage", "state", "state_mask", "view_scores", "success", "variant", "subject"):
+            if getattr(self, f) is not None:
+                setattr(self, f, getattr(self, f)[keep])
+        return kept
 
 
 def state_targets(raw: np.ndarray, stage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +246,7 @@ def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
         variant = np.array([variant_of.get(s, "unknown") for s in table.subject[keep].tolist()], dtype=object)
         parts.append({"frames": table.frames[keep], "split": table.split[keep], "stage": stage, "state": state,
                       "state_mask": mask, "view_scores": table.view_scores[keep], "success": success,
-                      "variant": variant})
+                      "variant": variant, "subject": table.subject[keep]})
         records.append({"path": recorded_path(root), "fingerprint": table.fingerprint, "success_test": has_success,
                         **{f"{s}_frames": int((table.split == s).sum()) for s in ("train", "val")}})
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -370,6 +398,9 @@ def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, r
         _start_from(model, Path(cfg.init), cfg)
         log(f"pretrain: weights start from {cfg.init}")
     d = load_data(paths, cfg.img_size)
+    if cfg.train_subjects is not None:
+        kept = d.keep_train_subjects(cfg.train_subjects, cfg.seed)
+        log(f"pretrain: train_subjects {cfg.train_subjects}: the train frames of {len(kept)} anatomies")
     fps = [r["fingerprint"] for r in d.datasets]
     if prev and [r["fingerprint"] for r in prev["datasets"]] != fps:
         raise ValueError(f"{out} was pre-trained on {[r['path'] for r in prev['datasets']]}; these datasets differ "
