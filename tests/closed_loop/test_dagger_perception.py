@@ -79,3 +79,17 @@ def test_without_perception_rounds_the_round_carries_the_perception_over_unchang
     comp = composed_entry(composed_run, rd, rec)["composed"]
     assert comp["perception"] == base["perception"] and comp["perception_fingerprint"] == base["perception_fingerprint"]
     assert composed_entry(composed_run, rd, None) == {}
+
+
+def test_perception_rounds_weigh_the_aggregate_against_the_view_datasets(composed_run):
+    from ultrahit.closed_loop.dagger.perception import perception_recipe
+    cfg = DaggerConfig(perception_epochs=1, perception_data=("data/views",), perception_shares=(1, 1),
+                       perception_epoch_frames=200_000)
+    recipe = perception_recipe(composed_run, cfg)
+    assert recipe.dataset_shares == (1.0, 1.0) and recipe.epoch_frames == 200_000 and recipe.train_subjects is None
+    with pytest.raises(ValueError, match="one share for the aggregate and one for each perception_data"):
+        DaggerConfig(perception_epochs=1, perception_data=("data/views",), perception_shares=(1.0,))
+    with pytest.raises(ValueError, match="perception_shares is read only by perception rounds"):
+        DaggerConfig(perception_shares=(1.0,))
+    with pytest.raises(ValueError, match="perception_epoch_frames must be a positive integer"):
+        DaggerConfig(perception_epochs=1, perception_epoch_frames=0)

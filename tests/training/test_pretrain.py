@@ -285,3 +285,24 @@ def test_a_pretraining_on_fewer_anatomies_trains_on_fewer_frames(state_data, tmp
     assert rec["recipe"]["train_subjects"] == 1
     every = [int(s.split()[1]) for s in lines if s.startswith("pretrain: ") and " train / " in s]
     assert every and every[0] < sum(r["train_frames"] for r in rec["datasets"])
+
+
+def test_dataset_shares_give_each_dataset_its_part_of_an_epoch_whatever_its_size():
+    from ultrahit.training.pretrain import _share_weights
+    dataset = np.array([0] * 90 + [1] * 10)
+    variant = np.where(np.arange(100) % 2 == 0, 2.0, 1.0)  # the variant weighting stays within a dataset
+    w = _share_weights(dataset, (1.0, 1.0), variant, lambda s: None)
+    assert np.isclose(w[dataset == 0].sum(), w[dataset == 1].sum())
+    assert np.isclose(w[0] / w[1], 2.0)
+    with pytest.raises(ValueError, match="2 entries for 3 datasets"):
+        _share_weights(np.array([0, 1, 2]), (1.0, 1.0), None, lambda s: None)
+    with pytest.raises(ValueError, match="dataset_shares must be >= 0"):
+        get_pretrain_preset("cpu", {"dataset_shares": [-1, 2]})
+    assert not {"dataset_shares", "epoch_frames"} & set(get_pretrain_preset("cpu").recipe())
+
+
+def test_an_epoch_can_be_shorter_than_the_train_frames(state_data, tmp_path):
+    steps = []
+    cfg = get_pretrain_preset("tiny", {"epochs": 1, "epoch_frames": 32, "dataset_shares": [3, 1]})
+    pretrain([state_data, state_data], cfg, tmp_path / "short", on_step=lambda e, b: steps.append(b), **QUIET)
+    assert len(steps) == 2  # 32 frames at the tiny preset's batch of 16

@@ -62,6 +62,8 @@ class FitSpec:
         select: validation metric (higher is better) that picks the saved model.
         sample_weights: per-sample weights for sampling with replacement (``None``: a
             shuffled pass over every sample).
+        epoch_size: samples drawn per epoch (``None``: ``n_train``); fewer than ``n_train``
+            without weights: the first of a fresh permutation each epoch.
         train_config: saved as ``train_config.json`` beside the weights.
     """
 
@@ -76,6 +78,7 @@ class FitSpec:
     seed: int = 0
     select: str = "accuracy"
     sample_weights: np.ndarray | None = None
+    epoch_size: int | None = None
     train_config: dict[str, Any] = field(default_factory=dict)
 
 
@@ -135,11 +138,14 @@ def fit(model: nn.Module, spec: FitSpec, step: StepFn, validate: ValFn, device: 
     for epoch in range(start, spec.epochs):
         rng = np.random.default_rng([spec.seed, epoch])
         torch.manual_seed(spec.seed * 1000 + epoch)
+        size = spec.epoch_size or spec.n_train
         if spec.sample_weights is not None:
             p = spec.sample_weights / spec.sample_weights.sum()
-            order = rng.choice(spec.n_train, size=spec.n_train, replace=True, p=p)
+            order = rng.choice(spec.n_train, size=size, replace=True, p=p)
+        elif size <= spec.n_train:
+            order = rng.permutation(spec.n_train)[:size]
         else:
-            order = rng.permutation(spec.n_train)
+            order = rng.choice(spec.n_train, size=size, replace=True)
         order = order[rank::world]
         n_batches = max(1, math.ceil(len(order) / spec.batch_size))
         model.train()

@@ -88,6 +88,11 @@ class PretrainConfig:
             all), drawn from the union of every dataset's training anatomies by a seeded
             permutation of their sorted ids, so a smaller set is inside a larger one; val frames
             are kept whole. A perception learning curve and resolution studies use it.
+        dataset_shares: the share of each epoch drawn from each ``--data`` dataset's train
+            frames, in their order (with replacement; empty: every frame as likely as any
+            other). A small DAgger aggregate beside a large view dataset keeps its weight.
+        epoch_frames: frames per epoch (``None``: the train frames), so an epoch over a large
+            view dataset stays short enough to checkpoint.
     """
 
     name: str = "cpu"
@@ -116,6 +121,8 @@ class PretrainConfig:
     init: str | None = None
     variant_weight: float = 1.0
     train_subjects: int | None = None
+    dataset_shares: tuple[float, ...] = ()
+    epoch_frames: int | None = None
 
     def __post_init__(self) -> None:
         for k in ("epochs", "batch_size", "threads"):
@@ -132,6 +139,12 @@ class PretrainConfig:
         n = self.train_subjects
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise ValueError(f"train_subjects must be a positive integer (or None: all), got {n!r}")
+        object.__setattr__(self, "dataset_shares", tuple(float(x) for x in self.dataset_shares))
+        if self.dataset_shares and (min(self.dataset_shares) < 0 or sum(self.dataset_shares) <= 0):
+            raise ValueError(f"dataset_shares must be >= 0 with a positive sum, got {list(self.dataset_shares)}")
+        e = self.epoch_frames
+        if e is not None and (isinstance(e, bool) or not isinstance(e, int) or e < 1):
+            raise ValueError(f"epoch_frames must be a positive integer (or None: the train frames), got {e!r}")
         if not 0.0 <= self.shift < 0.25:
             raise ValueError(f"shift must be a fraction of the side in [0, 0.25), got {self.shift!r}")
         self.model_config()  # the encoder kind, size and head, checked by the model's config
@@ -145,8 +158,9 @@ class PretrainConfig:
         out = {k: v for k, v in asdict(self).items() if k not in ("device", "threads")}
         if self.variant_weight == 1.0:  # as folders written before it existed record it
             del out["variant_weight"]
-        if self.train_subjects is None:
-            del out["train_subjects"]
+        for k, unset in (("train_subjects", None), ("dataset_shares", ()), ("epoch_frames", None)):
+            if out[k] == unset:
+                del out[k]
         return out
 
 
@@ -177,6 +191,7 @@ class PretrainData:
     datasets: list[dict[str, Any]]
     variant: np.ndarray | None = None  # the subject's ICA variant per frame ("unknown" without its parameters)
     subject: np.ndarray | None = None  # the subject id per frame
+    dataset: np.ndarray | None = None  # the index of the frame's dataset in the list loaded
 
     def keep_train_subjects(self, n: int, seed: int = 0) -> list[str]:
         """Drop the training frames of all but ``n`` training anatomies (val frames stay); the
@@ -185,7 +200,8 @@ class PretrainData:
             raise TrainingDataError("train_subjects needs the subject of every frame; these data carry none")
         kept = pick_train_subjects(self.subject[self.split == "train"].tolist(), n, seed)
         keep = (self.split != "train") | np.isin(self.subject, kept)
-        for f in ("frames", "split", "stage", "state", "state_mask", "view_scores", "success", "variant", "subject"):
+        for f in ("frames", "split", "stage", "state", "state_mask", "view_scores", "success", "variant", "subject",
+                  "dataset"):
             if getattr(self, f) is not None:
                 setattr(self, f, getattr(self, f)[keep])
         return kept
@@ -237,7 +253,7 @@ def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
     """Decode every dataset at ``img_size`` and build the targets; test episodes are dropped."""
     parts: list[dict[str, np.ndarray]] = []
     records = []
-    for root in paths:
+    for k, root in enumerate(paths):
         table = FrameTable.load(root, img_size)
         feats = table.reader.schema.features
         if EXPERT_STATE_KEY not in feats:
@@ -253,7 +269,7 @@ def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
         variant = np.array([variant_of.get(s, "unknown") for s in table.subject[keep].tolist()], dtype=object)
         parts.append({"frames": table.frames[keep], "split": table.split[keep], "stage": stage, "state": state,
                       "state_mask": mask, "view_scores": table.view_scores[keep], "success": success,
-                      "variant": variant, "subject": table.subject[keep]})
+                      "variant": variant, "subject": table.subject[keep], "dataset": np.full(len(stage), k)})
         records.append({"path": recorded_path(root), "fingerprint": table.fingerprint, "success_test": has_success,
                         **{f"{s}_frames": int((table.split == s).sum()) for s in ("train", "val")}})
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -370,6 +386,26 @@ def evaluate(pred: np.ndarray, d: PretrainData, idx: np.ndarray) -> dict[str, fl
     return {k: (v if np.isfinite(v) else None) for k, v in out.items()}
 
 
+def _share_weights(dataset: np.ndarray, shares: Sequence[float], weights: np.ndarray | None,
+                   log: Callable[[str], None]) -> np.ndarray:
+    """Per-frame draw weights that give dataset ``k`` the share ``shares[k]`` of an epoch, keeping
+    the relative weights (the variant weighting) within each dataset."""
+    n_sets = int(dataset.max()) + 1 if len(dataset) else 0
+    if len(shares) != n_sets:
+        raise ValueError(f"dataset_shares has {len(shares)} entries for {n_sets} datasets (--data): give one each")
+    w = np.ones(len(dataset)) if weights is None else weights.astype(np.float64)
+    out = np.zeros(len(dataset))
+    for k, share in enumerate(shares):
+        sel = dataset == k
+        if share > 0 and not sel.any():
+            raise TrainingDataError(f"dataset_shares: dataset {k + 1} has no train frames to draw its share from")
+        if sel.any():
+            out[sel] = share * w[sel] / w[sel].sum()
+    log("pretrain: each epoch draws " + ", ".join(f"{s / sum(shares):.0%} from dataset {k + 1}"
+                                                 for k, s in enumerate(shares)))
+    return out
+
+
 def _start_from(model: MultiTaskEncoder, folder: Path, cfg: PretrainConfig) -> None:
     """Copy the weights of the earlier pre-training ``folder`` into ``model`` (same configuration)."""
     if (folder / "pretrained_model" / "config.json").is_file():
@@ -439,8 +475,10 @@ def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, r
         weights = np.where(varied, cfg.variant_weight, 1.0)
         log(f"pretrain: {varied.mean():.0%} of the train frames show an ICA variant, drawn {cfg.variant_weight:g}x "
             f"as often: {float(weights[varied].sum() / weights.sum()):.0%} of each epoch")
+    if cfg.dataset_shares:
+        weights = _share_weights(d.dataset[tr], cfg.dataset_shares, weights, log)
     spec = FitSpec("pretrain", out, len(tr), cfg.epochs, cfg.batch_size, cfg.lr, cfg.weight_decay, cfg.min_lr,
-                   seed=cfg.seed, select="state_r2", sample_weights=weights,
+                   seed=cfg.seed, select="state_r2", sample_weights=weights, epoch_size=cfg.epoch_frames,
                    train_config={"preset": cfg.name, "img_size": cfg.img_size, "datasets": d.datasets,
                                  "targets": "ultrahit.training.pretrain (state features masked by stage)"})
     res = fit(model, spec, step, validate, device, resume, on_step, log)

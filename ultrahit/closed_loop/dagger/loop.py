@@ -111,6 +111,10 @@ class DaggerConfig:
         perception_lr: that fine-tuning's learning rate (``None``: its pre-training's).
         perception_data: further datasets with ``label.expert_state`` (e.g. the perception's
             own view datasets) that the perception rounds also train on.
+        perception_shares: the share of each perception epoch drawn from the aggregate and
+            from each ``perception_data`` dataset, in that order (empty: every frame as likely),
+            so a view dataset ten times the aggregate does not drown the policy's own states.
+        perception_epoch_frames: frames per perception epoch (``None``: all of them).
         cohort_subjects: training anatomies of the cohort (:mod:`ultrahit.anatomy.cohort`, the
             ``C`` ids of ``ultrahit generate --cohort``) rolled out each round besides the first
             ``train_subjects`` train subjects (which may then be 0): round k takes the k-th block
@@ -144,6 +148,8 @@ class DaggerConfig:
     perception_epochs: int = 0
     perception_lr: float | None = None
     perception_data: tuple[str, ...] = ()
+    perception_shares: tuple[float, ...] = ()
+    perception_epoch_frames: int | None = None
     cohort_subjects: int = 0
     cohort_seed: int = 1
     variants: tuple[str, ...] = ()
@@ -178,8 +184,17 @@ class DaggerConfig:
             if (v is not None or k == "lr") and not 0.0 < v < 1.0:
                 raise ValueError(f"DaggerConfig.{k} must be in (0, 1), got {v!r}")
         object.__setattr__(self, "perception_data", tuple(str(d) for d in self.perception_data))
-        if self.perception_data and not self.perception_epochs:
-            raise ValueError("DaggerConfig.perception_data is read only by perception rounds (perception_epochs > 0)")
+        object.__setattr__(self, "perception_shares", tuple(float(x) for x in self.perception_shares))
+        e = self.perception_epoch_frames
+        if e is not None and (isinstance(e, bool) or not isinstance(e, int) or e < 1):
+            raise ValueError(f"DaggerConfig.perception_epoch_frames must be a positive integer or None, got {e!r}")
+        for k in ("perception_data", "perception_shares", "perception_epoch_frames"):
+            if getattr(self, k) and not self.perception_epochs:
+                raise ValueError(f"DaggerConfig.{k} is read only by perception rounds (perception_epochs > 0)")
+        if self.perception_shares and len(self.perception_shares) != 1 + len(self.perception_data):
+            raise ValueError(f"DaggerConfig.perception_shares takes one share for the aggregate and one for each "
+                             f"perception_data dataset ({1 + len(self.perception_data)}), got "
+                             f"{list(self.perception_shares)}")
 
     def beta(self, round_: int) -> float:
         """Probability that the expert's action is executed in round ``round_`` (>= 1)."""

@@ -40,6 +40,8 @@ class PerceptionSettings(Protocol):
     perception_epochs: int
     perception_lr: float | None
     perception_data: tuple[str, ...]
+    perception_shares: tuple[float, ...]
+    perception_epoch_frames: int | None
     threads: int
 
 __all__ = ["PERCEPTION_TRAIN", "composed_entry", "heads_record", "is_composed", "perception_recipe",
@@ -112,7 +114,8 @@ def perception_recipe(run_dir: Path, cfg: PerceptionSettings) -> PretrainConfig:
                        dropout=mc.dropout)
     # init must read the same on a resume (pretrain compares it), hence the resolved path
     return replace(base, epochs=cfg.perception_epochs, lr=cfg.perception_lr or base.lr, init=str(model.resolve()),
-                   device="auto", threads=cfg.threads)
+                   device="auto", threads=cfg.threads, train_subjects=None,
+                   dataset_shares=cfg.perception_shares, epoch_frames=cfg.perception_epoch_frames)
 
 
 def _copy_tree(src: Path, dst: Path) -> None:
