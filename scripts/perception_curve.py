@@ -44,7 +44,7 @@ def train_counts(data: list[Path], n: int | None, seed: int = 0) -> tuple[int, i
     """(training anatomies, training frames) that ``pretrain --set train_subjects=n`` trains on,
     from the episode tables alone (no frame decoded)."""
     from ultrahit.data.reader import DatasetReader
-    from ultrahit.training.pretrain import pick_train_subjects
+    from ultrahit.training.data import pick_train_subjects
     rows = [r for root in data for r in DatasetReader(root).all_episode_rows if r["split"] == "train"]
     kept = set(r["subject_id"] for r in rows) if n is None else set(
         pick_train_subjects([r["subject_id"] for r in rows], n, seed))

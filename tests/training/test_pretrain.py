@@ -269,7 +269,7 @@ def test_train_subjects_keeps_nested_anatomies_across_datasets_and_every_val_fra
     assert sorted(set(small.subject[small.split == "train"].tolist())) == kept3
     assert (small.split == "train").sum() == 9 and (small.split == "val").sum() == 2
     assert len(small.frames) == len(small.state) == len(small.variant) == 11  # every field follows
-    with pytest.raises(TrainingDataError, match="hold 10 training anatomies"):
+    with pytest.raises(TrainingDataError, match="together has 10 training anatomies"):
         _data(subjects, split).keep_train_subjects(11)
     assert "train_subjects" not in get_pretrain_preset("cpu").recipe()  # older folders resume unchanged
     with pytest.raises(ValueError, match="train_subjects must be a positive integer"):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,18 @@ def dataset_fingerprint(root: Path) -> str:
     for p in sorted((root / "meta" / "episodes").rglob("*.parquet")):
         h.update(p.read_bytes())
     return h.hexdigest()[:16]
+
+
+def pick_train_subjects(train_subjects: Sequence[str], n: int, seed: int = 0, where: str = "the data") -> list[str]:
+    """The ``n`` anatomies ``train_subjects=n`` keeps of these training subject ids (repeats
+    allowed): the first ``n`` of a seeded permutation of the sorted distinct ids, so the set
+    for a smaller ``n`` is inside that of a larger one. ``where`` names the data in the error."""
+    subjects = sorted(set(train_subjects))
+    if not 1 <= n <= len(subjects):
+        raise TrainingDataError(f"train_subjects {n}: {where} has {len(subjects)} training anatomies "
+                                f"(give 1..{len(subjects)}, or leave it out for all)")
+    order = np.random.default_rng(seed).permutation(len(subjects))
+    return sorted(subjects[i] for i in order[:n])
 
 
 @dataclass
@@ -166,12 +179,7 @@ class FrameTable:
         move to the split ``unused`` (val frames are untouched). The draw is a seeded
         permutation of the sorted subject ids, so the ``n`` kept for a smaller ``n`` are among
         those of a larger one. Returns the kept ids."""
-        subjects = sorted(set(self.subject[self.split == "train"].tolist()))
-        if not 1 <= n <= len(subjects):
-            raise TrainingDataError(f"train_subjects {n}: dataset {self.root} has {len(subjects)} training "
-                                    f"anatomies (give 1..{len(subjects)}, or leave it out for all)")
-        order = np.random.default_rng(seed).permutation(len(subjects))
-        kept = sorted(subjects[i] for i in order[:n])
+        kept = pick_train_subjects(self.subject[self.split == "train"].tolist(), n, seed, f"dataset {self.root}")
         drop = (self.split == "train") & ~np.isin(self.subject, kept)
         self.split = np.where(drop, "unused", self.split)
         return kept

@@ -42,7 +42,7 @@ from ..data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_KEY
 from ..models import CheckpointError, EncoderConfig, MultiTaskConfig, MultiTaskEncoder, load_pretrained
 from ..models.encoders import BINARY_ESTIMATES, ESTIMATE_NAMES, STATE_TARGET_NAMES
 from ..policies.expert_rule import state_features
-from .data import FrameTable, TrainingDataError
+from .data import FrameTable, TrainingDataError, pick_train_subjects
 from .loop import FitSpec, fit, pick_device
 from .metrics import binary_metrics
 from .report import write_pretrain_card, write_pretrain_curves
@@ -198,25 +198,13 @@ class PretrainData:
         ``n`` are a seeded permutation's first of the sorted ids, nested across ``n``. Returns them."""
         if self.subject is None:
             raise TrainingDataError("train_subjects needs the subject of every frame; these data carry none")
-        kept = pick_train_subjects(self.subject[self.split == "train"].tolist(), n, seed)
+        kept = pick_train_subjects(self.subject[self.split == "train"].tolist(), n, seed, "the datasets together")
         keep = (self.split != "train") | np.isin(self.subject, kept)
         for f in ("frames", "split", "stage", "state", "state_mask", "view_scores", "success", "variant", "subject",
                   "dataset"):
             if getattr(self, f) is not None:
                 setattr(self, f, getattr(self, f)[keep])
         return kept
-
-
-def pick_train_subjects(train_subjects: Sequence[str], n: int, seed: int = 0) -> list[str]:
-    """The ``n`` anatomies ``train_subjects=n`` keeps of these training subject ids (repeats
-    allowed): the first ``n`` of a seeded permutation of the sorted distinct ids, so the set
-    for a smaller ``n`` is inside that of a larger one."""
-    subjects = sorted(set(train_subjects))
-    if not 1 <= n <= len(subjects):
-        raise TrainingDataError(f"train_subjects {n}: the datasets hold {len(subjects)} training anatomies "
-                                f"(give 1..{len(subjects)}, or leave it out for all)")
-    order = np.random.default_rng(seed).permutation(len(subjects))
-    return sorted(subjects[i] for i in order[:n])
 
 
 def state_targets(raw: np.ndarray, stage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
