@@ -18,6 +18,7 @@ from ultrahit.training.pretrain import (
     TARGET_NAMES,
     augment,
     get_pretrain_preset,
+    load_data,
     pretrain,
     state_targets,
 )
@@ -285,6 +286,16 @@ def test_a_pretraining_on_fewer_anatomies_trains_on_fewer_frames(state_data, tmp
     assert rec["recipe"]["train_subjects"] == 1
     every = [int(s.split()[1]) for s in lines if s.startswith("pretrain: ") and " train / " in s]
     assert every and every[0] < sum(r["train_frames"] for r in rec["datasets"])
+
+
+def test_a_subset_of_anatomies_decodes_only_its_frames_and_loads_what_the_full_decode_keeps(state_data):
+    full = load_data([state_data, state_data], 16)
+    full.keep_train_subjects(1)
+    sub = load_data([state_data, state_data], 16, train_subjects=1)
+    sub.keep_train_subjects(1)
+    for f in ("frames", "split", "subject", "state", "state_mask", "view_scores", "stage", "dataset"):
+        np.testing.assert_array_equal(getattr(sub, f), getattr(full, f), err_msg=f)
+    assert sub.frames.any(axis=(1, 2)).all()  # every frame kept was decoded, none left black
 
 
 def test_dataset_shares_give_each_dataset_its_part_of_an_epoch_whatever_its_size():

@@ -138,6 +138,15 @@ def test_frame_table_resizes_while_decoding_to_the_same_frames(data, threads):
         assert np.array_equal(arr, raw[start:start + len(arr)])
         n += len(arr)
     assert starts == sorted(starts) and n == len(raw)
+    # Only the episodes asked for are decoded; the others' frames stay black.
+    first = table.reader.all_episode_rows[0]
+    part = FrameTable.load(data, 32, decode_threads=threads,
+                           decode_episode=lambda r: r["episode_index"] == first["episode_index"])
+    lo, hi = first["dataset_from_index"], first["dataset_to_index"]
+    assert np.array_equal(part.frames[lo:hi], want[lo:hi])
+    assert not part.frames[hi:].any() and not part.frames[:lo].any()
+    with pytest.raises(ValueError, match="one flag per saved frame"):
+        next(iter_decoded(table.reader, "observation.images.ultrasound", threads, np.ones(3, bool)))
 
 
 def test_e2e_stop_weight_raises_the_stop_class_and_is_part_of_the_run(data, tmp_path, capsys):

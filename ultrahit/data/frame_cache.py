@@ -39,21 +39,35 @@ def fingerprint(reader: DatasetReader, key: str) -> str:
     return h.hexdigest()[:16]
 
 
-def iter_decoded(reader: DatasetReader, key: str, threads: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+def iter_decoded(reader: DatasetReader, key: str, threads: int = 1,
+                 wanted: np.ndarray | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(first_global_index, uint8 [n, H, W, C])`` per parquet row group, in dataset order.
 
     At most ``2 * threads`` groups are decoded ahead, so a consumer that shrinks each group
-    (a resize) never holds more than a few groups of full-size frames.
+    (a resize) never holds more than a few groups of full-size frames. ``wanted`` (bool per
+    global frame index) leaves the frames it marks ``False`` undecoded, as zeros: decoding is
+    most of the cost, so a caller that uses a subset of a large dataset pays for that subset.
     """
     ft = reader.schema.features.get(key)
     if ft is None or not ft.is_image:
         raise KeyError(f"{key!r} is not an image feature; images: {list(reader.schema.image_keys)}")
     channels = ft.shape[2]
 
+    if wanted is not None:
+        wanted = np.asarray(wanted, dtype=bool)
+        if wanted.shape != (reader.total_frames_all,):
+            raise ValueError(f"wanted must hold one flag per saved frame ({reader.total_frames_all}), "
+                             f"got shape {wanted.shape}")
+
     def work(item: tuple[int, list[bytes]]) -> tuple[int, np.ndarray]:
         start, blobs = item
-        return start, (np.stack([decode_png(b, channels) for b in blobs]) if blobs
-                       else np.empty((0, *ft.shape), np.uint8))
+        if wanted is None:
+            return start, (np.stack([decode_png(b, channels) for b in blobs]) if blobs
+                           else np.empty((0, *ft.shape), np.uint8))
+        out = np.zeros((len(blobs), *ft.shape), np.uint8)
+        for i in np.flatnonzero(wanted[start:start + len(blobs)]):
+            out[i] = decode_png(blobs[i], channels)
+        return start, out
 
     groups = reader.iter_image_groups(key)
     if threads <= 1:

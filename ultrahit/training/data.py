@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,9 +104,12 @@ class FrameTable:
 
     @classmethod
     def load(cls, root: str | Path, img_size: int, expected_source_size: tuple[int, int] | None = None,
-             decode_threads: int = 2, inputs: str = "image") -> "FrameTable":
+             decode_threads: int = 2, inputs: str = "image",
+             decode_episode: Callable[[dict], bool] | None = None) -> "FrameTable":
         """Decode every frame once and resize it (area) to ``img_size``; check what is needed.
-        ``inputs="expert_state"``: the expert's state features instead (no image decoded)."""
+        ``inputs="expert_state"``: the expert's state features instead (no image decoded).
+        ``decode_episode``: given an episode's metadata row, whether its frames are decoded;
+        the others' frames stay black (for a caller that drops them, such as a subset draw)."""
         if inputs not in INPUTS:
             raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {inputs!r}")
         root = Path(root)
@@ -133,7 +136,13 @@ class FrameTable:
             from ..policies.expert_rule import state_features
             frames = state_features(reader.column(EXPERT_STATE_KEY))
         else:
-            frames = cls._decode(reader, n, img_size, decode_threads)
+            wanted = None
+            if decode_episode is not None:
+                wanted = np.zeros(n, dtype=bool)
+                for r in reader.all_episode_rows:
+                    if decode_episode(r):
+                        wanted[r["dataset_from_index"]:r["dataset_to_index"]] = True
+            frames = cls._decode(reader, n, img_size, decode_threads, wanted)
         split = np.empty(n, dtype=object)
         subject = np.empty(n, dtype=object)
         for r in reader.all_episode_rows:
@@ -151,12 +160,13 @@ class FrameTable:
                    force, state, inputs)
 
     @staticmethod
-    def _decode(reader: DatasetReader, n: int, img_size: int, threads: int) -> np.ndarray:
-        """Every frame, decoded and area-resized to ``img_size`` (``uint8 [n, S, S]``)."""
+    def _decode(reader: DatasetReader, n: int, img_size: int, threads: int,
+                wanted: np.ndarray | None = None) -> np.ndarray:
+        """Every frame (those ``wanted``), decoded and area-resized to ``img_size`` (``uint8 [n, S, S]``)."""
         # Resized group by group as they are decoded: the full-size frames of a large aggregate
         # (DAgger: 62k frames of 256^2 = 4 GB) are never all in memory at once.
         frames = np.empty((n, img_size, img_size), dtype=np.uint8)
-        for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, threads):
+        for lo, raw in iter_decoded(reader, ULTRASOUND_IMAGE_KEY, threads, wanted):
             for a in range(0, len(raw), 512):
                 chunk = raw[a:a + 512, :, :, 0]
                 frames[lo + a:lo + a + len(chunk)] = resize_levels(chunk, img_size)[:, 0].astype(np.uint8)

@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from ..core.atomic import atomic_write_json
 from ..core.paths import recorded_path
 from ..core.settings import override, setting_changes
+from ..data import DatasetReader
 from ..data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_KEY
 from ..models import CheckpointError, EncoderConfig, MultiTaskConfig, MultiTaskEncoder, load_pretrained
 from ..models.encoders import BINARY_ESTIMATES, ESTIMATE_NAMES, STATE_TARGET_NAMES
@@ -237,12 +238,23 @@ def _variants(episodes: list[dict[str, Any]]) -> dict[str, str]:
     return out
 
 
-def load_data(paths: Sequence[Path], img_size: int) -> PretrainData:
-    """Decode every dataset at ``img_size`` and build the targets; test episodes are dropped."""
+def load_data(paths: Sequence[Path], img_size: int, train_subjects: int | None = None,
+              seed: int = 0) -> PretrainData:
+    """Decode every dataset at ``img_size`` and build the targets; test episodes are dropped.
+    ``train_subjects=n`` keeps the training frames of ``n`` anatomies of all the datasets
+    together (:meth:`PretrainData.keep_train_subjects`, the same draw), and decodes no others."""
+    decode = None
+    if train_subjects is not None:
+        # The draw needs only the episode tables; decoding every frame first would cost the
+        # whole view dataset's decoding for a curve point that uses a tenth of it.
+        ids = [r["subject_id"] for root in paths for r in DatasetReader(root).all_episode_rows
+               if r["split"] == "train"]
+        chosen = set(pick_train_subjects(ids, train_subjects, seed, "the datasets together"))
+        decode = lambda r: r["split"] == "val" or (r["split"] == "train" and r["subject_id"] in chosen)  # noqa: E731
     parts: list[dict[str, np.ndarray]] = []
     records = []
     for k, root in enumerate(paths):
-        table = FrameTable.load(root, img_size)
+        table = FrameTable.load(root, img_size, decode_episode=decode)
         feats = table.reader.schema.features
         if EXPERT_STATE_KEY not in feats:
             raise TrainingDataError(f"dataset {root} has no {EXPERT_STATE_KEY}, the targets encoder pre-training "
@@ -428,7 +440,7 @@ def pretrain(data: Sequence[str | Path], cfg: PretrainConfig, out: str | Path, r
     if cfg.init:
         _start_from(model, Path(cfg.init), cfg)
         log(f"pretrain: weights start from {cfg.init}")
-    d = load_data(paths, cfg.img_size)
+    d = load_data(paths, cfg.img_size, cfg.train_subjects, cfg.seed)
     if cfg.train_subjects is not None:
         kept = d.keep_train_subjects(cfg.train_subjects, cfg.seed)
         log(f"pretrain: train_subjects {cfg.train_subjects}: the train frames of {len(kept)} anatomies")
