@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from ultrahit.data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_NAMES
-from ultrahit.policies.expert_rule import RuleConfig, decide, state_features, state_from_vector
+from ultrahit.policies.expert_rule import (
+    OTHER_STAGE_FEATURES,
+    RuleConfig,
+    decide,
+    mask_other_stage,
+    state_features,
+    state_from_vector,
+)
 
 
 def _state(**kw):
@@ -47,3 +54,19 @@ def test_the_stop_tests_are_given_as_the_rule_reads_them():
 def test_a_row_of_another_width_is_a_clear_error():
     with pytest.raises(ValueError, match="expert states must be"):
         state_features(np.zeros((2, 5)))
+
+
+def test_each_stage_sees_its_own_errors_and_the_other_stages_are_zero():
+    f = np.arange(1, 2 * len(EXPERT_STATE_FEATURES) + 1, dtype=np.float32).reshape(2, -1)
+    m = mask_other_stage(f, np.array([1, 2]))
+    for row, stage in ((0, 1), (1, 2)):
+        for j, n in enumerate(EXPERT_STATE_FEATURES):
+            gone = n in OTHER_STAGE_FEATURES[stage]
+            assert (m[row, j] == 0) == gone, (stage, n)
+            assert gone == (n.startswith(f"s{3 - stage}_") and n != "s2_focus_known")
+    assert "s2_dx" in OTHER_STAGE_FEATURES[1] and "s1_yaw" in OTHER_STAGE_FEATURES[2]
+    assert np.array_equal(mask_other_stage(f[1], 2), m[1]) and f[0, 3] != 0  # one row; the input is untouched
+    with pytest.raises(ValueError, match="stage must be 1 or 2"):
+        mask_other_stage(f, 0)
+    with pytest.raises(ValueError, match="state features must be"):
+        mask_other_stage(np.zeros((2, 5)), 1)

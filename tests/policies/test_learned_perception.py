@@ -87,3 +87,32 @@ def test_a_perception_folder_beside_image_heads_is_refused(sim_run, state_pretra
     shutil.copytree(state_pretrain / "pretrained_model", run / "perception" / "pretrained_model")
     with pytest.raises(RunFolderError, match="perception feeds only heads trained on the expert's state"):
         UltraHiTPolicy(run=str(run))
+
+
+def test_heads_trained_on_stage_masked_features_are_fed_them_masked(composed_run, tmp_path):
+    """A run trained with ``stage_features`` never sees the other stage's estimates, which its
+    perception was not trained to give on this stage's frames."""
+    import json
+    import shutil
+
+    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
+    run = tmp_path / "masked"
+    shutil.copytree(composed_run, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["preset"]["stage_features"] = True
+    (run / "run.json").write_text(json.dumps(meta))
+    obs = {"image": _frame(3), "force_torque": [0, 0, -4.0, 0, 0, 0]}
+    seen = {}
+    for name, folder in (("plain", composed_run), ("masked", run)):
+        pol = make_policy("ultrahit", run=str(folder))
+        pol.act(obs, None)
+        key = next(iter(pol.models.encoder_sizes))
+        seen[name] = pol.history.features(key, newest_only=True)[0]
+    other = [IDX[n] for n in OTHER_STAGE_FEATURES[1]]
+    own = [j for j in range(len(EXPERT_STATE_FEATURES)) if j not in other]
+    assert not seen["masked"][other].any() and seen["plain"][other].any()
+    assert np.allclose(seen["masked"][own], seen["plain"][own])
+    meta["preset"]["stage_features"] = "yes"
+    (run / "run.json").write_text(json.dumps(meta))
+    with pytest.raises(RunFolderError, match="stage_features must be true or false"):
+        make_policy("ultrahit", run=str(run))

@@ -25,6 +25,24 @@ def test_a_state_table_holds_the_expert_state_features_and_decodes_no_image(stat
         FrameTable.load(state_data, 48, inputs="depth")
 
 
+def test_stage_features_zero_the_other_stages_columns_and_need_a_state_preset(state_data):
+    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
+    from ultrahit.data.schema import EXPERT_STATE_FEATURES
+    from ultrahit.training import get_preset
+    full = FrameTable.load(state_data, 48, inputs="expert_state")
+    t = FrameTable.load(state_data, 48, inputs="expert_state", stage_masked=True)
+    for s in (1, 2):
+        cols = [EXPERT_STATE_FEATURES.index(n) for n in OTHER_STAGE_FEATURES[s]]
+        own = [j for j in range(len(EXPERT_STATE_FEATURES)) if j not in cols]
+        assert not t.frames[t.stage == s][:, cols].any()
+        assert np.array_equal(t.frames[t.stage == s][:, own], full.frames[full.stage == s][:, own])
+    with pytest.raises(ValueError, match="stage_masked applies"):
+        FrameTable.load(state_data, 48, stage_masked=True)
+    assert get_preset("state", {"stage_features": True}).stage_features
+    with pytest.raises(ValueError, match="stage_features masks the expert's state"):
+        get_preset("cpu", {"stage_features": True})
+
+
 def test_a_dataset_without_the_expert_state_is_refused_with_what_to_do(sim_data, tmp_path, capsys):
     assert main(["train", "--data", str(sim_data), "--preset", "state", "--out", str(tmp_path / "r"),
                  "--model", "stop", *TINY]) == 2
@@ -79,3 +97,36 @@ def test_a_state_runs_card_says_it_reads_the_simulators_state(state_run):
     card = (state_run / "README.md").read_text()
     assert "Privileged decision ceiling" in card and "never scan a patient" in card
     assert "tiny test preset" not in card and "features cached once per frame" not in card
+
+
+def test_a_stage_masked_state_run_decides_on_its_own_stages_features(state_run, tmp_path):
+    import json
+    import shutil
+
+    from ultrahit.data.schema import EXPERT_STATE_FEATURES
+    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
+    run = tmp_path / "masked"
+    shutil.copytree(state_run, run)
+    meta = json.loads((run / "run.json").read_text())
+    meta["preset"]["stage_features"] = True
+    (run / "run.json").write_text(json.dumps(meta))
+    pol = UltraHiTStatePolicy(run=str(run))
+    key = next(iter(pol.models.encoder_sizes))
+    rows: list = []
+    run_scan(ScanEnv(EnvConfig(max_scan_time_s=6.0)), pol, Subject.standard(), seed=1,
+             on_step=lambda o, i, d: rows.append((pol.stage, pol.history.features(key, newest_only=True)[0])))
+    assert rows
+    for stage, f in rows:
+        assert not f[[EXPERT_STATE_FEATURES.index(n) for n in OTHER_STAGE_FEATURES[stage]]].any()
+
+
+def test_training_with_stage_features_records_them_and_a_resume_keeps_them(state_data, tmp_path, capsys):
+    import json
+    out = tmp_path / "masked"
+    args = ["train", "--data", str(state_data), "--preset", "state", "--out", str(out), "--model", "stop",
+            "--set", "stop.epochs=1", "--set", "stage_features=true"]
+    assert main(args) == 0
+    assert json.loads((out / "run.json").read_text())["preset"]["stage_features"] is True
+    assert main(["train", "--data", str(state_data), "--preset", "state", "--out", str(out), "--model", "stop",
+                 "--set", "stop.epochs=1", "--resume"]) == 2  # the recorded preset differs from the one given
+    assert "stage_features" in capsys.readouterr().err

@@ -92,14 +92,19 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
     torch.set_num_threads(preset.threads)
     device = pick_device(preset.device)
     root = data or resolve_recorded(info["dataset"])
-    table = FrameTable.load(root, preset.img_size, tuple(info["source_size"]), inputs=preset.inputs)
+    table = FrameTable.load(root, preset.img_size, tuple(info["source_size"]), inputs=preset.inputs,
+                            stage_masked=preset.stage_features)
     images = table
     composed = isinstance(info.get("composed"), dict)
     if composed:
         # The heads of a composed run read the state its perception estimates from the image:
         # score them on those estimates (what the policy runs on), not on the exact state.
         images = FrameTable.load(root, preset.img_size, tuple(info["source_size"]))
-        table = replace(table, frames=_estimated_state(run, table, root, tuple(info["source_size"]), device))
+        est = _estimated_state(run, table, root, tuple(info["source_size"]), device)
+        if preset.stage_features:  # as the policy masks them at run time
+            from ..policies.expert_rule import mask_other_stage
+            est = mask_other_stage(est, table.stage)
+        table = replace(table, frames=est)
     outdir = run / "offline"
     outdir.mkdir(exist_ok=True)
     from ..core.actions import ACTIONS

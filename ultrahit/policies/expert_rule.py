@@ -255,3 +255,29 @@ def state_features(vectors: np.ndarray, cfg: RuleConfig = RuleConfig()) -> np.nd
     }
     out = np.stack([f[n] for n in EXPERT_STATE_FEATURES], axis=1)
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+
+#: Per stage, the features of the other stage's errors: a perception pre-trained by ``ultrahit
+#: pretrain`` learns each stage's targets on that stage's frames only, so on a stage-1 frame its
+#: stage-2 estimates (and the reverse) are untrained extrapolations. ``s2_focus_known`` is the
+#: stage itself, measured by the policy, and stays.
+OTHER_STAGE_FEATURES: dict[int, tuple[str, ...]] = {
+    s: tuple(n for n in EXPERT_STATE_FEATURES if n.startswith(f"s{3 - s}_") and n != "s2_focus_known")
+    for s in (1, 2)}
+
+
+def mask_other_stage(features: np.ndarray, stage: int | np.ndarray) -> np.ndarray:
+    """State features ``[N, F]`` (or one row ``[F]``) with the other stage's features set to 0:
+    ``stage`` is the stage of every row (an int, or one per row). What a run trained with the
+    ``stage_features`` option sees, in training and at run time alike. Returns a new array."""
+    f = np.array(features, dtype=np.float32, copy=True)
+    rows = f[None] if f.ndim == 1 else f
+    if rows.ndim != 2 or rows.shape[1] != len(EXPERT_STATE_FEATURES):
+        raise ValueError(f"state features must be [N, {len(EXPERT_STATE_FEATURES)}], got shape {list(f.shape)}")
+    st = np.broadcast_to(np.asarray(stage), (len(rows),))
+    if not np.isin(st, (1, 2)).all():
+        raise ValueError(f"stage must be 1 or 2 for every row, got {sorted(set(np.asarray(st).tolist()))}")
+    for s, names in OTHER_STAGE_FEATURES.items():
+        cols = [EXPERT_STATE_FEATURES.index(n) for n in names]
+        rows[np.ix_(st == s, cols)] = 0.0
+    return f

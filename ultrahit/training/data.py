@@ -105,11 +105,13 @@ class FrameTable:
     @classmethod
     def load(cls, root: str | Path, img_size: int, expected_source_size: tuple[int, int] | None = None,
              decode_threads: int = 2, inputs: str = "image",
-             decode_episode: Callable[[dict], bool] | None = None) -> "FrameTable":
+             decode_episode: Callable[[dict], bool] | None = None, stage_masked: bool = False) -> "FrameTable":
         """Decode every frame once and resize it (area) to ``img_size``; check what is needed.
         ``inputs="expert_state"``: the expert's state features instead (no image decoded).
         ``decode_episode``: given an episode's metadata row, whether its frames are decoded;
-        the others' frames stay black (for a caller that drops them, such as a subset draw)."""
+        the others' frames stay black (for a caller that drops them, such as a subset draw).
+        ``stage_masked`` (with ``inputs="expert_state"``): each frame's features of the other
+        stage are 0 (a preset's ``stage_features``)."""
         if inputs not in INPUTS:
             raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {inputs!r}")
         root = Path(root)
@@ -149,11 +151,17 @@ class FrameTable:
             split[r["dataset_from_index"]:r["dataset_to_index"]] = r["split"]
             subject[r["dataset_from_index"]:r["dataset_to_index"]] = r["subject_id"]
         col = reader.column
+        stage = col("label.stage").astype(np.int64)
+        if stage_masked:
+            if inputs != "expert_state":
+                raise ValueError("stage_masked applies to the expert's state features (inputs='expert_state')")
+            from ..policies.expert_rule import mask_other_stage
+            frames = mask_other_stage(frames, stage)
         label_action = col(LABEL_ACTION_KEY).astype(np.int64) if LABEL_ACTION_KEY in feats else None
         # observation.state holds the F/T force at 7..9; the sensor's z points out of the patient.
         state = col("observation.state").astype(np.float32) if "observation.state" in feats else None
         force = None if state is None else -state[:, 9]
-        return cls(root, frames, (h, w), split, subject, col("label.stage").astype(np.int64),
+        return cls(root, frames, (h, w), split, subject, stage,
                    col("label.gate").astype(np.int64), col("label.stop").astype(np.int64),
                    col(ACTION_KEY).astype(np.int64), col("label.distances").astype(np.float32),
                    col("label.view_scores").astype(np.float32), reader, dataset_fingerprint(root), label_action,

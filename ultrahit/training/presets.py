@@ -172,6 +172,11 @@ class TrainPreset:
             only (a seeded draw, nested: the anatomies of a smaller number are among those of a
             larger one), the others left out; ``None``: all. The learning curve's knob
             (``scripts/learning_curve.py``); val frames are never touched.
+        stage_features: state presets only: each stage's models see the features of their own
+            stage's errors, the other stage's set to 0 (:func:`~ultrahit.policies.expert_rule.
+            mask_other_stage`), in training and at run time. A perception pre-trained by
+            ``ultrahit pretrain`` learns each stage's targets on that stage's frames only, so
+            composed with such heads it feeds them nothing it was not trained to estimate.
     """
 
     name: str
@@ -187,8 +192,12 @@ class TrainPreset:
     device: str = "auto"
     threads: int = 2
     train_subjects: int | None = added_later(None, before=None)
+    stage_features: bool = added_later(False, before=False)
 
     def __post_init__(self) -> None:
+        if self.stage_features and self.inputs != "expert_state":
+            raise ValueError("stage_features masks the expert's state features; it needs a preset whose models "
+                             f"read that state (stop.encoder expert_state, e.g. --preset state), not {self.stop.encoder}")
         n = self.train_subjects
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise ValueError(f"train_subjects must be a positive integer (or None: all), got {n!r}")

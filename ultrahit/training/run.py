@@ -93,7 +93,7 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
     t0 = time.time()
     table = FrameTable.load(data, preset.img_size,
                             expected_source_size=tuple(prev["source_size"]) if prev else None,
-                            inputs=preset.inputs)
+                            inputs=preset.inputs, stage_masked=preset.stage_features)
     if prev and prev.get("dataset_fingerprint") not in (None, table.fingerprint):
         # One run's card names one dataset: a model trained on other data beside the others
         # would be described as trained on this one.

@@ -551,7 +551,7 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
             log(f"round {k}: {stats['new']} new rollouts, {stats['frames']} frames, expert executed "
                 f"{stats['expert_executed']}, policy-expert agreement {stats['agreement']}")
             table = FrameTable.load(out / "data", preset.img_size, expected_source_size=tuple(base_json["source_size"]),
-                                    inputs=preset.inputs)
+                                    inputs=preset.inputs, stage_masked=preset.stage_features)
             t1 = time.time()
             perception = perception_round(prev, rd, out / "data", cfg, log) if composed else None
             models = train_round(table, base_run, prev, rd, preset, seq_len, cfg, device, log)

@@ -35,11 +35,12 @@ import numpy as np
 from ...core.actions import ACTIONS, OPPOSITE, ROUTINE, STOP, get_action
 from ...core.decisions import Decision
 from ...models.families import LEARNED_POLICIES
+from ..expert_rule import mask_other_stage
 from .backend import load_models
 from .config import FORCE_STEP_N, LOOP_WINDOW, LearnedPolicyConfig
 from .history import FeatureHistory
 from .revisit import Revisit
-from .run_folder import RunFolderError, RuntimeModels
+from .run_folder import RunFolderError, RuntimeModels, read_run_json, stage_masked
 from .settle import Settle
 
 __all__ = ["E2ESinglePolicy", "LearnedPolicyConfig", "UltraHiTPolicy", "UltraHiTSinglePolicy"]
@@ -82,6 +83,8 @@ class _LearnedBase:
         self.models: RuntimeModels = load_models(c.run, self._kind, self._seq_len(), device=c.device,
                                                  precision=c.precision, threads=c.threads, backend=c.backend)
         self._check_inputs()
+        # Heads trained on stage-masked state features are fed them masked the same way.
+        self._stage_masked = stage_masked(read_run_json(self.models.root))
         self.history = FeatureHistory(self.models.seq_len, self.models.encoder_sizes, self.models.encode)
         k = self.config.stop_consecutive_s2
         self.stop_consecutive_s2: int = k if k is not None else int(self.models.runtime.get("stop_consecutive_s2", 1))
@@ -137,6 +140,8 @@ class _LearnedBase:
             ft = obs.get("force_torque")
             force = None if ft is None else -float(np.asarray(ft, dtype=float)[2])
             f = perception.features(img, force, self.stage, self._stage_steps)
+            if self._stage_masked:
+                f = mask_other_stage(f, self.stage)
             self.history.push_features({k: f for k in self.models.encoder_sizes})
         self._obs = obs
         t = obs.get("time")

@@ -17,7 +17,7 @@ import numpy as np
 
 __all__ = ["BACKENDS", "DEFAULT_RUN_ENV", "PERCEPTION_DIR", "PRETRAINED", "RunFolderError", "RuntimeModels",
            "default_run_dir", "encoder_owner", "hierarchy_policy_for", "present_models", "read_run_json",
-           "read_runtime", "read_source_size", "resolve_run", "run_runtime", "window_length"]
+           "read_runtime", "read_source_size", "resolve_run", "run_runtime", "stage_masked", "window_length"]
 
 DEFAULT_RUN_ENV = "ULTRAHIT_MODEL"  #: environment variable naming the default run folder
 PRETRAINED = "pretrained_model"
@@ -142,6 +142,15 @@ def run_runtime(run: str | os.PathLike[str] | None) -> dict[str, Any]:
     """The runtime recommendations of a run folder (``None``: the default one), checked."""
     root = resolve_run(run)
     return read_runtime(root, read_run_json(root))
+
+
+def stage_masked(meta: dict[str, Any]) -> bool:
+    """Whether the run's heads were trained with the other stage's state features set to 0
+    (``run.json`` preset ``stage_features``), so the policy must feed them that way too."""
+    v = (meta.get("preset") or {}).get("stage_features", False)
+    if not isinstance(v, bool):
+        raise RunFolderError(f"run.json preset stage_features must be true or false, got {v!r}")
+    return v
 
 
 def window_length(kind: str, seq_len: int | None, meta: dict[str, Any]) -> int:

@@ -23,7 +23,7 @@ import numpy as np
 
 from ...data.schema import EXPERT_STATE_NAMES
 from ...models.families import LEARNED_POLICIES
-from ..expert_rule import StateReader, state_features, state_vector
+from ..expert_rule import StateReader, mask_other_stage, state_features, state_vector
 from .policy import UltraHiTPolicy
 from .run_folder import RunFolderError
 
@@ -92,6 +92,8 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
         if self._noise_std.any():
             vec = (vec + self._noise_std * self._rng.standard_normal(len(vec))).astype(np.float32)
         f = state_features(vec[None])[0]
+        if self._stage_masked:
+            f = mask_other_stage(f, self.stage)
         self.history.push_features({k: f for k in self.models.encoder_sizes})
         self._obs = obs
         t = obs.get("time")
