@@ -1,14 +1,16 @@
 """Closed loop of the ``ultrahit`` policy on val subjects under runtime options: the check that
 chose the loop escape and the stage-2 stop threshold (never test subjects). ``--policy
 ultrahit-state`` runs the same scans with the privileged decision-ceiling policy (a run of
-``--preset state``; ``--state-noise '{"s1_lateral_mm": 1.5}'`` adds estimation noise).
+``--preset state``; ``--state-noise '{"s1_lateral_mm": 1.5}'`` adds estimation noise; on a
+composed run, ``--perceived own-stage`` takes those features from its perception's estimate
+and the rest exact: what each estimate's error costs closed loop).
 
 Same scans as a DAgger round's val check (seed 7919, every start x motion condition), on val
 subjects ``--offset`` .. ``--offset + --subjects - 1``; prints one JSON line (Final-ICA,
 Pass-ICA, failure classes, scan time, corrections) and writes the per-scan records.
 
     python scripts/val_closed_loop.py RUN --out val.json [--option loop_escape_steps=6 ...]
-        [--subjects 8] [--offset 0] [--workers 2] [--policy ultrahit-state]
+        [--subjects 8] [--offset 0] [--workers 2] [--policy ultrahit-state [--perceived all,-s2_dx]]
 """
 from __future__ import annotations
 
@@ -38,6 +40,10 @@ def main() -> None:
     ap.add_argument("--state-noise", default=None, metavar="JSON",
                     help="ultrahit-state only: {state variable: noise standard deviation} at each decision, "
                          "or @PROBE_JSON (the errors `ultrahit probe` measured)")
+    ap.add_argument("--perceived", default=None, metavar="LIST",
+                    help="ultrahit-state on a composed run only: comma-separated features or groups (all, stage1, "
+                         "stage2, own-stage, other-stage; '-NAME' removes one) taken from the perception's "
+                         "estimate, the rest from the simulator")
     a = ap.parse_args()
     try:
         kw = parse_options(a.option)  # the same NAME=JSON options as `ultrahit table1 --option`
@@ -53,6 +59,15 @@ def main() -> None:
                 kw["state_noise"] = json.loads(a.state_noise)
         except (OSError, KeyError, json.JSONDecodeError) as e:
             ap.error(f"--state-noise must be a JSON object or @probe.json: {e}")
+    if a.perceived is not None:
+        if a.policy != "ultrahit-state":
+            ap.error("--perceived is for --policy ultrahit-state")
+        from ultrahit.policies.learned.state import perceived_masks
+        kw["perceived"] = [t for t in a.perceived.split(",") if t.strip()]
+        try:
+            perceived_masks(kw["perceived"])
+        except ValueError as e:
+            ap.error(str(e))
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[a.offset:a.offset + a.subjects]]
     res = val_scans(a.run, subjects, kw, workers=a.workers, progress=False, policy=a.policy)

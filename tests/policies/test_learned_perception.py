@@ -116,3 +116,55 @@ def test_heads_trained_on_stage_masked_features_are_fed_them_masked(composed_run
     (run / "run.json").write_text(json.dumps(meta))
     with pytest.raises(RunFolderError, match="stage_features must be true or false"):
         make_policy("ultrahit", run=str(run))
+
+
+def _first_features(pol, seed: int = 2) -> np.ndarray:
+    """The features ``pol`` decided on at the first decision of a short scan of the standard subject."""
+    key = next(iter(pol.models.encoder_sizes))
+    rows: list = []
+    run_scan(ScanEnv(EnvConfig(max_scan_time_s=3.0)), pol, Subject.standard(), seed=seed,
+             on_step=lambda o, i, d: rows.append(pol.history.features(key, newest_only=True)[0].copy()))
+    return rows[0]
+
+
+def test_the_state_policy_with_every_feature_perceived_decides_as_the_image_policy(composed_run):
+    """The attribution diagnostic's baseline: every estimate from the image is the image policy."""
+    from ultrahit.policies.learned.state import UltraHiTStatePolicy
+    seen = {}
+    for name, pol in (("image", make_policy("ultrahit", run=str(composed_run), evaluate_all=True)),
+                      ("perceived", UltraHiTStatePolicy(run=str(composed_run), perceived=["all"], evaluate_all=True))):
+        rows: list = []
+        run_scan(ScanEnv(EnvConfig(max_scan_time_s=8.0)), pol, Subject.standard(), seed=2,
+                 on_step=lambda o, i, d, rows=rows: rows.append((d.action, d.extras["gate_prob"])))
+        seen[name] = rows
+    assert seen["image"] and seen["perceived"] == seen["image"]
+
+
+def test_perceived_features_come_from_the_image_and_the_rest_from_the_simulator(composed_run):
+    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
+    from ultrahit.policies.learned.state import UltraHiTStatePolicy
+    exact = _first_features(UltraHiTStatePolicy(run=str(composed_run)))
+    image = _first_features(make_policy("ultrahit", run=str(composed_run)))
+    own = _first_features(UltraHiTStatePolicy(run=str(composed_run), perceived=["own-stage"]))
+    other = [IDX[n] for n in OTHER_STAGE_FEATURES[1]]  # the first decision is in stage 1
+    mine = [IDX[n] for n in OTHER_STAGE_FEATURES[2]]
+    assert np.allclose(own[mine], image[mine]) and np.allclose(own[other], exact[other])
+    assert not np.allclose(image[mine], exact[mine])  # the diagnostic swaps something
+    # "all but one": that one stays exact.
+    but = _first_features(UltraHiTStatePolicy(run=str(composed_run), perceived=["all", "-s1_lateral"]))
+    assert but[IDX["s1_lateral"]] == pytest.approx(exact[IDX["s1_lateral"]])
+    assert but[IDX["s1_roll"]] == pytest.approx(image[IDX["s1_roll"]])
+
+
+def test_perceived_refuses_unknown_or_measured_features_and_runs_without_a_perception(composed_run, state_run):
+    from ultrahit.policies.learned.state import UltraHiTStatePolicy, perceived_masks
+    with pytest.raises(ValueError, match="unknown feature or group 'lateral'.*allowed: all, stage1"):
+        perceived_masks(["lateral"])
+    with pytest.raises(ValueError, match="force is measured by the robot"):
+        perceived_masks(["all", "-force"])
+    with pytest.raises(ValueError, match="a list of features or groups, not a string"):
+        UltraHiTStatePolicy(run=str(composed_run), perceived="all")
+    with pytest.raises(RunFolderError, match="perceived needs a run whose heads read a perception"):
+        UltraHiTStatePolicy(run=str(state_run), perceived=["all"])
+    m = perceived_masks(["stage2"])
+    assert m[1][IDX["s2_dx"]] and m[2][IDX["s2_dx"]] and not m[1][IDX["s1_lateral"]]
