@@ -12,7 +12,6 @@ Markdown table and writes it with the figures as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any

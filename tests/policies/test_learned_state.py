@@ -26,8 +26,8 @@ def test_a_state_table_holds_the_expert_state_features_and_decodes_no_image(stat
 
 
 def test_stage_features_zero_the_other_stages_columns_and_need_a_state_preset(state_data):
-    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
     from ultrahit.data.schema import EXPERT_STATE_FEATURES
+    from ultrahit.policies.expert_rule import OTHER_STAGE_FEATURES
     from ultrahit.training import get_preset
     full = FrameTable.load(state_data, 48, inputs="expert_state")
     t = FrameTable.load(state_data, 48, inputs="expert_state", stage_masked=True)

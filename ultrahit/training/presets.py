@@ -197,7 +197,8 @@ class TrainPreset:
     def __post_init__(self) -> None:
         if self.stage_features and self.inputs != "expert_state":
             raise ValueError("stage_features masks the expert's state features; it needs a preset whose models "
-                             f"read that state (stop.encoder expert_state, e.g. --preset state), not {self.stop.encoder}")
+                             "read that state (stop.encoder expert_state, e.g. --preset state), "
+                             f"not {self.stop.encoder}")
         n = self.train_subjects
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise ValueError(f"train_subjects must be a positive integer (or None: all), got {n!r}")
