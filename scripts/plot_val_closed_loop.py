@@ -1,6 +1,6 @@
 """Bar chart of Final-ICA and Pass-ICA (Wilson 95 % intervals) for per-scan JSONs written by
-``scripts/val_closed_loop.py``, one bar pair per labelled file: the picture of how a line of
-experiments moved the closed-loop result.
+``scripts/val_closed_loop.py`` (or ``scripts/learning_curve.py``'s ``val-*.json``), one bar pair
+per labelled file: the picture of how a line of experiments moved the closed-loop result.
 
     python scripts/plot_val_closed_loop.py --out docs/experiments/img/val.png \\
         "shipped=val-shipped.json" "composed=val-comp48.json" ...
@@ -24,9 +24,11 @@ def _load(spec: str) -> tuple[str, int, int, int]:
     if not sep or not label or not path:
         raise SystemExit(f"each entry is LABEL=PATH (a val_closed_loop.py JSON), got {spec!r}")
     try:
-        s = json.loads(Path(path).read_text())["summary"]
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-        raise SystemExit(f"{path}: not a val_closed_loop.py result ({e})") from None
+        doc = json.loads(Path(path).read_text())
+        # learning_curve.py's val files hold the same counts at the top level
+        s = doc["summary"] if "summary" in doc else {k: doc[k] for k in ("final", "pass", "n")}
+    except (OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise SystemExit(f"{path}: not a val_closed_loop.py or learning_curve.py result ({e})") from None
     return label, int(s["final"]), int(s["pass"]), int(s["n"])
 
 
