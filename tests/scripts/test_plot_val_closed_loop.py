@@ -27,6 +27,6 @@ def test_an_entry_that_is_not_a_result_is_refused_with_its_path(tmp_path):
     bad = tmp_path / "other.json"
     bad.write_text(json.dumps({"rows": []}))
     r = _run("--out", str(tmp_path / "x.png"), f"x={bad}")
-    assert r.returncode != 0 and "other.json: not a val_closed_loop.py result" in r.stderr
+    assert r.returncode != 0 and "other.json: not a val_closed_loop.py or learning_curve.py result" in r.stderr
     r = _run("--out", str(tmp_path / "x.png"), "no-equals-sign")
     assert r.returncode != 0 and "each entry is LABEL=PATH" in r.stderr
