@@ -180,8 +180,10 @@ def main() -> int:
         ap.error(f"--data {args.data} is not a dataset folder (no meta/info.json)")
     if args.perception is not None and not args.perception.exists():
         ap.error(f"--perception {args.perception} does not exist")
-    if not 1 <= args.val_subjects <= 20:
-        ap.error("--val-subjects must be in 1..20 (the population's val split)")
+    from ultrahit.anatomy import Population
+    n_val = len(Population().split("val"))
+    if not 1 <= args.val_subjects <= n_val:
+        ap.error(f"--val-subjects must be in 1..{n_val} (the default population's val split), got {args.val_subjects}")
     extra = [x for s in args.set for x in ("--set", s)]
     args.out.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, flush=True)  # noqa: E731

@@ -154,8 +154,10 @@ def main() -> int:
         ap.error(f"--heads {args.heads} is not a run folder (no run.json); give a `ultrahit train --preset state` run")
     if args.steps < 1 or args.threads < 1:
         ap.error("--steps and --threads must be positive")
-    if not 1 <= args.val_subjects <= 20:
-        ap.error("--val-subjects must be in 1..20 (the population's val split)")
+    from ultrahit.anatomy import Population
+    n_val = len(Population().split("val"))
+    if not 1 <= args.val_subjects <= n_val:
+        ap.error(f"--val-subjects must be in 1..{n_val} (the default population's val split), got {args.val_subjects}")
     args.out.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, flush=True)  # noqa: E731
     points: list[dict[str, Any]] = []

@@ -32,3 +32,5 @@ def test_the_curve_has_one_point_per_count_and_resumes(state_data, tmp_path):
 def test_bad_counts_are_clear_errors(state_data, tmp_path):
     r = _run("--data", str(state_data), "--out", str(tmp_path / "x"), "--subjects", "ten")
     assert r.returncode == 2 and "neither a positive number of anatomies nor 'all'" in r.stderr
+    r = _run("--data", str(state_data), "--out", str(tmp_path / "x"), "--val-subjects", "31")
+    assert r.returncode == 2 and "--val-subjects must be in 1..30" in r.stderr  # the val split's 30 subjects
