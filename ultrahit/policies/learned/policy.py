@@ -59,6 +59,13 @@ def softmax(logits: np.ndarray) -> np.ndarray:
     return z / z.sum(axis=-1, keepdims=True)
 
 
+def axial_force(obs: dict[str, Any]) -> float | None:
+    """The wrist F/T sensor's axial contact force in N (``None`` without a sensor reading): its
+    z axis points out of the patient, so pressing is a negative z force."""
+    ft = obs.get("force_torque")
+    return None if ft is None else -float(np.asarray(ft, dtype=float)[2])
+
+
 def _ranked(probs: np.ndarray) -> np.ndarray:
     """Class indices, most probable first (ties in index order)."""
     return np.argsort(-probs, kind="stable")
@@ -137,9 +144,7 @@ class _LearnedBase:
         if perception is None:
             self.history.push(img)
         else:  # heads trained on the expert's state, fed its estimate from this frame
-            ft = obs.get("force_torque")
-            force = None if ft is None else -float(np.asarray(ft, dtype=float)[2])
-            f = perception.features(img, force, self.stage, self._stage_steps)
+            f = perception.features(img, axial_force(obs), self.stage, self._stage_steps)
             if self._stage_masked:
                 f = mask_other_stage(f, self.stage)
             self.history.push_features({k: f for k in self.models.encoder_sizes})
@@ -211,11 +216,11 @@ class _LearnedBase:
 
     def _force_guard(self, obs: dict[str, Any]) -> str | None:
         """``down`` / ``up`` when the F/T sensor's axial force is outside ``force_band_n``."""
-        band, ft = self.config.force_band_n, obs.get("force_torque")
+        band, force = self.config.force_band_n, axial_force(obs)
         self._force = None
-        if band is None or ft is None:
+        if band is None or force is None:
             return None
-        self._force = force = -float(np.asarray(ft, dtype=float)[2])  # the sensor's z points out of the patient
+        self._force = force
         if force < band[0]:
             return "down"
         if force > band[1]:

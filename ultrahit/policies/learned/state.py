@@ -30,7 +30,7 @@ from ...data.schema import EXPERT_STATE_FEATURES, EXPERT_STATE_NAMES
 from ...models.families import LEARNED_POLICIES
 from ..expert_rule import OTHER_STAGE_FEATURES, StateReader, mask_other_stage, state_features, state_vector
 from .perception import MEASURED_FEATURES
-from .policy import UltraHiTPolicy
+from .policy import UltraHiTPolicy, axial_force
 from .run_folder import PERCEPTION_DIR, RunFolderError
 
 __all__ = ["PERCEIVED_GROUPS", "UltraHiTStatePolicy", "perceived_masks"]
@@ -161,9 +161,7 @@ class UltraHiTStatePolicy(UltraHiTPolicy):
             img = obs.get("image") if isinstance(obs, dict) else None
             if img is None:
                 raise ValueError("perceived features need obs['image'] (an environment with render=True)")
-            ft = obs.get("force_torque")
-            force = None if ft is None else -float(np.asarray(ft, dtype=float)[2])
-            est = self.models.perception.features(img, force, self.stage, self._stage_steps)
+            est = self.models.perception.features(img, axial_force(obs), self.stage, self._stage_steps)
             # The measured features are then the robot's own (the F/T sensor's force), as the
             # image policy reads them, so that the estimates are the only difference.
             f = np.where(self._perceived[self.stage] | self._measured, est, f).astype(np.float32)
