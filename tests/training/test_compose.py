@@ -47,3 +47,17 @@ def test_wrong_inputs_are_one_line_errors_and_nothing_saved_is_overwritten(compo
           match="already exists and is not empty")
     assert sorted(p.name for p in composed_run.iterdir()) == before
     assert not (tmp_path / "new").exists()
+
+
+def test_a_feature_without_a_val_r2_is_listed_as_n_a_not_an_error(state_run, state_pretrain, tmp_path):
+    # A DAgger fine-tune validates on frames where some target is constant: its R² is null.
+    import shutil
+    perc = tmp_path / "perception"
+    shutil.copytree(state_pretrain, perc)
+    rec = json.loads((perc / "pretrain.json").read_text())
+    key = next(k for k in rec["val"] if k.startswith("r2.") and k[3:] not in ("force", "stage_steps"))
+    rec["val"][key] = None
+    (perc / "pretrain.json").write_text(json.dumps(rec))
+    out = tmp_path / "composed"
+    assert main(["compose", "--heads", str(state_run), "--perception", str(perc), "--out", str(out)]) == 0
+    assert f"| {key[3:]} | n/a |" in (out / "README.md").read_text()

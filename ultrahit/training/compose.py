@@ -109,7 +109,8 @@ def _card(out: Path, heads: Path, perception: Path, meta: dict[str, Any], names:
     if r2:
         lines += ["", "## Perception: validation R² of the estimated features", "",
                   "| feature | R² |", "|---|---|"]
-        lines += [f"| {k} | {v:.3f} |" for k, v in r2 if k not in MEASURED_FEATURES]
+        # A feature constant over the val frames has no R² (recorded as null): say so, do not fail.
+        lines += [f"| {k} | {'n/a' if v is None else f'{v:.3f}'} |" for k, v in r2 if k not in MEASURED_FEATURES]
     lines += ["", "## Closed loop", "",
               "Not measured by compose: run `scripts/val_closed_loop.py RUN` (validation subjects) or "
               "`ultrahit table1 --run RUN` (test scans) and record the figures here."]
