@@ -54,7 +54,7 @@ def test_a_flat_run_json_preset_reads_into_the_nested_one():
     # fields added after the run was made read as it was trained: plain CE, its own encoder
     assert values_before(TrainPreset) == {"e2e.stop_weight": 1.0, "e2e.shared_encoder": False,
                                           "stop.init_encoder": None, "stop.freeze_encoder": False,
-                                          "train_subjects": None, "stage_features": False}
+                                          "train_subjects": None, "stage_features": False, "seed": 0}
     assert nest_flat(SHIPPED_FLAT)["architecture"]["d_image"] == 128
     assert read_preset(p.to_dict()) == p  # the nested layout run.json records now reads back the same
     assert read_preset(json.loads(json.dumps(p.to_dict()))) == p
@@ -75,5 +75,7 @@ def test_preset_checks_name_the_nested_field():
         get_preset("tiny", {"e2e.stop_weight": 0})
     with pytest.raises(ValueError, match="stop.imbalance must be one of none, weights"):
         get_preset("tiny", {"stop.imbalance": "magic"})
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        get_preset("tiny", {"seed": -1})
     with pytest.raises(ValueError, match="unknown preset 'huge'; choose one of paper, cpu, state, tiny"):
         get_preset("huge")

@@ -274,3 +274,17 @@ def test_train_subjects_trains_on_a_nested_seeded_part_of_the_training_anatomies
                  "--set", "train_subjects=1"]) == 0
     run = json.loads((out / "run.json").read_text())
     assert run["preset"]["train_subjects"] == 1 and run["subjects"]["train"] == one
+
+
+def test_the_seed_makes_a_twin_run_and_the_same_seed_the_same_weights(data, tmp_path):
+    """A run's seed is part of its recipe: the same seed retrains the same weights, another one a
+    twin of the same recipe with other weights."""
+    def stop_weights(out, seed):
+        assert main(["train", "--data", str(data), "--preset", "tiny", "--out", str(out), "--model", "stop",
+                     "--set", "stop.epochs=1", "--set", f"seed={seed}"]) == 0
+        assert json.loads((out / "run.json").read_text())["preset"]["seed"] == seed
+        return load_file(str(out / "stop" / "pretrained_model" / "model.safetensors"))
+
+    a, b, c = stop_weights(tmp_path / "a", 0), stop_weights(tmp_path / "b", 0), stop_weights(tmp_path / "c", 3)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)

@@ -177,6 +177,10 @@ class TrainPreset:
             mask_other_stage`), in training and at run time. A perception pre-trained by
             ``ultrahit pretrain`` learns each stage's targets on that stage's frames only, so
             composed with such heads it feeds them nothing it was not trained to estimate.
+        seed: seeds every model's initial weights and each epoch's batch order and dropout (0:
+            what every run made before the option existed used). A run with another seed is a
+            twin of the same recipe on the same data: how far twins' closed-loop figures differ
+            is the training run's own share of a figure's spread.
     """
 
     name: str
@@ -193,8 +197,11 @@ class TrainPreset:
     threads: int = 2
     train_subjects: int | None = added_later(None, before=None)
     stage_features: bool = added_later(False, before=False)
+    seed: int = added_later(0, before=0)
 
     def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.stage_features and self.inputs != "expert_state":
             raise ValueError("stage_features masks the expert's state features; it needs a preset whose models "
                              "read that state (stop.encoder expert_state, e.g. --preset state), "

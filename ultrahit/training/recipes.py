@@ -162,7 +162,7 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
     rec = preset.stop
     cfg = StopConfig(EncoderConfig(rec.encoder, preset.img_size), aux_dims=AUX_DIMS if rec.aux_weight else 0,
                      dropout=preset.architecture.dropout)
-    torch.manual_seed(0)  # same initial weights on every run of the preset
+    torch.manual_seed(preset.seed)  # same initial weights on every run of the preset and seed
     model = StopModel(cfg)
     if rec.init_encoder:
         src = load_encoder_weights(model.encoder, Path(rec.init_encoder))
@@ -212,7 +212,7 @@ def train_stop(table: FrameTable, preset: TrainPreset, out: Path, device: torch.
 
     opt = preset.optimiser
     spec = FitSpec("stop", out, len(tr), rec.epochs, opt.batch_size, opt.cnn_lr, opt.weight_decay,
-                   opt.min_lr, select="f1", train_config={**train_config, "model": "stop",
+                   opt.min_lr, seed=preset.seed, select="f1", train_config={**train_config, "model": "stop",
                                                              "stop_thresholds": thr, "dense_ramp": DENSE_RAMP,
                                                              "init_encoder": rec.init_encoder,
                                                              "encoder_frozen": rec.freeze_encoder})
@@ -354,7 +354,7 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
     pad token, so the model cannot lean on "repeat the last action" (the copycat problem of
     policies that see their own past actions, Wen et al. 2020)."""
     cfg = policy_config(preset, task, stage, T)
-    torch.manual_seed(0)
+    torch.manual_seed(preset.seed)
     model = CausalTransformerPolicy(cfg)
     if init_from is not None:
         prev = load_pretrained(init_from, expected_type=CausalTransformerPolicy.model_type, expected_config=cfg)
@@ -390,7 +390,7 @@ def train_policy(table: FrameTable, preset: TrainPreset, task: str, stage: int, 
     name = f"{task}_s{stage}_T{T}"
     opt = preset.optimiser
     spec = FitSpec(name, out / name, len(tr_ws), preset.heads.epochs, opt.batch_size, opt.lr,
-                   opt.weight_decay, opt.min_lr, select="f1",
+                   opt.weight_decay, opt.min_lr, seed=preset.seed, select="f1",
                    train_config={**train_config, "model": name, "labels": "label.gate" if task == "gate"
                                  else "action on corrective frames (label.gate == 1)",
                                  "restart_at_stage_change": True})
@@ -411,7 +411,7 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
     """The UltraBot-style single-frame baseline: from scratch, or (``e2e.shared_encoder``) its
     classifier on the run's frozen Stop Model encoder, on that encoder's cached ``feats``."""
     tr, va = table.indices("train"), table.indices("val")
-    torch.manual_seed(0)
+    torch.manual_seed(preset.seed)
     rec = preset.e2e
     shared = rec.shared_encoder
     enc = EncoderConfig(preset.stop.encoder if shared else rec.encoder, preset.img_size)
@@ -449,7 +449,7 @@ def train_e2e(table: FrameTable, preset: TrainPreset, out: Path, device: torch.d
 
     opt = preset.optimiser
     spec = FitSpec("e2e", out / "e2e", len(tr), rec.epochs, opt.batch_size, opt.cnn_lr,
-                   opt.weight_decay, opt.min_lr, select="f1",
+                   opt.weight_decay, opt.min_lr, seed=preset.seed, select="f1",
                    train_config={**train_config, "model": "e2e", "stop_weight": rec.stop_weight,
                                  "encoder": "run's Stop Model, frozen" if shared else "own, from scratch",
                                  "distance_mean": dist_mean.tolist(),
