@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT))
 from ultrahit.core.atomic import atomic_write_json  # noqa: E402
 from ultrahit.data.schema import EXPERT_STATE_FEATURES  # noqa: E402
 
-#: Plotted by default: the stage-2 score the heads stop on and the offsets they correct.
-DEFAULT_FEATURES = ("s1_lateral", "s2_score", "s2_dy", "s2_dx", "s2_yaw")
+#: Plotted by default: the errors the stage-1 and stage-2 heads correct and stop on.
+DEFAULT_FEATURES = ("s1_lateral", "s1_past_bif", "s2_score", "s2_dy", "s2_dx", "s2_yaw")
 MOTIONS = ("still", "moderate")
 STARTS = ("good", "poor")
 #: A stage-2 decision where the estimated score reads a view the simulator does not show.
