@@ -221,6 +221,23 @@ def _run_compose(args: argparse.Namespace) -> int:
     return run_compose(args)
 
 
+def _build_ensemble(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--member", action="append", required=True, metavar="RUN",
+                   help="a run of heads trained on the expert's state (a composed run, say); at least two, all "
+                        "fed the same perception")
+    p.add_argument("--out", required=True, help="the ensemble folder to write (new or empty)")
+
+
+@command("ensemble", "one policy from twin runs (another seed or data draw of one recipe): every decision on "
+                     "the mean of their probabilities")(_build_ensemble)
+def _run_ensemble(args: argparse.Namespace) -> int:
+    from ..policies.learned.ensemble import write_ensemble
+    out = write_ensemble(args.member, args.out)
+    print(f"wrote {out}: {len(args.member)} members; run it with `ultrahit scan --policy ultrahit --run {out}` or "
+          f"`scripts/val_closed_loop.py {out}`")
+    return 0
+
+
 def _build_export_onnx(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", nargs="?", default=None,
                    help="run folder (default: the shipped model, models/ultrahit-cpu/ or $ULTRAHIT_MODEL)")

@@ -130,6 +130,10 @@ def export_onnx(run: str | os.PathLike[str] | None = None, log: Callable[[str], 
         log: where progress lines go.
     """
     root = resolve_run(run)
+    from .ensemble import is_ensemble
+    if is_ensemble(root):
+        raise RunFolderError(f"{root} is an ensemble of runs: it runs on torch (the members' ONNX exports are not "
+                             f"combined); export a member instead")
     kinds = _runtime_kinds(root, log)
     if not kinds:
         raise RunFolderError(f"{root} holds no runtime models to export (a gate_s1_T*/ or e2e/ "

@@ -39,6 +39,7 @@ from ...models import CausalTransformerPolicy, CheckpointError, E2EModel, StopMo
 from ...models.encoders import BINARY_ESTIMATES
 from ...models.families import family_of_folder, runtime_folders
 from ...models.pretrain import MultiTaskEncoder
+from .ensemble import is_ensemble, load_ensemble
 from .perception import StatePerception
 from .run_folder import (
     DEFAULT_RUN_ENV,
@@ -268,6 +269,8 @@ def load_run(run: str | os.PathLike[str] | None, kind: str = "hierarchy", seq_le
     if precision == "fp16" and dev.type != "cuda":
         raise ValueError("precision fp16 needs a CUDA device (on a CPU use fp32 or bf16)")
     root = resolve_run(run)
+    if is_ensemble(root):  # twin runs decided together: each member loaded as a run of its own
+        return load_ensemble(root, lambda p: load_run(p, kind, seq_len, device, precision, None))  # type: ignore[return-value]
     if not any(root.glob(f"*/{PRETRAINED}/config.json")):
         raise RunFolderError(f"{root} is not a run folder: it holds no trained models (*/{PRETRAINED}/); "
                              f"write one with `ultrahit train --out {root}`")
