@@ -23,6 +23,7 @@ import numpy as np
 
 from ...core.atomic import atomic_write_json
 from ...core.paths import recorded_path
+from ...models.encoders import STATE_KIND
 from .run_folder import RunFolderError, read_run_json
 
 __all__ = ["ENSEMBLE_FILE", "EnsembleRun", "is_ensemble", "load_ensemble", "write_ensemble"]
@@ -45,7 +46,7 @@ def _member_meta(path: Path) -> dict[str, Any]:
     stop = ((meta.get("preset") or {}).get("stop") or {})
     if not meta or not (path / "stop" / "pretrained_model" / "config.json").is_file():
         raise ValueError(f"--member {path} is not a trained run folder (no run.json with a stop/ model)")
-    if stop.get("encoder") != "expert_state":
+    if stop.get("encoder") != STATE_KIND:
         raise ValueError(f"--member {path}: its heads were trained on images (stop.encoder {stop.get('encoder')!r}); "
                          f"an ensemble takes heads trained on the expert's state (`ultrahit train --preset state`, "
                          f"or a composed run)")
@@ -106,6 +107,8 @@ class EnsembleRun:
         self.members = members
 
     def __getattr__(self, name: str) -> Any:  # only for what is not defined here
+        if name == "members":  # not set yet (a copy being built): no member to ask
+            raise AttributeError(name)
         return getattr(self.members[0], name)
 
     def stop_logits(self, name: str, features: np.ndarray, stage: int) -> np.ndarray:
