@@ -12,6 +12,7 @@ dequantizes them, so the model in memory is the same fp32 module either way.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -141,3 +142,13 @@ def load_pretrained(folder: Path, expected_type: str | None = None, expected_con
         raise CheckpointError(f"{folder}: weights do not match the config (missing {missing[:3]}, "
                               f"unexpected {unexpected[:3]})")
     return model.eval()
+
+
+def weights_fingerprint(folder: Path) -> str:
+    """Short digest of a model folder's weights: which exact model a run was composed from or
+    an ensemble's members are fed by."""
+    h = hashlib.sha256()
+    with open(Path(folder) / WEIGHTS_NAME, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]

@@ -17,7 +17,6 @@ and a model card.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -26,7 +25,7 @@ from typing import Any
 from ..core.atomic import atomic_write_json
 from ..core.paths import recorded_path, resolve_recorded
 from ..models.encoders import STATE_KIND
-from ..models.io import CONFIG_NAME, WEIGHTS_NAME, read_config
+from ..models.io import CONFIG_NAME, read_config, weights_fingerprint
 from ..models.pretrain import MultiTaskConfig
 from ..policies.learned.perception import MEASURED_FEATURES, PERCEPTION_DIR, missing_state_targets
 from .run import git_commit
@@ -35,15 +34,6 @@ __all__ = ["compose_run"]
 
 PRETRAINED = "pretrained_model"
 _HEAD_PATTERNS = ("stop", "stop_s2", "gate_s*_T*", "corrector_s*_T*")
-
-
-def weights_fingerprint(folder: Path) -> str:
-    """Short digest of a model folder's weights (which exact model was composed)."""
-    h = hashlib.sha256()
-    with open(folder / WEIGHTS_NAME, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
 
 
 def _heads(root: Path) -> tuple[dict[str, Any], list[str]]:

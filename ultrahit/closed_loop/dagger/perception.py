@@ -25,11 +25,10 @@ from typing import Any, Callable, Protocol
 
 from ...core.paths import recorded_path, resolve_recorded
 from ...core.settings import from_saved
-from ...models.io import CONFIG_NAME, read_config
+from ...models.io import CONFIG_NAME, read_config, weights_fingerprint
 from ...models.pretrain import MultiTaskConfig
 from ...policies.learned.perception import PERCEPTION_DIR
 from ...policies.learned.run import hierarchy_policy_for
-from ...training.compose import weights_fingerprint
 from ...training.pretrain import PRESETS, RECORD, PretrainConfig, pretrain
 
 

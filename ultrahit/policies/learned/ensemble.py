@@ -24,7 +24,8 @@ import numpy as np
 from ...core.atomic import atomic_write_json
 from ...core.paths import recorded_path
 from ...models.encoders import STATE_KIND
-from .run_folder import RunFolderError, read_run_json
+from ...models.io import weights_fingerprint
+from .run_folder import PERCEPTION_DIR, RunFolderError, read_run_json
 
 __all__ = ["ENSEMBLE_FILE", "EnsembleRun", "is_ensemble", "load_ensemble", "write_ensemble"]
 
@@ -53,6 +54,12 @@ def _member_meta(path: Path) -> dict[str, Any]:
     return meta
 
 
+def _perception_fingerprint(run: Path) -> str | None:
+    """The digest of the run's own perception weights (``None``: heads fed the exact state)."""
+    folder = run / PERCEPTION_DIR / "pretrained_model"
+    return weights_fingerprint(folder) if (folder / "model.safetensors").is_file() else None
+
+
 def write_ensemble(members: list[str | os.PathLike[str]], out: str | os.PathLike[str]) -> Path:
     """Write the ensemble folder ``out`` naming ``members`` (at least two run folders that read
     the same features); returns it. Refuses an ``out`` that exists and is not empty."""
@@ -72,8 +79,7 @@ def write_ensemble(members: list[str | os.PathLike[str]], out: str | os.PathLike
             if a != b:
                 raise ValueError(f"--member {p}: preset {key} {b!r} differs from {paths[0]}'s {a!r}; the members "
                                  f"of an ensemble must read the same features")
-        fa = (first.get("composed") or {}).get("perception_fingerprint")
-        fb = (meta.get("composed") or {}).get("perception_fingerprint")
+        fa, fb = _perception_fingerprint(paths[0]), _perception_fingerprint(p)
         if fa != fb:
             raise ValueError(f"--member {p}: its perception (fingerprint {fb}) is not {paths[0]}'s ({fa}); the "
                              f"members of an ensemble must be fed one perception's estimates")
@@ -81,7 +87,7 @@ def write_ensemble(members: list[str | os.PathLike[str]], out: str | os.PathLike
     # Members are recorded relative to the ensemble folder, so the pair moves together.
     rel = [os.path.relpath(p.resolve(), out.resolve()) for p in paths]
     entry = {"members": rel, "sources": [recorded_path(p) for p in paths],
-             "perception_fingerprint": (first.get("composed") or {}).get("perception_fingerprint")}
+             "perception_fingerprint": _perception_fingerprint(paths[0])}
     atomic_write_json(out / "run.json", {**first, "ensemble": entry})
     atomic_write_json(out / ENSEMBLE_FILE, entry)
     return out
