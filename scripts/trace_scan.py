@@ -79,6 +79,9 @@ def _tracing_policy(run: str) -> Any:
             self.rows: list[dict[str, Any]] = []
 
         def _push(self, obs: dict[str, Any]) -> None:
+            # Both vectors are computed again beside the parent's own: it keeps only the mix it
+            # feeds the heads (masked by stage), and the trace wants the raw estimate. A replay
+            # tool can afford the second perception pass; the policy's path stays untouched.
             steps = self._stage_steps + 1  # as the parent counts this decision
             exact = state_features(state_vector(self.reader.read(self._info, self.stage, steps))[None])[0]
             est = self.models.perception.features(obs["image"], axial_force(obs), self.stage, steps)

@@ -30,9 +30,9 @@ from .run_folder import PERCEPTION_DIR, RunFolderError, read_run_json
 __all__ = ["ENSEMBLE_FILE", "EnsembleRun", "is_ensemble", "load_ensemble", "write_ensemble"]
 
 ENSEMBLE_FILE = "ensemble.json"
-#: What every member must share, from its ``run.json``: the preset fields that decide which
-#: features the heads read and how.
-_SHARED_PRESET = ("seq_len", "stage_features", "inputs")
+#: What every member must share, from its ``run.json``: the preset fields that decide how the
+#: heads read their features (that they read the expert's state is checked per member).
+_SHARED_PRESET = ("seq_len", "stage_features")
 
 
 def is_ensemble(root: str | os.PathLike[str]) -> bool:
