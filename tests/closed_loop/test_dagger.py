@@ -304,6 +304,10 @@ def test_dagger_flags_and_set_meet_in_one_config(tmp_path, monkeypatch):
                  "--set", "history_dropout=0.1", "--set", "force_band_n=[2.5, 6]", "--set", "epochs=3"]) == 2
     assert seen["cfg"] == replace(get_dagger_preset("tiny"), stages=(2,), loop_escape_steps=None, history_dropout=0.1,
                                   force_band_n=(2.5, 6.0), epochs=3)
+    # `--stages none`: a composed run's perception rounds alone, every head carried over
+    assert main(["dagger", "--run", str(tmp_path), "--preset", "tiny", "--stages", "none", "--no-stop-refit",
+                 "--set", "perception_epochs=1"]) == 2
+    assert seen["cfg"] == replace(get_dagger_preset("tiny"), stages=(), refit_stop=False, perception_epochs=1)
 
 
 @pytest.mark.parametrize("field, value, message", [

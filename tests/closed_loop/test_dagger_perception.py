@@ -93,3 +93,32 @@ def test_perception_rounds_weigh_the_aggregate_against_the_view_datasets(compose
         DaggerConfig(perception_shares=(1.0,))
     with pytest.raises(ValueError, match="perception_epoch_frames must be a positive integer"):
         DaggerConfig(perception_epochs=1, perception_epoch_frames=0)
+
+
+def test_a_perception_only_round_fine_tunes_the_perception_and_carries_every_head_over(composed_run, tmp_path):
+    out = tmp_path / "dagger"
+    # (no val subjects: the rounds are checked afterwards, by scripts/val_closed_loop.py)
+    cfg = get_dagger_preset("tiny", perception_epochs=1, stages=(), refit_stop=False, val_subjects=0)
+    state = run_dagger(composed_run, out, cfg, progress=False, log=lambda m: None)
+    r1 = state["rounds"]["1"]
+    assert r1["perception"]["perception"] == "fine-tuned"
+    assert "not checked" in (out / "learning_curve.md").read_text() and (out / "learning_curve.png").is_file()
+    assert "no gate or corrector fine-tuned" in (out / "round-01" / "README.md").read_text()
+    rd = out / "round-01"
+    heads = sorted(p.parent.parent.name for p in composed_run.glob("*/pretrained_model/model.safetensors")
+                   if p.parent.parent.name != "perception")
+    assert heads and any(h.startswith("gate_") for h in heads) and "stop" in heads
+    for h in heads:  # the heads stay the ones trained on the exact state, weight for weight
+        assert (rd / h / "pretrained_model/model.safetensors").read_bytes() == \
+            (composed_run / h / "pretrained_model/model.safetensors").read_bytes(), h
+        assert h == "stop" or r1["models"].get(h, "carried over") == "carried over", h
+    assert (rd / WEIGHTS).read_bytes() != (composed_run / WEIGHTS).read_bytes()
+    assert make_policy("ultrahit", run=rd).models.perception is not None
+
+
+def test_a_round_that_would_change_nothing_is_refused():
+    with pytest.raises(ValueError, match="would change nothing"):
+        DaggerConfig(stages=(), refit_stop=False)
+    with pytest.raises(ValueError, match="subset of"):
+        DaggerConfig(stages=(3,))
+    assert DaggerConfig(stages=(), refit_stop=False, perception_epochs=1).stages == ()

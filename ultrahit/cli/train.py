@@ -204,7 +204,8 @@ def build_dagger(p: argparse.ArgumentParser) -> None:
                         "policy's, 0.3; 0: stage 1's 0.5, as runs made before it existed)")
     p.add_argument("--stages", default=None, metavar="S[,S]",
                    help="stages whose gate and corrector are fine-tuned each round, e.g. 2 (default: 1,2); "
-                        "the others are carried over unchanged")
+                        "the others are carried over unchanged; none: no head is fine-tuned (a composed run's "
+                        "perception rounds only, with --set perception_epochs=N)")
     p.add_argument("--no-stop-refit", action="store_true",
                    help="keep the Stop Model as it is (default: refit its final layer on the aggregate each round)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -230,9 +231,10 @@ def run_dagger_cli(args: argparse.Namespace) -> int:
         changes["stop_threshold_s2"] = args.stop_threshold_s2 or None
     if args.stages is not None:
         try:
-            changes["stages"] = [int(x) for x in args.stages.split(",")]
+            changes["stages"] = [] if args.stages.strip().lower() == "none" else [
+                int(x) for x in args.stages.split(",")]
         except ValueError:
-            raise ValueError(f"--stages must be 1, 2 or 1,2; got {args.stages!r}") from None
+            raise ValueError(f"--stages must be 1, 2, 1,2 or none; got {args.stages!r}") from None
     if args.no_stop_refit:
         changes["refit_stop"] = False
     changes.update(parse_overrides(args.set))

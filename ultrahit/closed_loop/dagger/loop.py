@@ -101,7 +101,9 @@ class DaggerConfig:
             the val check (``None``: stage 1's, 0.5), for the same reason.
         stages: the stages whose gate and corrector each round fine-tunes; the others are
             carried over unchanged (e.g. ``(2,)`` when stage 1 already works and stage 2's
-            alignment is what fails).
+            alignment is what fails). Empty: no gate or corrector is fine-tuned, for a
+            composed run whose heads were trained on the exact state and stay so while its
+            perception rounds (``perception_epochs``) learn the states the policy reaches.
         refit_stop: refit the Stop Model's final layer on the aggregate each round (kept only
             when its val F1 does not drop); ``False`` keeps the Stop Model as it is, so that a
             round changes only the heads it trains.
@@ -156,8 +158,8 @@ class DaggerConfig:
 
     def __post_init__(self) -> None:
         stages = tuple(self.stages)
-        if not stages or len(set(stages)) != len(stages) or not set(stages) <= {1, 2}:
-            raise ValueError(f"DaggerConfig.stages must be a non-empty subset of (1, 2), got {self.stages!r}")
+        if len(set(stages)) != len(stages) or not set(stages) <= {1, 2}:
+            raise ValueError(f"DaggerConfig.stages must be a subset of (1, 2), got {self.stages!r}")
         object.__setattr__(self, "stages", tuple(sorted(stages)))
         zero_ok = ("rounds", "val_subjects", "perception_epochs", "train_subjects", "cohort_subjects", "cohort_seed")
         for k in ("rounds", "train_subjects", "rollouts_per_subject", "val_subjects", "epochs", "batch_size",
@@ -191,6 +193,10 @@ class DaggerConfig:
         for k in ("perception_data", "perception_shares", "perception_epoch_frames"):
             if getattr(self, k) and not self.perception_epochs:
                 raise ValueError(f"DaggerConfig.{k} is read only by perception rounds (perception_epochs > 0)")
+        if not self.stages and not self.perception_epochs and not self.refit_stop:
+            raise ValueError("DaggerConfig: with no stages to fine-tune, no perception rounds (perception_epochs 0) "
+                             "and refit_stop off a round would change nothing; set stages, perception_epochs or "
+                             "refit_stop")
         if self.perception_shares and len(self.perception_shares) != 1 + len(self.perception_data):
             raise ValueError(f"DaggerConfig.perception_shares takes one share for the aggregate and one for each "
                              f"perception_data dataset ({1 + len(self.perception_data)}), got "
@@ -394,10 +400,12 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
     if cfg.refit_stop:
         stop_res, feats = refit_stop(table, round_dir, device, "dense" if method == "trained_head" else method, log)
     else:
-        stop_model = load_pretrained(round_dir / "stop" / "pretrained_model", expected_type=StopModel.model_type)
         stop_res = {"kept": "not refit (refit_stop off)"}
-        feats = encode_all(stop_model.encoder.to(device).float(), table, device)
         log("[stop] kept as it is (refit_stop off)")
+        if not heads:  # nothing reads the features: a perception-only round
+            return {"stop": stop_res, **{n: "carried over" for n in kept}}
+        stop_model = load_pretrained(round_dir / "stop" / "pretrained_model", expected_type=StopModel.model_type)
+        feats = encode_all(stop_model.encoder.to(device).float(), table, device)
     tuned = override(preset, {"heads.epochs": cfg.epochs, "optimiser.batch_size": cfg.batch_size,
                               "optimiser.lr": cfg.lr}, flag="DaggerConfig")
     train_cfg = {"preset": preset.name, "dataset": recorded_path(table.root), "dataset_fingerprint": table.fingerprint,

@@ -40,6 +40,10 @@ def round_table(state: dict[str, Any]) -> str:
         al = by["all/all"]
         frames = r.get("aggregate", {}).get("frames", "expert data")
         beta = "-" if key == "0" else f"{r['beta']:.3f}"
+        if not al["n"]:  # a run with val_subjects 0 is checked outside the loop
+            lines.append(f"| {key} | {beta} | {frames} | not checked (no val subjects) |"
+                         + " |" * (3 + len(CONDITION_KEYS)))
+            continue
         lines.append(f"| {key} | {beta} | {frames} | {_pct(al, 'final_ica')} | {_pct(al, 'pass_ica')} | " +
                      " | ".join(f"{by[c]['final_ica']:.0%}" for c in CONDITION_KEYS) +
                      f" | {al['scan_time_s']:.1f} | {al['corrections']:.1f} |")
@@ -74,6 +78,8 @@ def write_round_card(round_dir: Path, state: dict[str, Any], k: int) -> None:
         stop_line = "Stop Model\n  kept as it was (no refit)"
     carried = [n for n, m in r["models"].items() if m == "carried over"]
     heads = f"{', '.join(tuned)} fine-tuned" + (f" ({', '.join(carried)} carried over unchanged)" if carried else "")
+    if not tuned:
+        heads = f"no gate or corrector fine-tuned ({', '.join(carried)} carried over unchanged)"
     pr = r.get("perception")
     perception = "" if pr is None else (
         f"- **Perception** (composed run: the heads read its estimate of the expert's state): round {k - 1}'s "
@@ -119,7 +125,9 @@ def write_learning_curve(out: Path, state: dict[str, Any]) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    keys = sorted(state["rounds"], key=int)
+    # rounds without a val check (val_subjects 0) have no point to plot
+    keys = [k for k in sorted(state["rounds"], key=int)
+            if state["rounds"][k]["closed_loop"]["by_condition"]["all/all"]["n"]]
     xs = [int(k) for k in keys]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, what, title in ((axes[0], "final_ica", "Final-ICA"), (axes[1], "pass_ica", "Pass-ICA")):
