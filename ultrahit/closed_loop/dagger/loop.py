@@ -581,8 +581,9 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
             write_round_card(rd, state, k)
             write_learning_curve(out, state)
             al = ev["by_condition"]["all/all"]
-            log(f"round {k}: val Final-ICA {al['final_ica']:.0%}, Pass-ICA {al['pass_ica']:.0%} "
-                f"({(time.time() - t0) / 60:.1f} min)")
+            check = (f"val Final-ICA {al['final_ica']:.0%}, Pass-ICA {al['pass_ica']:.0%}" if al["n"]
+                     else "val not checked (no val subjects)")
+            log(f"round {k}: {check} ({(time.time() - t0) / 60:.1f} min)")
     finally:
         writer.close()
     return state
