@@ -12,10 +12,13 @@ Scans are named ``SUBJECT:START:MOTION:SEED`` (``S0006:good:still:7921``) or tak
 per-scan JSON of ``scripts/val_closed_loop.py`` or ``ultrahit trials --save`` (``--scans FILE``,
 ``--failed`` for the failed ones only); the seeds there are the scans' own, so the replay is the
 same scan. Writes one JSON (every decision) and one PNG (the chosen features, estimate against
-truth, over the scan) per scan into ``--out``, and prints one line per scan.
+truth, over the scan) per scan into ``--out``, and prints one line per scan; then, over every
+traced scan, the stage-2 estimates' R² and wrong-sign share at the poses the policy reached, by
+outcome (``on_policy_errors.json``; ``--errors-only`` recomputes it from the traces in ``--out``).
 
     python scripts/trace_scan.py RUN --out traces/ --scan S0006:good:still:7921
     python scripts/trace_scan.py RUN --out traces/ --scans val.json --failed [--features s2_score,s2_dy]
+    python scripts/trace_scan.py RUN --out traces/ --errors-only
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ MOTIONS = ("still", "moderate")
 STARTS = ("good", "poor")
 #: A stage-2 decision where the estimated score reads a view the simulator does not show.
 FALSE_VIEW = (0.3, 0.1)  # estimate at least, truth at most
+ERRORS = "on_policy_errors.json"
 
 
 def parse_scan(text: str) -> tuple[str, str, str, int]:
@@ -132,6 +136,59 @@ def summary(t: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def on_policy_errors(traces: list[dict[str, Any]], stage: int = 2, sign_above: float = 1.0) -> dict[str, Any]:
+    """How well the perception estimated each of ``stage``'s features at the poses the policy
+    itself reached, over ``traces``, by scan outcome (``Final-ICA`` / ``failed``) and over all:
+    the decisions, R² against the truth's spread there, and the share of decisions whose
+    estimate has the wrong sign where the true error is larger than ``sign_above`` (in the
+    feature's own units, so small errors whose sign does not matter are left out). The
+    perception's own val R² is measured on the expert's frames; this is the same question asked
+    where the closed loop goes."""
+    names = [f for f in EXPERT_STATE_FEATURES if f.startswith(f"s{stage}_")]
+    groups: dict[str, list[dict[str, Any]]] = {"Final-ICA": [], "failed": []}
+    for t in traces:
+        groups["Final-ICA" if t["result"]["final_ica"] else "failed"].append(t)
+    groups["all"] = list(traces)
+    out: dict[str, Any] = {"stage": stage, "sign_above": sign_above}
+    for g, ts in groups.items():
+        rows = [(r, t["features"]) for t in ts for r in t["decisions"] if r["stage"] == stage]
+        per: dict[str, Any] = {}
+        for f in names:
+            pairs = np.array([(r["exact"][fs.index(f)], r["estimate"][fs.index(f)]) for r, fs in rows
+                              if r["exact"][fs.index(f)] is not None and r["estimate"][fs.index(f)] is not None],
+                             dtype=float).reshape(-1, 2)
+            pairs = pairs[np.isfinite(pairs).all(1)]
+            if not len(pairs):
+                continue
+            true, est = pairs[:, 0], pairs[:, 1]
+            var = float(np.var(true))
+            big = np.abs(true) > sign_above
+            per[f] = {"decisions": int(len(true)),
+                      # (None where the truth barely varies: the focus gains are near constant)
+                      "r2": round(1.0 - float(np.mean((true - est) ** 2)) / var, 4) if var > 1e-4 else None,
+                      "sign_decisions": int(big.sum()),
+                      "wrong_sign": round(float(np.mean(np.sign(est[big]) != np.sign(true[big]))), 4)
+                      if big.any() else None}
+        out[g] = {"scans": len(ts), "decisions": len(rows), "features": per}
+    return out
+
+
+def errors_table(e: dict[str, Any]) -> str:
+    """Markdown table of :func:`on_policy_errors`: R² and wrong-sign share per feature and outcome."""
+    groups = [g for g in ("Final-ICA", "failed", "all") if e.get(g, {}).get("decisions")]
+    feats = sorted({f for g in groups for f in e[g]["features"]}, key=EXPERT_STATE_FEATURES.index)
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    head = "| feature | " + " | ".join(f"{g} ({e[g]['scans']} scans) R² | wrong sign" for g in groups) + " |"
+    lines = [head, "|---" * (1 + 2 * len(groups)) + "|"]
+    for f in feats:
+        cells = []
+        for g in groups:
+            v = e[g]["features"].get(f, {})
+            cells += [fmt(v.get("r2")), fmt(v.get("wrong_sign"))]
+        lines.append(f"| {f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot(t: dict[str, Any], features: list[str], path: Path) -> Path:
     """Estimate against truth of ``features`` over the scan's decisions, stage 2 shaded, with
     the decisions where no carotid vessel is in view marked."""
@@ -174,7 +231,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--failed", action="store_true", help="with --scans: the failed scans only")
     ap.add_argument("--features", default=",".join(DEFAULT_FEATURES),
                     help=f"features to plot, comma-separated (default {','.join(DEFAULT_FEATURES)})")
+    ap.add_argument("--errors-only", action="store_true",
+                    help="trace nothing: read the traces already in --out and write their on-policy errors")
     a = ap.parse_args(argv)
+    if a.errors_only:
+        traces = [json.loads(f.read_text()) for f in sorted(a.out.glob("*.json")) if f.name != ERRORS]
+        traces = [t for t in traces if isinstance(t, dict) and "decisions" in t]
+        if not traces:
+            ap.error(f"--errors-only: no traces in {a.out}")
+        _write_errors(traces, a.out)
+        return 0
     features = [f.strip() for f in a.features.split(",") if f.strip()]
     bad = [f for f in features if f not in EXPERT_STATE_FEATURES]
     if bad or not features:
@@ -192,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     from ultrahit.env import ScanEnv
     env = ScanEnv()
     a.out.mkdir(parents=True, exist_ok=True)
+    traces = []
     for scan in scans:
         t = trace(a.run, scan, env)
         t["summary"] = summary(t)
@@ -202,7 +269,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {'Final-ICA' if r['final_ica'] else r['failure'] or 'failed'}, {r['steps']} decisions, "
               f"{s['false_view_decisions']} stage-2 decisions with an estimated score >= {FALSE_VIEW[0]} where the "
               f"true one is <= {FALSE_VIEW[1]}, {s['lost_decisions']} with no carotid vessel in view", flush=True)
+        traces.append(t)
+    _write_errors(traces, a.out)
     return 0
+
+
+def _write_errors(traces: list[dict[str, Any]], out: Path) -> None:
+    """The stage-2 on-policy errors of ``traces``: ``out/on_policy_errors.json`` and a printed table."""
+    e = on_policy_errors(traces)
+    atomic_write_json(out / ERRORS, e)
+    print(f"\nstage-2 estimates at the poses the policy reached (wrong sign: where the true value exceeds "
+          f"{e['sign_above']} in magnitude); {out / ERRORS}\n" + errors_table(e))
 
 
 if __name__ == "__main__":

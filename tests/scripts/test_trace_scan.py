@@ -56,3 +56,36 @@ def test_scans_come_from_a_per_scan_json_and_bad_input_is_refused(composed_run, 
     with pytest.raises(SystemExit):  # an unknown feature to plot
         trace_scan.main([str(composed_run), "--out", str(tmp_path / "o"), "--scan", "S0006:good:still:1",
                          "--features", "s2_nope"])
+
+
+def _fake_trace(final_ica: bool, pairs: list[tuple[float, float]]) -> dict:
+    """A trace whose stage-2 decisions hold s2_dx (truth, estimate) pairs, every other feature 0."""
+    i = EXPERT_STATE_FEATURES.index("s2_dx")
+    rows = []
+    for true, est in pairs:
+        exact, estimate = [0.0] * len(EXPERT_STATE_FEATURES), [0.0] * len(EXPERT_STATE_FEATURES)
+        exact[i], estimate[i] = true, est
+        rows.append({"stage": 2, "exact": exact, "estimate": estimate})
+    n = len(EXPERT_STATE_FEATURES)
+    rows.append({"stage": 1, "exact": [9.0] * n, "estimate": [0.0] * n})
+    return {"result": {"final_ica": final_ica}, "features": list(EXPERT_STATE_FEATURES), "decisions": rows}
+
+
+def test_on_policy_errors_score_the_estimates_where_the_policy_went_by_outcome(tmp_path):
+    good = _fake_trace(True, [(2.0, 2.0), (-2.0, -2.0), (0.5, -0.5)])    # exact where it matters
+    bad = _fake_trace(False, [(2.0, -2.0), (-2.0, 2.0), (0.5, 0.5)])     # both large errors mis-signed
+    e = trace_scan.on_policy_errors([good, bad])
+    g, b = e["Final-ICA"]["features"]["s2_dx"], e["failed"]["features"]["s2_dx"]
+    assert g["decisions"] == b["decisions"] == 3 and e["all"]["decisions"] == 6  # stage-1 rows left out
+    assert g["sign_decisions"] == 2 and g["wrong_sign"] == 0.0 and b["wrong_sign"] == 1.0
+    assert g["r2"] > 0.8 and b["r2"] < 0.0
+    assert e["all"]["features"]["s2_dx"]["wrong_sign"] == 0.5
+    table = trace_scan.errors_table(e)
+    assert "| s2_dx |" in table and "failed (1 scans)" in table
+    # --errors-only reads the traces already written, and says when there are none
+    (tmp_path / "a.json").write_text(json.dumps(good))
+    (tmp_path / "b.json").write_text(json.dumps(bad))
+    assert trace_scan.main(["unused", "--out", str(tmp_path), "--errors-only"]) == 0
+    assert json.loads((tmp_path / "on_policy_errors.json").read_text())["failed"]["scans"] == 1
+    with pytest.raises(SystemExit):
+        trace_scan.main(["unused", "--out", str(tmp_path / "empty"), "--errors-only"])
