@@ -120,6 +120,12 @@ def compose_run(heads: Path, perception: Path, out: Path, command: str | None = 
     heads, out = Path(heads), Path(out)
     meta, names = _heads(heads)
     src = _perception(Path(perception))
+    trained_on = meta.get("perceived_by_fingerprint")
+    if trained_on is not None and weights_fingerprint(src) != trained_on:
+        # heads fitted to one perception's errors would be fed another's
+        raise ValueError(f"--heads {heads} were trained on the estimates of the perception {meta.get('perceived_by')} "
+                         f"(weights {trained_on}); --perception {src} is another (weights {weights_fingerprint(src)}): "
+                         f"compose them with that perception")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out} already exists and is not empty; compose writes a new folder "
                          f"(choose another name, or remove it yourself)")
@@ -132,8 +138,8 @@ def compose_run(heads: Path, perception: Path, out: Path, command: str | None = 
     composed = {"heads": recorded_path(heads), "perception": recorded_path(src),
                 "heads_fingerprints": {n: weights_fingerprint(heads / n / PRETRAINED) for n in names},
                 "perception_fingerprint": weights_fingerprint(src), "commit": git_commit(), "command": command}
-    keep = {k: meta[k] for k in ("preset", "dataset", "dataset_fingerprint", "source_size", "subjects", "runtime")
-            if k in meta}
+    keep = {k: meta[k] for k in ("preset", "dataset", "dataset_fingerprint", "source_size", "subjects", "runtime",
+                                 "perceived_by", "perceived_by_fingerprint") if k in meta}
     atomic_write_json(tmp / "run.json", {**keep, "composed": composed})
     (tmp / "README.md").write_text(_card(out, Path(composed["heads"]), Path(composed["perception"]), meta, names,
                                          command))

@@ -181,6 +181,14 @@ class TrainPreset:
             what every run made before the option existed used). A run with another seed is a
             twin of the same recipe on the same data: how far twins' closed-loop figures differ
             is the training run's own share of a figure's spread.
+        perceived_by: state presets only: an ``ultrahit pretrain`` model folder (the
+            ``pretrained_model`` that ``ultrahit compose --perception`` takes) whose estimates of
+            the state features, from each frame's image, the heads train on in place of the
+            exact values (the measured ones, force, stage steps and stage, stay the dataset's;
+            masked as ``stage_features`` asks). The labels stay the expert's. So the heads learn
+            to decide on the estimates they will be fed, errors and all: on a DAgger aggregate,
+            at the poses the policy itself reaches. ``None``: the exact state. Compose the run
+            with that same perception (``ultrahit compose`` refuses another).
     """
 
     name: str
@@ -198,8 +206,17 @@ class TrainPreset:
     train_subjects: int | None = added_later(None, before=None)
     stage_features: bool = added_later(False, before=False)
     seed: int = added_later(0, before=0)
+    perceived_by: str | None = added_later(None, before=None)
 
     def __post_init__(self) -> None:
+        if self.perceived_by is not None:
+            if not isinstance(self.perceived_by, str) or not self.perceived_by.strip():
+                raise ValueError(f"perceived_by must be a perception model folder (a path) or None, "
+                                 f"got {self.perceived_by!r}")
+            if self.inputs != "expert_state":
+                raise ValueError("perceived_by feeds heads that read the state features the perception's "
+                                 "estimates; it needs a preset whose models read that state (stop.encoder "
+                                 f"expert_state, e.g. --preset state), not {self.stop.encoder}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.stage_features and self.inputs != "expert_state":

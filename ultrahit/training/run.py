@@ -99,6 +99,10 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
         # would be described as trained on this one.
         raise ValueError(f"{out} was trained on {prev.get('dataset')} (fingerprint {prev['dataset_fingerprint']}); "
                          f"{data} is another dataset (fingerprint {table.fingerprint}): use another --out")
+    perceived: dict[str, str] = {}
+    if preset.perceived_by is not None:
+        from .perceived import perceived_table
+        table, perceived = perceived_table(table, preset.perceived_by, device, preset.stage_features, log=log)
     if preset.train_subjects is not None:
         kept = table.keep_train_subjects(preset.train_subjects)
         log(f"train_subjects {preset.train_subjects}: training on {len(kept)} of the dataset's training anatomies, "
@@ -114,7 +118,7 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
     summary.update({"preset": preset.to_dict(), "dataset": recorded_path(data),
                     "dataset_fingerprint": table.fingerprint, "source_size": list(table.source_size),
                     "commit": git_commit(), "command": command or " ".join(sys.argv),
-                    "subjects": {k: sorted(v) for k, v in table.subjects_by_split().items()}})
+                    "subjects": {k: sorted(v) for k, v in table.subjects_by_split().items()}, **perceived})
     base_cfg = {"preset": preset.name, "dataset": recorded_path(data), "dataset_fingerprint": table.fingerprint,
                 "source_size": list(table.source_size), "img_size": preset.img_size}
     timings = summary.setdefault("timings", {})

@@ -522,6 +522,10 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
         raise ValueError(f"DAgger fine-tunes on the frozen shared encoder's cached features; the run {base_run} "
                          f"(preset {preset.name}) trains its encoders end to end")
     seq_len = preset.seq_len
+    if preset.perceived_by is not None and cfg.stages:
+        raise ValueError(f"the heads of {base_run} were trained on a perception's estimates (perceived_by); DAgger "
+                         f"fine-tunes heads on the exact state: give --stages none, or retrain the heads on the "
+                         f"aggregate with `ultrahit train --set perceived_by=...`")
     composed = is_composed(base_json, base_run, cfg)
     data = Path(data) if data else resolve_recorded(base_json["dataset"])  # recorded relative to the repository
     if not (data / "meta" / "info.json").is_file():

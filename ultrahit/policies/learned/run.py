@@ -223,10 +223,19 @@ def load_perception(root: Path, device: torch.device, dtype: torch.dtype) -> Sta
     folder = Path(root) / PERCEPTION_DIR / PRETRAINED
     if not (folder / "config.json").is_file():
         return None
+    return load_perception_model(folder, device, dtype, f"run folder {root}: {PERCEPTION_DIR}/")
+
+
+def load_perception_model(folder: Path, device: torch.device, dtype: torch.dtype,
+                          what: str | None = None) -> StatePerception:
+    """The ``ultrahit pretrain`` model folder ``folder`` as a :class:`StatePerception` on a torch
+    module; a clear ``ValueError`` (naming ``what``, else the folder) when it is not one."""
+    root = what or str(folder)
+    folder = Path(folder)
     try:
         model = load_pretrained(folder, expected_type=MultiTaskEncoder.model_type)
     except CheckpointError as e:
-        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
+        raise ValueError(f"{root}: {e}") from None
     model = model.to(device=device, dtype=dtype).eval().requires_grad_(False)
 
     @torch.inference_mode()
@@ -238,7 +247,7 @@ def load_perception(root: Path, device: torch.device, dtype: torch.dtype) -> Sta
         perception = StatePerception(estimate, model.config.target_names, model.config.encoder.img_size,
                                      BINARY_ESTIMATES)
     except ValueError as e:
-        raise ValueError(f"run folder {root}: {PERCEPTION_DIR}/: {e}") from None
+        raise ValueError(f"{root}: {e}") from None
     perception.model = model  # the module itself, for code that counts or exports it
     return perception
 

@@ -1,0 +1,68 @@
+"""Heads trained on what a perception estimates, not on the exact state (``perceived_by``).
+
+A ``--preset state`` run trains the hierarchy's heads on the simulator's exact state features.
+Composed with a perception (``ultrahit compose``), those heads are fed the perception's
+estimates instead, and closed loop those estimates are far worse at the poses the policy itself
+reaches than at the expert's (traced by ``scripts/trace_scan.py``): signs of the stage-2 offsets
+and tilts at chance there. Heads that learned on exact values read such an estimate as the truth.
+With ``perceived_by`` the table's state features are replaced, frame by frame, by the estimates
+that perception makes from the frame's image (what the heads will be fed at run time), the
+measured features (force, stage steps, stage) staying the dataset's and the labels the expert's:
+on a DAgger aggregate the heads then learn what to do on the perception's own reading of the
+states the policy reaches (Ross et al. 2011 train the learner on its own observations; the
+privileged expert is the teacher, as in Chen et al. 2019).
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..models.io import CONFIG_NAME, weights_fingerprint
+from .data import FrameTable
+
+__all__ = ["perceived_table", "perception_folder"]
+
+PRETRAINED = "pretrained_model"
+
+
+def perception_folder(path: str | Path) -> Path:
+    """The ``pretrained_model`` folder ``path`` names (itself, or its pretrain folder's); a clear
+    error when there is none."""
+    folder = Path(path)
+    if (folder / PRETRAINED / CONFIG_NAME).is_file():
+        folder = folder / PRETRAINED
+    if not (folder / CONFIG_NAME).is_file():
+        raise ValueError(f"perceived_by {path}: no {CONFIG_NAME} there or in {PRETRAINED}/; give the folder "
+                         f"`ultrahit pretrain --out` wrote (or its {PRETRAINED})")
+    return folder
+
+
+def perceived_table(table: FrameTable, perception: str | Path, device: torch.device, stage_masked: bool,
+                    batch: int = 512, log=print) -> tuple[FrameTable, dict[str, str]]:
+    """``table`` (an ``expert_state`` table) with its state features estimated by ``perception``
+    from each frame's image, measured features kept, the other stage's set to 0 when
+    ``stage_masked``; and the record of which perception it was (path and weights fingerprint)."""
+    from ..policies.expert_rule import mask_other_stage
+    from ..policies.learned.run import load_perception_model
+    if table.inputs != "expert_state":
+        raise ValueError("perceived_by replaces the expert's state features; the table holds images")
+    folder = perception_folder(perception)
+    est = load_perception_model(folder, device, torch.float32, f"perceived_by {perception}")
+    images = FrameTable.load(table.root, est.img_size, table.source_size)
+    n = len(table.frames)
+    if len(images.frames) != n:
+        raise ValueError(f"{table.root}: {len(images.frames)} images for {n} state rows")
+    out = np.empty_like(table.frames, dtype=np.float32)
+    for lo in range(0, n, batch):
+        idx = np.arange(lo, min(lo + batch, n))
+        out[idx] = est.batch_features(images.tensor(idx), table.frames[idx])
+    if stage_masked:  # as the policy masks them at run time
+        out = mask_other_stage(out, table.stage)
+    diff = np.abs(out - table.frames).mean(0)
+    log(f"perceived_by {folder}: {n} frames' state features estimated from their images "
+        f"(mean absolute difference to the exact values {float(diff.mean()):.3f})")
+    return replace(table, frames=out), {"perceived_by": str(folder), "perceived_by_fingerprint":
+                                        weights_fingerprint(folder)}
