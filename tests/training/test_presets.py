@@ -54,7 +54,8 @@ def test_a_flat_run_json_preset_reads_into_the_nested_one():
     # fields added after the run was made read as it was trained: plain CE, its own encoder
     assert values_before(TrainPreset) == {"e2e.stop_weight": 1.0, "e2e.shared_encoder": False,
                                           "stop.init_encoder": None, "stop.freeze_encoder": False,
-                                          "train_subjects": None, "stage_features": False, "seed": 0}
+                                          "train_subjects": None, "stage_features": False, "seed": 0,
+                                          "perceived_by": None}
     assert nest_flat(SHIPPED_FLAT)["architecture"]["d_image"] == 128
     assert read_preset(p.to_dict()) == p  # the nested layout run.json records now reads back the same
     assert read_preset(json.loads(json.dumps(p.to_dict()))) == p
