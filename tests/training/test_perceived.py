@@ -67,3 +67,15 @@ def test_perceived_by_needs_heads_on_the_state_and_a_perception_folder(tmp_path)
         get_preset("state", {"perceived_by": ""})
     with pytest.raises(ValueError, match="no config.json"):
         perception_folder(tmp_path)
+
+
+def test_the_estimates_are_kept_for_the_next_familys_call_and_made_again_when_anything_differs(
+        state_data, state_pretrain, tmp_path):
+    exact = FrameTable.load(state_data, 48, inputs="expert_state", stage_masked=True)
+    cache, said = tmp_path / "run" / "perceived_state.npz", []
+    first, _ = perceived_table(exact, state_pretrain, torch.device("cpu"), True, log=said.append, cache=cache)
+    again, _ = perceived_table(exact, state_pretrain, torch.device("cpu"), True, log=said.append, cache=cache)
+    assert cache.is_file() and "read from" in said[-1] and np.array_equal(first.frames, again.frames)
+    unmasked = FrameTable.load(state_data, 48, inputs="expert_state")
+    other, _ = perceived_table(unmasked, state_pretrain, torch.device("cpu"), False, log=said.append, cache=cache)
+    assert "estimated from their images" in said[-1] and not np.array_equal(other.frames, first.frames)

@@ -23,9 +23,10 @@ import torch
 from ..models.io import CONFIG_NAME, weights_fingerprint
 from .data import FrameTable
 
-__all__ = ["perceived_table", "perception_folder"]
+__all__ = ["PERCEIVED_CACHE", "perceived_table", "perception_folder"]
 
 PRETRAINED = "pretrained_model"
+PERCEIVED_CACHE = "perceived_state.npz"  #: in the run folder: the estimates every family's call reuses
 
 
 def perception_folder(path: str | Path) -> Path:
@@ -41,15 +42,26 @@ def perception_folder(path: str | Path) -> Path:
 
 
 def perceived_table(table: FrameTable, perception: str | Path, device: torch.device, stage_masked: bool,
-                    batch: int = 512, log=print) -> tuple[FrameTable, dict[str, str]]:
+                    batch: int = 512, log=print, cache: Path | None = None) -> tuple[FrameTable, dict[str, str]]:
     """``table`` (an ``expert_state`` table) with its state features estimated by ``perception``
     from each frame's image, measured features kept, the other stage's set to 0 when
-    ``stage_masked``; and the record of which perception it was (path and weights fingerprint)."""
+    ``stage_masked``; and the record of which perception it was (path and weights fingerprint).
+
+    ``cache``: an ``.npz`` file the estimates are kept in (a run's families are trained by one
+    call each, and decoding every frame is most of the cost); used only when it was made from
+    the same dataset, perception weights and masking, else made again."""
     from ..policies.expert_rule import mask_other_stage
     from ..policies.learned.run import load_perception_model
     if table.inputs != "expert_state":
         raise ValueError("perceived_by replaces the expert's state features; the table holds images")
     folder = perception_folder(perception)
+    rec = {"perceived_by": str(folder), "perceived_by_fingerprint": weights_fingerprint(folder)}
+    key = f"{table.fingerprint}:{rec['perceived_by_fingerprint']}:{int(stage_masked)}"
+    if cache is not None and cache.is_file():
+        with np.load(cache) as z:
+            if str(z["key"]) == key and z["frames"].shape == table.frames.shape:
+                log(f"perceived_by {folder}: the estimates of {len(table.frames)} frames read from {cache}")
+                return replace(table, frames=z["frames"]), rec
     est = load_perception_model(folder, device, torch.float32, f"perceived_by {perception}")
     images = FrameTable.load(table.root, est.img_size, table.source_size)
     n = len(table.frames)
@@ -64,5 +76,9 @@ def perceived_table(table: FrameTable, perception: str | Path, device: torch.dev
     diff = np.abs(out - table.frames).mean(0)
     log(f"perceived_by {folder}: {n} frames' state features estimated from their images "
         f"(mean absolute difference to the exact values {float(diff.mean()):.3f})")
-    return replace(table, frames=out), {"perceived_by": str(folder), "perceived_by_fingerprint":
-                                        weights_fingerprint(folder)}
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(cache.name + ".tmp.npz")
+        np.savez(tmp, frames=out, key=np.array(key))
+        tmp.replace(cache)
+    return replace(table, frames=out), rec

@@ -101,8 +101,9 @@ def train_run(data: Path, preset: TrainPreset, out: Path, model: str = ALL, resu
                          f"{data} is another dataset (fingerprint {table.fingerprint}): use another --out")
     perceived: dict[str, str] = {}
     if preset.perceived_by is not None:
-        from .perceived import perceived_table
-        table, perceived = perceived_table(table, preset.perceived_by, device, preset.stage_features, log=log)
+        from .perceived import PERCEIVED_CACHE, perceived_table
+        table, perceived = perceived_table(table, preset.perceived_by, device, preset.stage_features, log=log,
+                                           cache=out / PERCEIVED_CACHE)
     if preset.train_subjects is not None:
         kept = table.keep_train_subjects(preset.train_subjects)
         log(f"train_subjects {preset.train_subjects}: training on {len(kept)} of the dataset's training anatomies, "
