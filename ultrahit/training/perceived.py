@@ -2,9 +2,9 @@
 
 A ``--preset state`` run trains the hierarchy's heads on the simulator's exact state features.
 Composed with a perception (``ultrahit compose``), those heads are fed the perception's
-estimates instead, and closed loop those estimates are far worse at the poses the policy itself
-reaches than at the expert's (traced by ``scripts/trace_scan.py``): signs of the stage-2 offsets
-and tilts at chance there. Heads that learned on exact values read such an estimate as the truth.
+estimates instead, and closed loop those estimates can be far worse at the poses the policy
+itself reaches than at the expert's (``scripts/trace_scan.py`` measures by how much, in its
+``on_policy_errors.json``). Heads that learned on exact values read such an estimate as the truth.
 With ``perceived_by`` the table's state features are replaced, frame by frame, by the estimates
 that perception makes from the frame's image (what the heads will be fed at run time), the
 measured features (force, stage steps, stage) staying the dataset's and the labels the expert's:
