@@ -28,6 +28,7 @@ from ..models.encoders import STATE_KIND
 from ..models.io import CONFIG_NAME, read_config, weights_fingerprint
 from ..models.pretrain import MultiTaskConfig
 from ..policies.learned.perception import MEASURED_FEATURES, PERCEPTION_DIR, missing_state_targets
+from .perceived import perception_folder
 from .run import git_commit
 
 __all__ = ["compose_run"]
@@ -59,12 +60,7 @@ def _heads(root: Path) -> tuple[dict[str, Any], list[str]]:
 
 def _perception(folder: Path) -> Path:
     """The ``pretrained_model`` folder of a pre-training that estimates every state feature."""
-    folder = Path(folder)
-    if (folder / PRETRAINED / CONFIG_NAME).is_file():
-        folder = folder / PRETRAINED
-    if not (folder / CONFIG_NAME).is_file():
-        raise ValueError(f"--perception {folder}: no {PRETRAINED}/{CONFIG_NAME}; write one with "
-                         f"`ultrahit pretrain --out {folder}`")
+    folder = perception_folder(folder, "--perception")
     kind, cfg = read_config(folder)
     if not isinstance(cfg, MultiTaskConfig):
         raise ValueError(f"--perception {folder}: holds a {kind}, not an encoder pre-trained by `ultrahit pretrain`")

@@ -29,14 +29,14 @@ PRETRAINED = "pretrained_model"
 PERCEIVED_CACHE = "perceived_state.npz"  #: in the run folder: the estimates every family's call reuses
 
 
-def perception_folder(path: str | Path) -> Path:
+def perception_folder(path: str | Path, what: str = "perceived_by") -> Path:
     """The ``pretrained_model`` folder ``path`` names (itself, or its pretrain folder's); a clear
-    error when there is none."""
+    error, naming the option ``what`` that gave it, when there is none."""
     folder = Path(path)
     if (folder / PRETRAINED / CONFIG_NAME).is_file():
         folder = folder / PRETRAINED
     if not (folder / CONFIG_NAME).is_file():
-        raise ValueError(f"perceived_by {path}: no {CONFIG_NAME} there or in {PRETRAINED}/; give the folder "
+        raise ValueError(f"{what} {path}: no {PRETRAINED}/{CONFIG_NAME} and no {CONFIG_NAME} there; give the folder "
                          f"`ultrahit pretrain --out` wrote (or its {PRETRAINED})")
     return folder
 
