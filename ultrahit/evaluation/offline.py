@@ -193,13 +193,8 @@ def _estimated_state(run: Path, state: FrameTable, root: Path, source_size: tupl
     if perception is None:
         raise CheckpointError(f"{run} is a composed run without perception/pretrained_model: its heads read the "
                               "state that model estimates")
-    images = FrameTable.load(root, perception.img_size, source_size)
-    if len(images.frames) != len(state.frames):
-        raise ValueError(f"the dataset gave {len(images.frames)} images for {len(state.frames)} state rows")
-    n = len(state.frames)
-    return np.concatenate([perception.batch_features(images.tensor(np.arange(lo, min(lo + batch, n))),
-                                                     state.frames[lo:lo + batch]) for lo in range(0, n, batch)]
-                          or [np.zeros((0, state.frames.shape[1]), np.float32)])
+    from ..training.perceived import estimated_features
+    return estimated_features(state, perception, batch)
 
 
 def _is_corrective(y: np.ndarray, stage: int) -> np.ndarray:

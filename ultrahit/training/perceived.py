@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,7 +24,7 @@ import torch
 from ..models.io import CONFIG_NAME, weights_fingerprint
 from .data import FrameTable
 
-__all__ = ["PERCEIVED_CACHE", "perceived_table", "perception_folder"]
+__all__ = ["PERCEIVED_CACHE", "estimated_features", "perceived_table", "perception_folder"]
 
 PRETRAINED = "pretrained_model"
 PERCEIVED_CACHE = "perceived_state.npz"  #: in the run folder: the estimates every family's call reuses
@@ -39,6 +40,22 @@ def perception_folder(path: str | Path, what: str = "perceived_by") -> Path:
         raise ValueError(f"{what} {path}: no {PRETRAINED}/{CONFIG_NAME} and no {CONFIG_NAME} there; give the folder "
                          f"`ultrahit pretrain --out` wrote (or its {PRETRAINED})")
     return folder
+
+
+def estimated_features(table: FrameTable, perception: Any, batch: int = 512) -> np.ndarray:
+    """The state features ``perception`` (a
+    :class:`~ultrahit.policies.learned.perception.StatePerception`) estimates from each frame of
+    the dataset of ``table`` (an ``expert_state`` table, whose measured features, force, stage
+    steps and stage, fill those columns), decoded at the perception's own input size."""
+    images = FrameTable.load(table.root, perception.img_size, table.source_size)
+    n = len(table.frames)
+    if len(images.frames) != n:
+        raise ValueError(f"the dataset {table.root} gave {len(images.frames)} images for {n} state rows")
+    out = np.empty((n, table.frames.shape[1]), dtype=np.float32)
+    for lo in range(0, n, batch):
+        idx = np.arange(lo, min(lo + batch, n))
+        out[idx] = perception.batch_features(images.tensor(idx), table.frames[idx])
+    return out
 
 
 def perceived_table(table: FrameTable, perception: str | Path, device: torch.device, stage_masked: bool,
@@ -63,14 +80,8 @@ def perceived_table(table: FrameTable, perception: str | Path, device: torch.dev
                 log(f"perceived_by {folder}: the estimates of {len(table.frames)} frames read from {cache}")
                 return replace(table, frames=z["frames"]), rec
     est = load_perception_model(folder, device, torch.float32, f"perceived_by {perception}")
-    images = FrameTable.load(table.root, est.img_size, table.source_size)
-    n = len(table.frames)
-    if len(images.frames) != n:
-        raise ValueError(f"{table.root}: {len(images.frames)} images for {n} state rows")
-    out = np.empty_like(table.frames, dtype=np.float32)
-    for lo in range(0, n, batch):
-        idx = np.arange(lo, min(lo + batch, n))
-        out[idx] = est.batch_features(images.tensor(idx), table.frames[idx])
+    out = estimated_features(table, est, batch)
+    n = len(out)
     if stage_masked:  # as the policy masks them at run time
         out = mask_other_stage(out, table.stage)
     diff = np.abs(out - table.frames).mean(0)
