@@ -77,8 +77,7 @@ def test_a_state_run_is_scored_on_the_exact_state_and_a_composed_run_on_its_perc
     assert "estimates from each frame" in (runs["composed"] / "offline" / "table2.md").read_text()
 
     state = FrameTable.load(state_data, 48, inputs="expert_state")
-    source_size = tuple(json.loads((composed_run / "run.json").read_text())["source_size"])
-    est = _estimated_state(runs["composed"], state, state_data, source_size, torch.device("cpu"))
+    est = _estimated_state(runs["composed"], state, torch.device("cpu"))
     measured = [i for i, f in enumerate(EXPERT_STATE_FEATURES) if f in MEASURED_FEATURES]
     assert est.shape == state.frames.shape
     np.testing.assert_array_equal(est[:, measured], state.frames[:, measured])

@@ -100,7 +100,7 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
         # The heads of a composed run read the state its perception estimates from the image:
         # score them on those estimates (what the policy runs on), not on the exact state.
         images = FrameTable.load(root, preset.img_size, tuple(info["source_size"]))
-        est = _estimated_state(run, table, root, tuple(info["source_size"]), device)
+        est = _estimated_state(run, table, device)
         if preset.stage_features:  # as the policy masks them at run time
             from ..policies.expert_rule import mask_other_stage
             est = mask_other_stage(est, table.stage)
@@ -183,11 +183,10 @@ def evaluate_offline(run: Path, split: str = "val", data: Path | None = None) ->
     return res
 
 
-def _estimated_state(run: Path, state: FrameTable, root: Path, source_size: tuple[int, int], device: torch.device,
-                     batch: int = 512) -> np.ndarray:
-    """The state features the run's perception estimates from each frame of the dataset
-    ``root`` (at the perception's own input size), with the measured features (force, stage
-    steps, stage) of ``state``, the same frames' table of the expert's state."""
+def _estimated_state(run: Path, state: FrameTable, device: torch.device, batch: int = 512) -> np.ndarray:
+    """The state features the run's perception estimates from each frame of ``state`` (a table
+    of the expert's state, its images read at the perception's own input size), with the
+    measured features (force, stage steps, stage) kept from ``state``."""
     from ..policies.learned.run import load_perception
     perception = load_perception(run, device, torch.float32)
     if perception is None:
