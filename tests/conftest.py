@@ -52,9 +52,7 @@ def state_run(state_data, tmp_path_factory):
     state features), trained family by family as a user would."""
     from ultrahit.cli.main import main
     out = tmp_path_factory.mktemp("runs") / "state"
-    tiny = ["--set", "stop.epochs=1", "--set", "heads.epochs=1", "--set", "architecture.d_image=32",
-            "--set", "architecture.d_action=32", "--set", "architecture.d_action_embed=16",
-            "--set", "architecture.n_layers=1", "--set", "architecture.n_heads=4", "--set", "architecture.mlp_ratio=2"]
+    from training_helpers import TINY_HEADS as tiny
     for model in ("stop", "gate", "corrector"):
         assert main(["train", "--data", str(state_data), "--preset", "state", "--out", str(out),
                      "--model", model, *tiny]) == 0

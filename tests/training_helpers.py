@@ -12,6 +12,12 @@ import numpy as np
 
 from ultrahit.data import NO_ACTION, DatasetWriter, EpisodeMeta, ultrasound_schema
 
+#: ``ultrahit train`` settings that make a ``--preset state`` run of every family take seconds.
+TINY_HEADS = ["--set", "stop.epochs=1", "--set", "heads.epochs=1", "--set", "architecture.d_image=32",
+              "--set", "architecture.d_action=32", "--set", "architecture.d_action_embed=16",
+              "--set", "architecture.n_layers=1", "--set", "architecture.n_heads=4",
+              "--set", "architecture.mlp_ratio=2"]
+
 
 def synthetic_dataset(root: Path, size: int = 64, episodes: dict[str, int] | None = None,
                       frames_per_stage: int = 12, seed: int = 0, drop: tuple[str, ...] = ()) -> Path:

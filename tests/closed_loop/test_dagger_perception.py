@@ -122,3 +122,39 @@ def test_a_round_that_would_change_nothing_is_refused():
     with pytest.raises(ValueError, match="subset of"):
         DaggerConfig(stages=(3,))
     assert DaggerConfig(stages=(), refit_stop=False, perception_epochs=1).stages == ()
+
+
+def test_heads_trained_on_estimates_go_on_learning_on_each_rounds_own_perception(
+        state_data, state_pretrain, tmp_path, monkeypatch):
+    from training_helpers import TINY_HEADS
+
+    from ultrahit.cli.main import main
+    from ultrahit.models.io import weights_fingerprint
+    from ultrahit.training.compose import compose_run
+
+    heads = tmp_path / "perceived"
+    for model in ("stop", "gate", "corrector"):
+        assert main(["train", "--data", str(state_data), "--preset", "state", "--out", str(heads), "--model", model,
+                     *TINY_HEADS, "--set", "stage_features=true", "--set", f"perceived_by={state_pretrain}"]) == 0
+    with pytest.raises(ValueError, match="run only beside it"):  # the heads alone cannot scan
+        run_dagger(heads, tmp_path / "d0", get_dagger_preset("tiny"), progress=False, log=lambda m: None)
+    base = compose_run(heads, state_pretrain, tmp_path / "composed")
+    _never_privileged(monkeypatch)
+    said: list[str] = []
+    run_dagger(base, tmp_path / "d", get_dagger_preset("tiny", perception_epochs=1), progress=False, log=said.append)
+    rd = tmp_path / "d" / "round-01"
+    meta = json.loads((rd / "run.json").read_text())
+    own = weights_fingerprint(rd / "perception" / "pretrained_model")
+    # the round's heads learned on the round's fine-tuned perception, and say so
+    assert own != json.loads((base / "run.json").read_text())["perceived_by_fingerprint"]
+    assert meta["perceived_by_fingerprint"] == own
+    assert meta["preset"]["perceived_by"] == meta["perceived_by"]
+    assert meta["perceived_by"].endswith("round-01/perception/pretrained_model")
+    assert (rd / "perceived_state.npz").is_file()
+    assert any("estimated from their images" in m for m in said)
+    gate = "gate_s1_T5/pretrained_model/model.safetensors"
+    assert (rd / gate).read_bytes() != (base / gate).read_bytes()
+    # the round's heads compose with the round's perception, not with the one they started on
+    compose_run(rd, rd / "perception", tmp_path / "again")
+    with pytest.raises(ValueError, match="trained on the estimates of the perception"):
+        compose_run(rd, state_pretrain, tmp_path / "stale")

@@ -6,10 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+from training_helpers import TINY_HEADS
+
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "learning_curve.py"
-TINY = ["--set", "stop.epochs=1", "--set", "heads.epochs=1", "--set", "architecture.d_image=32",
-        "--set", "architecture.d_action=32", "--set", "architecture.d_action_embed=16",
-        "--set", "architecture.n_layers=1", "--set", "architecture.n_heads=4", "--set", "architecture.mlp_ratio=2"]
+TINY = TINY_HEADS
 
 
 def _run(*args):

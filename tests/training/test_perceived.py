@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from training_helpers import TINY_HEADS
 
 from ultrahit.cli.main import main
 from ultrahit.data.schema import EXPERT_STATE_FEATURES
@@ -18,10 +19,7 @@ from ultrahit.training.perceived import perceived_table, perception_folder
 from ultrahit.training.presets import get_preset
 from ultrahit.training.pretrain import get_pretrain_preset, pretrain
 
-TINY = ["--set", "stop.epochs=1", "--set", "heads.epochs=1", "--set", "architecture.d_image=32",
-        "--set", "architecture.d_action=32", "--set", "architecture.d_action_embed=16",
-        "--set", "architecture.n_layers=1", "--set", "architecture.n_heads=4", "--set", "architecture.mlp_ratio=2",
-        "--set", "stage_features=true"]
+TINY = [*TINY_HEADS, "--set", "stage_features=true"]
 
 
 def test_the_table_holds_the_perceptions_estimates_with_the_measured_features_kept(state_data, state_pretrain):

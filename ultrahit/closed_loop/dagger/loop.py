@@ -52,12 +52,14 @@ from ...models import StopModel, load_pretrained, save_pretrained
 from ...models.stop import select_stage
 from ...policies.learned.config import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
 from ...policies.learned.run import hierarchy_policy_for
+from ...policies.learned.run_folder import PERCEPTION_DIR
 from ...rollout.executors import Executor, LocalPool
 from ...rollout.jobs import JOB_TAG, jobs_in
 from ...rollout.scan import check_counts
 from ...training.data import FrameTable
 from ...training.loop import peak_rss_mb, pick_device
 from ...training.metrics import binary_metrics
+from ...training.perceived import PERCEIVED_CACHE, PRETRAINED, perceived_table
 from ...training.presets import TrainPreset
 from ...training.recipes import _fit_linear, dense_stop_target, encode_all, stop_thresholds, train_policy
 from ...training.run import git_commit, recorded_preset
@@ -104,6 +106,8 @@ class DaggerConfig:
             alignment is what fails). Empty: no gate or corrector is fine-tuned, for a
             composed run whose heads were trained on the exact state and stay so while its
             perception rounds (``perception_epochs``) learn the states the policy reaches.
+            The heads of a run trained on a perception's estimates (``perceived_by``) are
+            fine-tuned on what the round's perception estimates from each aggregate frame.
         refit_stop: refit the Stop Model's final layer on the aggregate each round (kept only
             when its val F1 does not drop); ``False`` keeps the Stop Model as it is, so that a
             round changes only the heads it trains.
@@ -427,6 +431,9 @@ def train_round(table: FrameTable, base_run: Path, prev_dir: Path, round_dir: Pa
 
 def _round_run_json(base_run: Path, round_dir: Path, table: FrameTable, models: dict[str, Any], extra: dict) -> None:
     base = json.loads((base_run / "run.json").read_text())
+    if "perceived_by" in extra and isinstance(base.get("preset"), dict):
+        # the round's heads learned on the round's perception, not on the one the base run names
+        base["preset"] = {**base["preset"], "perceived_by": extra["perceived_by"]}
     atomic_write_json(round_dir / "run.json", {
         # the run's runtime recommendation (e.g. stop-refit's stop rule) travels with its heads
         **{k: base[k] for k in ("preset", "source_size", "runtime") if k in base}, "dataset": recorded_path(table.root),
@@ -522,11 +529,13 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
         raise ValueError(f"DAgger fine-tunes on the frozen shared encoder's cached features; the run {base_run} "
                          f"(preset {preset.name}) trains its encoders end to end")
     seq_len = preset.seq_len
-    if preset.perceived_by is not None and cfg.stages:
-        raise ValueError(f"the heads of {base_run} were trained on a perception's estimates (perceived_by); DAgger "
-                         f"fine-tunes heads on the exact state: give --stages none, or retrain the heads on the "
-                         f"aggregate with `ultrahit train --set perceived_by=...`")
     composed = is_composed(base_json, base_run, cfg)
+    # Heads trained on a perception's estimates go on learning on them: each round they are
+    # fine-tuned on what the round's own perception reads from every aggregate frame.
+    perceived = preset.perceived_by is not None and bool(cfg.stages)
+    if perceived and not composed:
+        raise ValueError(f"the heads of {base_run} were trained on a perception's estimates (perceived_by) and run "
+                         f"only beside it: give the run `ultrahit compose` made of them and that perception")
     data = Path(data) if data else resolve_recorded(base_json["dataset"])  # recorded relative to the repository
     if not (data / "meta" / "info.json").is_file():
         raise ValueError(f"the expert dataset {data} is missing (pass --data DIR, the dataset the run trained on)")
@@ -566,10 +575,14 @@ def run_dagger(run: str | Path, out: str | Path, cfg: DaggerConfig, data: str | 
                                     inputs=preset.inputs, stage_masked=preset.stage_features)
             t1 = time.time()
             perception = perception_round(prev, rd, out / "data", cfg, log) if composed else None
+            read_by: dict[str, str] = {}
+            if perceived:
+                table, read_by = perceived_table(table, (rd / PERCEPTION_DIR / PRETRAINED).resolve(), device,
+                                                 preset.stage_features, log=log, cache=rd / PERCEIVED_CACHE)
             models = train_round(table, base_run, prev, rd, preset, seq_len, cfg, device, log)
             t_train = time.time() - t1
             _round_run_json(base_run, rd, table, models, {"dagger_round": k, "beta": cfg.beta(k),
-                                                          **composed_entry(prev, rd, perception)})
+                                                          **composed_entry(prev, rd, perception), **read_by})
             t2 = time.time()
             ev = evaluate_round(rd, cfg, pop, rd / "closed_loop_val.json", progress, executor)
             n_roll = sum(1 for r in table.reader.all_episode_rows if r.get("operator") == ROLLOUT_OPERATOR)
