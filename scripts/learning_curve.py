@@ -94,7 +94,7 @@ def _val(run: Path, policy: str, n_subjects: int, workers: int, cache: Path) -> 
     if cache.is_file():
         return json.loads(cache.read_text())
     from ultrahit.anatomy import Population
-    from ultrahit.closed_loop.dagger.loop import val_scans
+    from ultrahit.closed_loop.dagger.evaluate import val_scans
     pop = Population()
     subjects = [pop.subject(s) for s in pop.split("val")[:n_subjects]]
     t0 = time.time()

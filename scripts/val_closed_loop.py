@@ -21,7 +21,7 @@ import json
 import numpy as np
 
 from ultrahit.anatomy import Population
-from ultrahit.closed_loop.dagger.loop import val_scans
+from ultrahit.closed_loop.dagger.evaluate import val_scans
 from ultrahit.closed_loop.dagger.rollout import CONDITIONS
 from ultrahit.evaluation.table1.run import parse_options
 

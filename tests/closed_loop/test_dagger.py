@@ -180,7 +180,7 @@ def test_rollout_jobs_cover_every_condition_and_are_deterministic():
 def test_a_resumed_round_reports_every_rollout_saved_for_it(run, sim_data, tmp_path):
     """Rollouts saved before a kill count in the round's record when it resumes: the same frames,
     expert share and agreement as the call that saved them."""
-    from ultrahit.closed_loop.dagger.loop import collect_rollouts, open_aggregate
+    from ultrahit.closed_loop.dagger.aggregate import collect_rollouts, open_aggregate
     cfg = get_dagger_preset("tiny", train_subjects=2)
     w = open_aggregate(tmp_path / "agg", sim_data, progress=False)
     try:
@@ -222,7 +222,7 @@ def test_dagger_tiny_end_to_end_then_resume(run, tmp_path):
     assert (out / "data" / "meta" / "info.json").read_text() == before
     # a run retrained on this aggregate starts its own DAgger with the aggregate as base data:
     # the copied rollouts keep their ids only as base-job tags, so its round 1 is not "done"
-    from ultrahit.closed_loop.dagger.loop import open_aggregate
+    from ultrahit.closed_loop.dagger.aggregate import open_aggregate
     from ultrahit.rollout.jobs import jobs_in
     assert jobs_in(r.all_episode_rows) == {"r01-" + r.all_episode_rows[-1]["subject_id"] + "-0"}
     w2 = open_aggregate(tmp_path / "agg2", out / "data", progress=False)

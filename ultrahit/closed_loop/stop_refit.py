@@ -377,7 +377,7 @@ def run_stop_refit(run: str | Path | None, out: str | Path, cfg: StopRefitConfig
         plot_replay(out / "stop_refit.png", curves, len(val), sum(bool(t.reached.any()) for t in val))
     if cfg.closed_loop and val_ids:
         from ..env import EnvConfig, ScanEnv
-        from .dagger.loop import val_scans
+        from .dagger.evaluate import val_scans
         env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
         res = val_scans(out, [pop.subject(s) for s in val_ids], {}, workers=1 if env is not None else cfg.workers,
                         progress=progress, env=env, executor=None if env is not None else executor)

@@ -82,7 +82,7 @@ class StopTrace:
 def trace_jobs(split: str, subject_ids: Sequence[str], per_subject: int | None = None, seed: int = 0) -> list[TraceJob]:
     """Traces of ``subject_ids``. ``per_subject=None``: the val check's scans (every start x motion
     condition, condition by condition, seed ``seed + 7919 + i`` as
-    :func:`~ultrahit.closed_loop.dagger.loop.val_scans`), so the replay of the run's own rule can be set
+    :func:`~ultrahit.closed_loop.dagger.evaluate.val_scans`), so the replay of the run's own rule can be set
     beside that check. Otherwise ``per_subject`` scans each, the conditions cycled over all scans
     (every condition equally often), seeds drawn."""
     if per_subject is None:

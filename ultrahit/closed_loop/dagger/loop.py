@@ -9,15 +9,16 @@ compound. In simulation the privileged expert can label any state, so each round
    round 1 executes the expert's action half the time, which keeps the first rollouts near
    useful states while the policy is still poor; later rounds hand control to the policy, whose
    own state distribution DAgger must cover);
-2. **aggregate** the labelled frames into the DAgger dataset (LeRobot v3.0, rollout schema),
-   which starts as a copy of the expert demonstrations: episodes marked ``operator =
-   policy-rollout`` with ``dagger-round:K`` in their notes, on train subjects only;
+2. **aggregate** the labelled frames into the DAgger dataset (LeRobot v3.0, rollout schema,
+   :mod:`.aggregate`), which starts as a copy of the expert demonstrations: episodes marked
+   ``operator = policy-rollout`` with ``dagger-round:K`` in their notes, on train subjects only;
 3. **retrain**: the frozen shared encoder of the base run encodes the new frames once; the
    Stop Model's final layer is refit and the gates and correctors of the run's ``T`` are
    fine-tuned from the previous round on the whole aggregate, selected on the val demonstrations;
-   a composed run's heads train on the expert's state, and its perception is carried over or
-   fine-tuned on the aggregate's state labels (:mod:`.perception`);
-4. **measure** the round's policy closed loop on val subjects (every condition).
+   a composed run's heads train on the expert's state (or, trained on a perception's
+   estimates, on the round's perception's), and its perception is carried over or fine-tuned
+   on the aggregate's state labels (:mod:`.perception`);
+4. **measure** the round's policy closed loop on val subjects (every condition, :mod:`.evaluate`).
 
 Output folder::
 
@@ -39,22 +40,17 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ...anatomy import Population
 from ...anatomy.params import ICA_VARIANTS
 from ...core.atomic import atomic_write_json
 from ...core.paths import recorded_path, resolve_recorded
 from ...core.settings import added_later, override, setting_changes, values_before
-from ...data import DatasetReader, DatasetWriter, EpisodeMeta, rollout_schema
-from ...data.schema import EXPERT_STATE_KEY, with_expert_state
 from ...models import StopModel, load_pretrained, save_pretrained
 from ...models.stop import select_stage
 from ...policies.learned.config import FORCE_BAND_N, LOOP_ESCAPE_STEPS, STOP_THRESHOLD_S2, LearnedPolicyConfig
-from ...policies.learned.run import hierarchy_policy_for
 from ...policies.learned.run_folder import PERCEPTION_DIR
-from ...rollout.executors import Executor, LocalPool
-from ...rollout.jobs import JOB_TAG, jobs_in
+from ...rollout.executors import Executor
 from ...rollout.scan import check_counts
 from ...training.data import FrameTable
 from ...training.loop import peak_rss_mb, pick_device
@@ -63,12 +59,12 @@ from ...training.perceived import PERCEIVED_CACHE, PRETRAINED, perceived_table
 from ...training.presets import TrainPreset
 from ...training.recipes import _fit_linear, dense_stop_target, encode_all, stop_thresholds, train_policy
 from ...training.run import git_commit, recorded_preset
+from .aggregate import ROLLOUT_OPERATOR, collect_rollouts, open_aggregate
+from .evaluate import evaluate_round
 from .perception import composed_entry, heads_record, is_composed, perception_round, require_image_policy
 from .report import write_learning_curve, write_round_card
-from .rollout import CONDITIONS, _worker_rollout, noted_stats, rollout_args, rollout_jobs, rollout_subject_ids
 
 STATE = "dagger.json"
-ROLLOUT_OPERATOR = "policy-rollout"
 
 
 @dataclass(frozen=True)
@@ -239,112 +235,6 @@ def get_dagger_preset(name: str, **overrides: Any) -> DaggerConfig:
     return replace(DAGGER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
 
 
-# ----------------------------------------------------------------------------- dataset
-
-def _base_notes(notes: str) -> str:
-    """A copied episode's notes with its job tags renamed (``job:X`` -> ``base-job:X``): when the
-    base data is itself a DAgger aggregate (a run retrained on it), its rollouts' job ids are the
-    new run's, and would otherwise count as this run's rollouts already done."""
-    return " ".join("base-" + t if t.startswith(JOB_TAG) else t for t in str(notes).split())
-
-
-def open_aggregate(root: Path, base_data: Path, progress: bool = True) -> DatasetWriter:
-    """The DAgger dataset at ``root``, created as a copy of the expert demonstrations (each
-    episode once, resumable: episodes copied before a kill are kept) in the rollout schema."""
-    base = DatasetReader(base_data)
-    schema = rollout_schema(*base.schema.features["observation.images.ultrasound"].shape[:2])
-    if EXPERT_STATE_KEY in base.schema.features:  # kept, so that state runs and privileged losses can use it
-        schema = with_expert_state(schema)
-    if (root / "meta" / "info.json").exists():
-        writer = DatasetWriter.open(root, schema, base.fps, on_incomplete="discard")
-    else:
-        writer = DatasetWriter(root, schema, base.fps, robot_type="panda-sim-probe")
-    done = {int(t.split(":")[1]) for r in writer.rows for t in str(r.get("notes", "")).split()
-            if t.startswith("base-episode:")}
-    todo = [r for r in base.all_episode_rows if int(r["episode_index"]) not in done]
-    try:
-        for row in tqdm(todo, desc="copy expert demonstrations", unit="ep", disable=not progress or not todo):
-            ep = int(row["episode_index"])
-            fr = base.episode_frames(ep)
-            writer.start_episode(EpisodeMeta(
-                subject_id=row["subject_id"], subject_json=row.get("subject_json", ""),
-                start_condition=row.get("start_condition", "good"), motion_json=row.get("motion_json", "[]"),
-                operator=row.get("operator", "expert-sim"), split=row["split"],
-                notes=f"{_base_notes(row.get('notes', ''))} base-episode:{ep}".strip()))
-            for i in range(int(row["length"])):
-                frame = {k: (v[i][:, :, None] if v.ndim == 3 else v[i]) if k == "observation.images.ultrasound"
-                         else np.atleast_1d(v[i]) for k, v in fr.items() if k in base.schema.features}
-                if "label.action" not in frame:  # (demonstrations with consistent labels have their own)
-                    frame["label.action"] = np.atleast_1d(fr["action"][i]).astype(np.int64)
-                writer.add_frame(frame)
-            s2 = row.get("stage2_start_frame")
-            writer.save_episode(success=bool(row.get("success", True)),
-                                stage2_start_frame=None if s2 is None or s2 < 0 else int(s2))
-    except BaseException:
-        writer.close()
-        raise
-    return writer
-
-
-def collect_rollouts(writer: DatasetWriter, round_: int, cfg: DaggerConfig, policy_run: Path,
-                     pop: Population, progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
-    """Roll the round's jobs out (skipping those already saved) and save them as episodes; the
-    rollouts run on ``executor`` (a Dask cluster, say), else in ``cfg.workers`` local processes."""
-    ids = rollout_subject_ids(round_, pop, cfg.train_subjects, cfg.cohort_subjects, cfg.cohort_seed, cfg.variants)
-    jobs = rollout_jobs(round_, ids, cfg.rollouts_per_subject, cfg.beta(round_), cfg.seed)
-    finished = jobs_in(writer.rows)
-    todo = [j for j in jobs if j.job_id not in finished]
-    policy = hierarchy_policy_for(policy_run)  # decided once here, so the record names what every worker ran
-    stats: dict[str, Any] = {"jobs": len(jobs), "new": len(todo), "errors": [], "policy": policy}
-    frames = 0
-    args = rollout_args(todo, policy_run, pop, cfg.max_scan_time_s, cfg.policy_kwargs(),
-                        expert_state=EXPERT_STATE_KEY in writer.schema.features, policy=policy,
-                        cohort_seed=cfg.cohort_seed)
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo),
-               desc=f"round {round_} rollouts (beta {cfg.beta(round_):.2f})", unit="scan", disable=not progress)
-    results = (executor or LocalPool(cfg.workers, "fork", maxtasksperchild=40)).map_unordered(_worker_rollout, args)
-    try:
-        for out in results:
-            job = out["job"]
-            bar.update(1)
-            if "error" in out:
-                stats["errors"].append(f"{job.job_id}: {out['error']}")
-                tqdm.write(f"rollout {job.job_id} failed and was skipped: {out['error']}")
-                continue
-            writer.start_episode(EpisodeMeta(
-                subject_id=job.subject_id, subject_json=out["subject_json"], start_condition=job.start,
-                motion_json=out["motion_json"], operator=ROLLOUT_OPERATOR, split="train",
-                notes=f"{JOB_TAG}{job.job_id} dagger-round:{round_} beta:{job.beta:.4f} "
-                      f"policy-failure:{out['result']['failure']} "
-                      f"expert-executed:{int(out['stats']['expert_executed'])} "
-                      f"agreement:{float(out['stats']['agreement']):.6f}"))
-            s2 = None
-            for i, fr in enumerate(out["frames"]):
-                if s2 is None and int(fr["label.stage"][0]) == 2:
-                    s2 = i
-                writer.add_frame(fr)
-            writer.save_episode(success=bool(out["result"]["final_ica"]), stage2_start_frame=s2)
-            frames += len(out["frames"])
-            bar.set_postfix(frames=frames)
-    finally:
-        bar.close()
-        results.close()
-    # The round's totals count every rollout saved for it, also those of an earlier call that
-    # was killed afterwards (a resumed round would otherwise report only what it added).
-    ids = {j.job_id for j in jobs}
-    saved = [r for r in writer.rows if jobs_in([r]) & ids]
-    stats["saved"] = len(saved)
-    stats["frames"] = int(sum(r["length"] for r in saved))
-    per = [noted_stats(r.get("notes", "")) for r in saved]
-    if all(p is not None for p in per):
-        stats["expert_executed"] = int(sum(p[0] for p in per))
-        stats["agreement"] = float(np.mean([p[1] for p in per])) if per else None
-    else:  # saved before these figures were noted: unknown, not zero
-        stats["expert_executed"], stats["agreement"] = None, None
-    return stats
-
-
-
 # ----------------------------------------------------------------------------- training
 
 def _copy_models(src: Path, dst: Path, names: list[str]) -> None:
@@ -438,57 +328,6 @@ def _round_run_json(base_run: Path, round_dir: Path, table: FrameTable, models: 
         # the run's runtime recommendation (e.g. stop-refit's stop rule) travels with its heads
         **{k: base[k] for k in ("preset", "source_size", "runtime") if k in base}, "dataset": recorded_path(table.root),
         "dataset_fingerprint": table.fingerprint, "base_run": recorded_path(base_run), "models": models, **extra})
-
-
-# ----------------------------------------------------------------------------- evaluation
-
-def val_scans(run_dir: str | Path, subjects: list, policy_options: dict[str, Any], seed: int = 0,
-              workers: int = 1, progress: bool = True, env: Any = None, policy: str = "ultrahit",
-              executor: Executor | None = None) -> list:
-    """The round check's scans: the ``policy`` (``ultrahit``) of ``run_dir`` with ``policy_options``
-    on each subject under every start x motion condition, one scan each (seed ``seed + 7919``),
-    in condition order. ``scripts/val_closed_loop.py`` runs the same scans under other options
-    (and the privileged ``ultrahit-state`` ceiling)."""
-    from ...evaluation.trials import run_trials
-    results = []
-    for start, motion in CONDITIONS:
-        results += run_trials(policy, subjects, starts=(start,), motions=(None if motion == "still" else motion,),
-                              seed=seed + 7919, progress=progress,
-                              policy_kwargs={"run": str(run_dir), "device": "cpu", **policy_options},
-                              workers=workers, env=env, executor=executor)
-    return results
-
-
-def evaluate_round(run_dir: Path, cfg: DaggerConfig, pop: Population, report: Path,
-                   progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
-    """Closed loop on the first ``val_subjects`` val subjects, every condition, one scan each;
-    the per-scan records go to ``report`` (JSON)."""
-    from ...evaluation.stats import wilson_interval
-    subjects = [pop.subject(s) for s in pop.split("val")[: cfg.val_subjects]]
-    from ...env import EnvConfig, ScanEnv
-    if cfg.max_scan_time_s is not None and (cfg.workers > 1 or executor is not None):
-        raise ValueError("max_scan_time_s needs workers = 1 and no --cluster (the trial workers build the default "
-                         "environment)")
-    env = ScanEnv(EnvConfig(max_scan_time_s=cfg.max_scan_time_s)) if cfg.max_scan_time_s else None
-    from ...policies.learned.run import hierarchy_policy_for
-    results = val_scans(run_dir, subjects, cfg.policy_kwargs(), cfg.seed, cfg.workers, progress, env,
-                        policy=hierarchy_policy_for(run_dir), executor=executor)
-    by: dict[str, Any] = {}
-    for start, motion in CONDITIONS + (("all", "all"),):
-        rs = [r for r in results if (start == "all" or (r.start == start and r.motion == motion))]
-        n, f, p = len(rs), int(sum(r.final_ica for r in rs)), int(sum(r.pass_ica for r in rs))
-        fw, pw = wilson_interval(f, n), wilson_interval(p, n)
-        by[f"{start}/{motion}"] = {"n": n, "final_ica": f / max(n, 1), "pass_ica": p / max(n, 1),
-                                   "final_k": f, "pass_k": p, "final_ci": [fw.lo, fw.hi], "pass_ci": [pw.lo, pw.hi],
-                                   "scan_time_s": float(np.mean([r.scan_time_s for r in rs])) if rs else None,
-                                   "corrections": float(np.mean([r.corrections for r in rs])) if rs else None}
-    fails: dict[str, int] = {}
-    for r in results:
-        if r.failure:
-            fails[r.failure] = fails.get(r.failure, 0) + 1
-    atomic_write_json(report, {"by_condition": by, "failures": fails,
-                                                          "scans": [r.to_dict() for r in results]})
-    return {"by_condition": by, "failures": fails}
 
 
 # ----------------------------------------------------------------------------- the loop
