@@ -8,7 +8,7 @@ ids in the notes, so a resumed round skips the rollouts already saved).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -19,10 +19,8 @@ from ...data.schema import EXPERT_STATE_KEY, with_expert_state
 from ...policies.learned.run import hierarchy_policy_for
 from ...rollout.executors import Executor, LocalPool
 from ...rollout.jobs import JOB_TAG, jobs_in
+from .config import DaggerConfig
 from .rollout import _worker_rollout, noted_stats, rollout_args, rollout_jobs, rollout_subject_ids
-
-if TYPE_CHECKING:
-    from .loop import DaggerConfig
 
 __all__ = ["ROLLOUT_OPERATOR", "collect_rollouts", "open_aggregate"]
 

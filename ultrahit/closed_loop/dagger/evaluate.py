@@ -7,17 +7,15 @@ motion condition, one scan each, summarised by condition with Wilson intervals.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ...anatomy import Population
 from ...core.atomic import atomic_write_json
 from ...rollout.executors import Executor
+from .config import DaggerConfig
 from .rollout import CONDITIONS
-
-if TYPE_CHECKING:
-    from .loop import DaggerConfig
 
 __all__ = ["evaluate_round", "val_scans"]
 
